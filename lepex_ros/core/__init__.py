@@ -1,0 +1,1 @@
+"""ROS-free control core: models, observer, controllers, references, metrics."""

@@ -1,0 +1,280 @@
+"""Force controllers: the adaptive RBF-NN backstepping law (eq. (14), (18), (20)) designed for the
+sampled-data loop, the paper's continuous-time law applied literally, and a PID + feedforward baseline.
+
+Every controller is a plain class stepped once per sample: ``compute(inp) -> u_next_V``, where
+``inp`` (a :class:`ControlInput`, filled in place by the caller) holds the sample at t_k and the
+voltage already committed for [t_k, t_k+1); the returned voltage acts from t_k+1 (one-sample
+computation delay). References arrive as (r, r', r'') at t_k, as on the /reference topic, and are
+extrapolated by their Taylor series over the 1-2 samples ahead (error < 1e-4 N for the paper's
+200 sin(3 pi t)).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from .discrete import linear_step
+from .model import coefficients
+from .params import ControllerParams, PidParams, PlantParams
+from .rbf import RbfLayer
+
+
+@dataclass
+class ControlInput:
+    """One sample's inputs to a controller (SI units). Preallocate once and overwrite per tick."""
+
+    time_s: float = 0.0
+    force_N: float = 0.0             # measured F_L = A1 p_A - A2 p_B
+    cylinder_velocity_m_s: float = 0.0
+    cylinder_accel_m_s2: float = 0.0  # from the joint model at the measured force
+    force_hat_N: float = 0.0         # observer estimates at t_k
+    spool_hat_A: float = 0.0
+    nn_force_rate_N_s: float = 0.0   # the observer's NN term (its residual model), N/s and A/s
+    nn_spool_rate_A_s: float = 0.0
+    ref_N: float = 0.0
+    ref_rate_N_s: float = 0.0
+    ref_accel_N_s2: float = 0.0
+    u_applied_V: float = 0.0         # committed for [t_k, t_k+1)
+    moment_arm_m: float = 0.05       # M(phi) at t_k
+
+
+def _ref_ahead(inp: ControlInput, h: float) -> tuple[float, float]:
+    """(r, r') at t_k + h from the Taylor series of the reference at t_k."""
+    return (inp.ref_N + h * inp.ref_rate_N_s + 0.5 * h * h * inp.ref_accel_N_s2,
+            inp.ref_rate_N_s + h * inp.ref_accel_N_s2)
+
+
+class _NnCompensator:
+    """The adaptive NN term W_c^T S_2(Z) of eq. (18) with update law (20).
+
+    Interpretation: eq. (20) is driven by z_hat_2 in the paper, in units that make Gamma = 100
+    meaningless for a force loop in N (z_2 is in N/s and reaches 1e5). The update here is driven
+    by the volt-equivalent force error e_V = z_hat_1 n3 / (n1 k_s) (V): the steady voltage the
+    model says removes the error, so Gamma is in 1/s. W' = -Gamma (S_2 e_V + sigma W), the sigma
+    part integrated exactly per sample. Inputs Z = [x_v_hat, alpha_1] on a square grid (16 x 16
+    for 256 neurons). W0 ~ U[0, weight_init_max] as in Table 1.
+    """
+
+    def __init__(self, cp: ControllerParams, spool_range_A: float, period_s: float):
+        self.cp = cp
+        self.basis = RbfLayer(cp.neurons, (spool_range_A, cp.alpha_range_N_s))
+        self.W = np.zeros(cp.neurons)
+        self.period_s = period_s
+        self.output_V = 0.0
+
+    def reset(self, spool_A: float = 0.0, alpha_N_s: float = 0.0) -> None:
+        self.W[:] = np.random.default_rng(self.cp.seed).uniform(0.0, self.cp.weight_init_max, self.W.size)
+        self.output_V = 0.0
+
+    def output(self, spool_A: float, alpha_N_s: float) -> float:
+        if not self.cp.nn_enabled:
+            return 0.0
+        self.output_V = float(self.W @ self.basis(spool_A, alpha_N_s))
+        return self.output_V
+
+    def adapt(self, error_V: float) -> None:
+        """Eq. (20) over one sample with the activations of the last :meth:`output`."""
+        if not self.cp.nn_enabled:
+            return
+        g, s, T = self.cp.adaptation_gain, self.cp.sigma, self.period_s
+        self.W -= (g * T * error_V) * self.basis.out
+        self.W *= math.exp(-g * s * T)
+
+    def weight_norm(self) -> float:
+        return float(np.linalg.norm(self.W))
+
+
+def state_feedback_gain(phi: np.ndarray, gamma: np.ndarray, z_poles) -> np.ndarray:
+    """K with eig(Phi - Gamma K) = z_poles (Ackermann, single input)."""
+    wc = np.column_stack([gamma, phi @ gamma])
+    a1, a0 = -(z_poles[0] + z_poles[1]), z_poles[0] * z_poles[1]
+    char = phi @ phi + a1 * phi + a0 * np.eye(2)
+    return np.linalg.solve(wc.T, np.array([0.0, 1.0])) @ char
+
+
+class AdaptiveBackstepping:
+    """Eq. (14), (18), (20) made for the 1 kHz sampled-data loop (mode ``adaptive``).
+
+    The continuous law (18) with exact cancellation gives the error dynamics of eq. (15),
+    z' = A_z z with A_z = [[-K1, 1], [-1, -K2]], eigenvalues lambda_i (-24.0 and -585.0 1/s for
+    Table 1). Sampled naively it fails here because the leakage pole n3 = 3035 1/s is faster than
+    the 1 kHz sample rate and the command acts one sample late. So, per sample:
+
+    1. Delay compensation by model prediction: (F_L, x_v) at t_k+1 is predicted from the observer's
+       estimate and the committed voltage by the exact discretisation of eq. (1)'s linear part.
+    2. Exact discrete reference state: the model's spool sequence xi_k that keeps F_L = x_r at
+       every sample (one-step model inverse; its zero dynamics, the sampling zero at -0.35 on this
+       rig, are stable) and the feedforward voltage u_ff that realises it.
+    3. State feedback on the predicted error [F - x_r, x_v - xi] with eig(Phi - Gamma K) =
+       exp(lambda_i T). With ``feedback_pole_*_rad_s = 0`` lambda_i are the continuous design's own
+       error poles (-24.0, -585.0 1/s). Measured: those are slower than the plant's open-loop poles
+       (-286, -3035 1/s), so the feedback slows the valve and amplifies per-sample prediction
+       errors ~50x (1.15 N max error on ``paper`` vs 0.02 N); the default places them at
+       -600 and -4000 1/s instead (docs/results.md).
+    4. The NN term of eq. (18) with update (20) adds what the model misses (see _NnCompensator).
+    """
+
+    name = "adaptive"
+
+    def __init__(self, model: PlantParams, cp: ControllerParams, period_s: float):
+        self.c = coefficients(model)
+        self.cp = cp
+        self.T = period_s
+        self.u_limit_V = model.valve_voltage_limit_V
+        self.lin = linear_step(self.c, period_s)
+        if cp.feedback_pole_fast_rad_s > 0.0:
+            lam = -np.array([cp.feedback_pole_fast_rad_s, cp.feedback_pole_slow_rad_s])
+        else:  # the continuous design's own error poles, eq. (15) closed by (18)
+            lam = np.linalg.eigvals(np.array([[-cp.K1, 1.0], [-1.0, -cp.K2]])).real
+        self.error_poles_z = tuple(float(z) for z in np.exp(lam * period_s))
+        k = state_feedback_gain(self.lin.phi, self.lin.gu, self.error_poles_z)
+        self._kf, self._kx = float(k[0]), float(k[1])
+        self.nn = _NnCompensator(cp, self.c.ks * self.u_limit_V, period_s)
+        inertia = model.mass_kg * model.mass_center_m**2
+        self._accel_per_force = 1.0 / inertia                       # x_c'' per N, times M^2
+        self._accel_per_vel = model.viscous_friction_N_s_per_m / inertia
+        self.reset()
+
+    def reset(self) -> None:
+        self.nn.reset()
+        self.z1_N = self.z2_N_s = 0.0
+        self._xi = None      # reference spool at t_k, A
+        self._u_ff = 0.0     # feedforward over [t_k, t_k+1), V
+
+    def _nominal(self, inp: ControlInput) -> float:
+        c, T, lin = self.c, self.T, self.lin
+        (p11, p12), (_, p22) = lin._phi
+        gu0, gu1 = lin._g[0]
+        nf, nx = inp.nn_force_rate_N_s, inp.nn_spool_rate_A_s
+        v0, acc = inp.cylinder_velocity_m_s, inp.cylinder_accel_m_s2
+        d0_k = -c.n2 * v0 + c.n4 + nf
+        # x_c'' changes within a sample as F_L changes (hydraulic-mechanical coupling, ~260 rad/s):
+        # predict it at t_k+1 from the joint model, d(x_c'')/dF = M^2 / J, and ramp the mean
+        f1_free, _ = lin.propagate(inp.force_hat_N, inp.spool_hat_A, inp.u_applied_V, d0_k, -c.n2 * acc, nx)
+        acc1 = acc + self._accel_per_force * inp.moment_arm_m**2 * (f1_free - inp.force_hat_N) - self._accel_per_vel * inp.moment_arm_m**2 * T * acc
+        d1 = -c.n2 * 0.5 * (acc + acc1)
+        d0_1 = d0_k - c.n2 * T * 0.5 * (acc + acc1)
+        d1_next = -c.n2 * acc1
+        r0 = inp.ref_N
+        r1, _ = _ref_ahead(inp, T)
+        r2, _ = _ref_ahead(inp, 2.0 * T)
+        if self._xi is None:  # start on the continuous (flat-output) reference state
+            self._xi = (inp.ref_rate_N_s + c.n3 * r0 - d0_k) / c.n1
+            self._u_ff = inp.u_applied_V
+        # 1. predicted state at t_k+1 under the committed voltage
+        f1, x1 = lin.propagate(inp.force_hat_N, inp.spool_hat_A, inp.u_applied_V, d0_k, d1, nx)
+        # 2. reference state at t_k+1 and the feedforward that holds F = x_r at t_k+2
+        _, w1 = lin.propagate(0.0, 0.0, 0.0, d0_k, d1, nx)
+        xi1 = p22 * self._xi + gu1 * self._u_ff + w1
+        w0, _ = lin.propagate(0.0, 0.0, 0.0, d0_1, d1_next, nx)
+        u_ff = (r2 - p11 * r1 - p12 * xi1 - w0) / gu0
+        self._xi, self._u_ff = xi1, u_ff
+        # 3. feedback with the design's error poles
+        return u_ff - self._kf * (f1 - r1) - self._kx * (x1 - xi1)
+
+    def compute(self, inp: ControlInput) -> float:
+        c = self.c
+        u_nom = self._nominal(inp)
+        # 4. NN compensation, eq. (18) + (20), driven by the measured error now
+        zh1 = inp.force_N - inp.ref_N
+        dfl0 = c.n1 * inp.spool_hat_A - c.n2 * inp.cylinder_velocity_m_s - c.n3 * inp.force_hat_N + c.n4 + inp.nn_force_rate_N_s
+        alpha0 = -self.cp.K1 * zh1 + inp.ref_rate_N_s
+        zh2 = dfl0 - alpha0
+        u = u_nom + self.nn.output(inp.spool_hat_A, alpha0)
+        self.nn.adapt(zh1 * c.n3 / (c.n1 * c.ks))
+        self.z1_N, self.z2_N_s = zh1, zh2
+        return min(max(u, -self.u_limit_V), self.u_limit_V)
+
+
+class LiteralBackstepping(AdaptiveBackstepping):
+    """The paper's continuous-time law, eq. (16)/(18), sampled as it stands (mode ``literal``).
+
+    Evaluated at t_k on the latest estimates and held (ZOH) from t_k+1: no delay compensation, no
+    discretisation. Eq. (16)'s f_hat prints alpha_1 where the derivation of eq. (15) needs alpha_1'
+    (dimensional check); alpha_1' is used. The NN term and eq. (20) are as in ``adaptive``.
+    """
+
+    name = "literal"
+
+    def compute(self, inp: ControlInput) -> float:
+        c, K1, K2 = self.c, self.cp.K1, self.cp.K2
+        v, acc, nf = inp.cylinder_velocity_m_s, inp.cylinder_accel_m_s2, inp.nn_force_rate_N_s
+        z1 = inp.force_N - inp.ref_N
+        dfl = c.n1 * inp.spool_hat_A - c.n2 * v - c.n3 * inp.force_N + c.n4 + nf
+        alpha1 = -K1 * z1 + inp.ref_rate_N_s                           # eq. (14)
+        z2 = dfl - alpha1
+        dalpha1 = -K1 * (dfl - inp.ref_rate_N_s) + inp.ref_accel_N_s2
+        g = c.tau / (c.n1 * c.ks)
+        f_hat = inp.spool_hat_A / c.ks + g * (c.n2 * acc + c.n3 * dfl + dalpha1)   # eq. (16), alpha_1 -> alpha_1'
+        u = -g * (z1 + K2 * z2) + f_hat + self.nn.output(inp.spool_hat_A, alpha1)  # eq. (18)
+        self.nn.adapt(z1 * c.n3 / (c.n1 * c.ks))
+        self.z1_N, self.z2_N_s = z1, z2
+        return min(max(u, -self.u_limit_V), self.u_limit_V)
+
+
+class PidFeedforward:
+    """PID on the measured force error plus the model-inverse feedforward of the reference.
+
+    Tuning (``pid.tuning: simc``): Skogestad's SIMC rules on the first-order-plus-dead-time model of
+    the valve-dominated loop, G(s) = K e^{-theta s} / (tau s + 1) with K = n1 k_s / n3 (N/V),
+    theta = delay T + T/2 (hold) + 1/n3 (the leakage lag), tau_c = theta:
+    Kp = tau / (K (tau_c + theta)), Ti = min(tau, 4 (tau_c + theta)), Td = 0.
+    Feedforward: x_v^ff = (x_r' + n3 x_r - n4 + n2 x_c') / n1, u^ff = (tau x_v^ff' + x_v^ff) / k_s
+    (eq. (1) inverted, x_c'' terms included), evaluated one sample ahead for the delay.
+    """
+
+    name = "pid"
+
+    def __init__(self, model: PlantParams, pp: PidParams, period_s: float):
+        self.c = c = coefficients(model)
+        self.pp, self.T = pp, period_s
+        self.u_limit_V = model.valve_voltage_limit_V
+        if pp.tuning == "simc":
+            k = c.n1 * c.ks / c.n3
+            theta = 1.5 * period_s + 1.0 / c.n3
+            tc = pp.closed_loop_time_constant_s or theta
+            self.kp, self.ti, self.td = c.tau / (k * (tc + theta)), min(c.tau, 4.0 * (tc + theta)), 0.0
+        else:
+            self.kp, self.ti, self.td = pp.kp_V_per_N, pp.ti_s, pp.td_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.integral_V = 0.0
+        self.prev_error_N = 0.0
+        self.z1_N = self.z2_N_s = 0.0
+
+    def compute(self, inp: ControlInput) -> float:
+        c, T = self.c, self.T
+        e = inp.ref_N - inp.force_N
+        u_ff = 0.0
+        if self.pp.feedforward:
+            h = T
+            r = inp.ref_N + h * inp.ref_rate_N_s + 0.5 * h * h * inp.ref_accel_N_s2
+            dr = inp.ref_rate_N_s + h * inp.ref_accel_N_s2
+            v = inp.cylinder_velocity_m_s + h * inp.cylinder_accel_m_s2
+            xv = (dr + c.n3 * r - c.n4 + c.n2 * v) / c.n1
+            dxv = (inp.ref_accel_N_s2 + c.n3 * dr + c.n2 * inp.cylinder_accel_m_s2) / c.n1
+            u_ff = (c.tau * dxv + xv) / c.ks
+        p = self.kp * e
+        d = self.kp * self.td * (e - self.prev_error_N) / T
+        u = u_ff + p + self.integral_V + d
+        sat = min(max(u, -self.u_limit_V), self.u_limit_V)
+        if sat == u:  # conditional integration: no wind-up while saturated
+            self.integral_V += self.kp * T / self.ti * e
+        self.prev_error_N = e
+        self.z1_N = -e
+        return sat
+
+
+def make_controller(kind: str, model: PlantParams, cp: ControllerParams, pp: PidParams, period_s: float):
+    """Controller by mode name: ``adaptive`` (default), ``literal`` or ``pid``."""
+    if kind == "adaptive":
+        return AdaptiveBackstepping(model, cp, period_s)
+    if kind == "literal":
+        return LiteralBackstepping(model, cp, period_s)
+    if kind == "pid":
+        return PidFeedforward(model, pp, period_s)
+    raise ValueError(f"unknown controller {kind!r}; allowed: adaptive, pid, literal")

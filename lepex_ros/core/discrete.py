@@ -1,0 +1,58 @@
+"""Exact discretisation of eq. (1)'s linear (F_L, x_v) part for the sampled-data loop.
+
+Over one sample of length T with the valve voltage held (ZOH) and the remaining input of the
+F_L equation, d(t) = -n2 x_c'(t) + n4 + (NN term), taken affine in time (d0 + d1 (t - t_k)),
+
+    [F_L; x_v](t_k + T) = Phi [F_L; x_v](t_k) + G_u u + G_d0 d0 + G_d1 d1 + G_x e_x
+
+with A = [[-n3, n1], [0, -1/tau]], computed once with one matrix exponential of an augmented
+matrix (Van Loan). ``e_x`` is a constant rate added to dx_v/dt (the observer's NN term).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from .model import Coefficients
+
+
+@dataclass(frozen=True)
+class LinearStep:
+    """Sampled (F_L, x_v) model: ``phi`` (2x2) and input columns ``gu, gd0, gd1, gx`` (each length 2)."""
+
+    phi: np.ndarray
+    gu: np.ndarray
+    gd0: np.ndarray
+    gd1: np.ndarray
+    gx: np.ndarray
+    period_s: float
+
+    def propagate(self, f: float, xv: float, u: float, d0: float, d1: float = 0.0, ex: float = 0.0) -> tuple[float, float]:
+        """One sample ahead, in plain floats (called every tick)."""
+        (p11, p12), (p21, p22) = self._phi
+        (u1, u2), (a1, a2), (b1, b2), (x1, x2) = self._g
+        return (p11 * f + p12 * xv + u1 * u + a1 * d0 + b1 * d1 + x1 * ex,
+                p21 * f + p22 * xv + u2 * u + a2 * d0 + b2 * d1 + x2 * ex)
+
+    def __post_init__(self):
+        # plain-float copies: numpy scalar indexing costs more than the arithmetic at 1 kHz
+        object.__setattr__(self, "_phi", tuple(map(tuple, self.phi.tolist())))
+        object.__setattr__(self, "_g", tuple(tuple(g.tolist()) for g in (self.gu, self.gd0, self.gd1, self.gx)))
+
+
+def linear_step(c: Coefficients, period_s: float) -> LinearStep:
+    """Exact ZOH / first-order-hold discretisation of the (F_L, x_v) part of eq. (1)."""
+    # Van Loan: augmented state [F, x_v, u, d0, d1, e_x, s] where u, d0, d1, e_x are held constants
+    # and s' = d1 (so s(t) = d1 t is the ramp part of d, fed into dF/dt).
+    m = np.zeros((7, 7))
+    m[:2, :2] = [[-c.n3, c.n1], [0.0, -1.0 / c.tau]]
+    m[1, 2] = c.ks / c.tau      # u  -> dx_v/dt
+    m[0, 3] = 1.0               # d0 -> dF/dt
+    m[1, 5] = 1.0               # e_x -> dx_v/dt
+    m[0, 6] = 1.0               # s  -> dF/dt
+    m[6, 4] = 1.0               # s' = d1
+    e = expm(m * period_s)
+    phi, gu, gd0, gd1, gx = e[:2, :2], e[:2, 2], e[:2, 3], e[:2, 4], e[:2, 5]
+    return LinearStep(phi, gu, gd0, gd1, gx, period_s)

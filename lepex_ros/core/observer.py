@@ -1,0 +1,125 @@
+"""RBF-NN state observer, eq. (8) with weight update law (11), in the sampled-data loop.
+
+State z = [F_L, x_v]^T, output y = C z = F_L (from the chamber pressures), x_v unmeasured.
+
+Interpretation (docs/interpretation.md, eq. (3)-(8)):
+- A is the linear part of eq. (1), A = [[-n3, n1], [0, -1/tau]] (Hurwitz, (C, A) observable), and
+  G(z, u) is split into its known part (-n2 x_c' + n4, k_s u / tau) and an unknown residual that the
+  NN W S_1(H z_bar) approximates (eq. (5)); with an exact model the residual is zero and the NN
+  only has to stay small. A 16-neuron NN cannot learn the known input term k_s u / tau itself.
+- The NN works in normalised coordinates z_n = N^{-1} z, N = diag(force_range, k_s u_max), with
+  H = diag(1/force_range, 1/(k_s u_max), 1/u_max) on z_bar = [F_L, x_v, u]; the paper's eta and
+  theta then apply to the dimensionless output error y_tilde / force_range.
+- Sampled data: instead of integrating eq. (8) with a held measurement, each sample does an exact
+  one-sample prediction of the linear part (ZOH on u, x_c' ramped with the model's x_c'') and a
+  correction with the discrete gain L_d that puts the eigenvalues of (I - L_d C) Phi at
+  exp(-p T) for the two configured continuous poles p. Eq. (11) is integrated once per sample
+  with the prediction error y - C z_hat^- and A_c = A - L C, L placing the same continuous poles.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .discrete import linear_step
+from .model import coefficients
+from .params import ObserverParams, PlantParams
+from .rbf import RbfLayer
+
+
+def continuous_gain(n1: float, n3: float, tau: float, p_fast: float, p_slow: float) -> tuple[float, float]:
+    """L = [L1, L2] with eig(A - L C) = {-p_fast, -p_slow}, A = [[-n3, n1], [0, -1/tau]], C = [1, 0]."""
+    l1 = p_fast + p_slow - n3 - 1.0 / tau
+    l2 = (p_fast * p_slow - (n3 + l1) / tau) / n1
+    return l1, l2
+
+
+def discrete_gain(phi: np.ndarray, z_poles) -> np.ndarray:
+    """Predictor-corrector gain L_d with eig((I - L_d C) Phi) = z_poles (Ackermann on (Phi, C Phi))."""
+    n = phi.shape[0]
+    c = np.zeros((1, n))
+    c[0, 0] = 1.0
+    h = c @ phi
+    obs = np.vstack([h @ np.linalg.matrix_power(phi, i) for i in range(n)])
+    coeffs = np.poly(np.asarray(z_poles))           # z^n + a_{n-1} z^{n-1} + ... + a_0
+    char = sum(a * np.linalg.matrix_power(phi, n - i) for i, a in enumerate(coeffs))
+    e_n = np.zeros(n)
+    e_n[-1] = 1.0
+    return (char @ np.linalg.solve(obs, e_n)).ravel()
+
+
+class RbfObserver:
+    """Estimates (F_L N, x_v A) once per sample; see the module docstring for the equations."""
+
+    def __init__(self, model: PlantParams, op: ObserverParams, period_s: float):
+        self.c = c = coefficients(model)
+        self.op = op
+        self.period_s = period_s
+        self.lin = linear_step(c, period_s)
+        zp = [math.exp(-op.pole_fast_rad_s * period_s), math.exp(-op.pole_slow_rad_s * period_s)]
+        self.with_disturbance = op.disturbance_pole_rad_s > 0.0
+        if self.with_disturbance:
+            # extended state: a lumped residual delta of dF_L/dt, held constant over a sample
+            phi = np.zeros((3, 3))
+            phi[:2, :2], phi[:2, 2], phi[2, 2] = self.lin.phi, self.lin.gd0, 1.0
+            zp.append(math.exp(-op.disturbance_pole_rad_s * period_s))
+        else:
+            phi = self.lin.phi
+        self.ld = tuple(discrete_gain(phi, zp).tolist()) + ((0.0,) if not self.with_disturbance else ())
+        l1, l2 = continuous_gain(c.n1, c.n3, c.tau, op.pole_fast_rad_s, op.pole_slow_rad_s)
+        ac = np.array([[-c.n3 - l1, c.n1], [-l2, -1.0 / c.tau]])
+        u_max = model.valve_voltage_limit_V
+        self._norm = np.array([op.force_range_N, c.ks * u_max])          # N = diag(...)
+        self._out = self._norm * op.nn_output_scale
+        acn = np.diag(1.0 / self._norm) @ ac @ np.diag(self._norm)
+        # eq. (11) direction (y_n^T C A_cn^{-1})^T, per unit normalised output error
+        self._dir = np.linalg.solve(acn.T, np.array([1.0, 0.0])) * op.nn_output_scale
+        self.basis = RbfLayer(op.neurons, (op.force_range_N, c.ks * u_max, u_max))
+        self._rng = np.random.default_rng(op.seed)
+        self.W = np.zeros((2, op.neurons))
+        self.reset()
+
+    def reset(self, force_N: float = 0.0, spool_A: float = 0.0) -> None:
+        """Start from (force_N, spool_A) with fresh seeded initial weights W0 ~ U[0, weight_init_max]."""
+        self.force_N, self.spool_A = float(force_N), float(spool_A)
+        self.W[:] = np.random.default_rng(self.op.seed).uniform(0.0, self.op.weight_init_max, self.W.shape)
+        self.innovation_N = 0.0
+        self.disturbance_N_s = 0.0
+        self.nn_rate = (0.0, 0.0)   # NN term of eq. (8) in physical units (N/s, A/s)
+
+    def nn_term(self, force_N: float, spool_A: float, u_V: float) -> tuple[float, float]:
+        """W_hat S_1(H z_bar_hat) of eq. (7)-(8) in physical units (N/s, A/s)."""
+        s = self.basis(force_N, spool_A, u_V)
+        g = self.W @ s
+        return float(g[0] * self._out[0]), float(g[1] * self._out[1])
+
+    def update(self, y_force_N: float, u_applied_V: float, dxc_m_s: float, ddxc_m_s2: float) -> tuple[float, float]:
+        """Advance from the previous sample to this one and correct with the new measurement.
+
+        Parameters
+        ----------
+        y_force_N : measured F_L at this sample, N.
+        u_applied_V : valve voltage that was held over the past sample, V.
+        dxc_m_s, ddxc_m_s2 : cylinder velocity and acceleration at the previous sample.
+        Returns the corrected estimate (F_L N, x_v A).
+        """
+        c = self.c
+        nf, nx = self.nn_term(self.force_N, self.spool_A, u_applied_V)
+        d0 = -c.n2 * dxc_m_s + c.n4 + nf + self.disturbance_N_s
+        f_pred, x_pred = self.lin.propagate(self.force_N, self.spool_A, u_applied_V, d0, -c.n2 * ddxc_m_s2, nx)
+        innov = y_force_N - f_pred
+        self.force_N = f_pred + self.ld[0] * innov
+        self.spool_A = x_pred + self.ld[1] * innov
+        self.disturbance_N_s += self.ld[2] * innov
+        # eq. (11): W' = -eta (y~^T C A_c^{-1})^T S^T - theta |y~| W  (normalised y~), one Euler step
+        yn = innov / self.op.force_range_N
+        s = self.basis.out  # activations at the prediction's start, as used in the prediction
+        T = self.period_s
+        self.W -= (T * self.op.learning_rate * yn) * np.outer(self._dir, s)
+        self.W *= 1.0 - T * self.op.damping * abs(yn)
+        self.innovation_N, self.nn_rate = innov, (nf + self.disturbance_N_s, nx)
+        return self.force_N, self.spool_A
+
+    def weight_norm(self) -> float:
+        return float(np.linalg.norm(self.W))

@@ -1,0 +1,383 @@
+"""The one parameter schema: every tunable value, with type, unit, range and the paper's source.
+
+Each parameter group is a frozen dataclass whose fields carry their schema in ``metadata``
+(declared once, here). The same declarations drive YAML loading (:func:`load_config`), ROS
+parameter declaration (``lepex_ros.ros.params`` builds descriptors from :func:`iter_schema`)
+and runtime ``set_parameters`` validation (:func:`validate_value`, :func:`check_constraints`).
+
+Flat keys are ``group.field``, e.g. ``plant.bulk_modulus_Pa``; YAML nests them by group.
+
+Interpretations of the paper (Table 2 and the text) are written next to the fields; see also
+``docs/interpretation.md``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import yaml
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads ``1.5e9`` as a float (YAML 1.2 and ROS's parser do; PyYAML's 1.1 does not)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                   |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                   |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                   |[-+]?\.(?:inf|Inf|INF)
+                   |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."))
+
+
+def yaml_load(text: str):
+    """Parse YAML with :class:`_Loader`."""
+    return yaml.load(text, Loader=_Loader)
+
+
+class ParameterError(ValueError):
+    """A parameter value, key or file is invalid.
+
+    The message names the source (file), the key, the offending value and the allowed range.
+    """
+
+    def __init__(self, source: str, key: str, value: Any, allowed: str, problem: str = "invalid value"):
+        self.source, self.key, self.value, self.allowed, self.problem = source, key, value, allowed, problem
+        super().__init__(f"{source}: {key}: {problem}: got {value!r}; allowed: {allowed}")
+
+
+def P(default, unit: str, lo: float | None = None, hi: float | None = None, doc: str = "",
+      paper: str = "", lo_open: bool = False, choices: tuple | None = None, required: bool = False,
+      runtime: bool = True):
+    """Declare one schema field: default, unit, closed range [lo, hi] (``lo_open`` makes lo exclusive)."""
+    meta = dict(unit=unit, lo=lo, hi=hi, doc=doc, paper=paper, lo_open=lo_open, choices=choices,
+                required=required, runtime=runtime)
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda d=tuple(default): d, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Electro-hydraulic ankle actuator (Table 2 with the unit readings of docs/interpretation.md)."""
+
+    bulk_modulus_Pa: float = P(1.517e9, "Pa", 1e7, 1e11, "effective bulk modulus beta", "Table 2 (unit '(s-1)' read as Pa)", lo_open=True, required=True)
+    density_kg_m3: float = P(830.4, "kg/m^3", 100.0, 2000.0, "hydraulic fluid density rho", "Table 2", required=True)
+    supply_pressure_Pa: float = P(5.5e6, "Pa", 1e5, 5e7, "supply pressure p_s", "Table 2 P_L = 5.5 MPa read as p_s", required=True)
+    area_A_m2: float = P(3.25e-4, "m^2", 1e-6, 1e-1, "piston area, chamber A (cap side) A1", "Table 2", lo_open=True, required=True)
+    area_B_m2: float = P(2.1e-4, "m^2", 1e-6, 1e-1, "annulus area, chamber B (rod side) A2", "Table 2", lo_open=True, required=True)
+    flow_gain_m3_per_s_A: float = P(18.2e-3, "m^3/(s A)", 1e-6, 10.0, "valve flow gain Kq, x_v as equivalent current", "Table 2 K_q", lo_open=True, required=True)
+    valve_gain_A_per_V: float = P(1.54e-3, "A/V", 1e-6, 1.0, "valve DC gain k_s from voltage to x_v", "Table 2 k_s = 1.54 '(m/Ma)' read as 1.54 mA/V", lo_open=True, required=True)
+    valve_time_constant_s: float = P(3.5e-3, "s", 1e-5, 1.0, "spool time constant tau", "Table 2", lo_open=True, required=True)
+    flow_pressure_coeff_m3_per_s_Pa: float = P(2.0e-11, "m^3/(s Pa)", 0.0, 1e-8, "valve null leakage / flow-pressure coefficient K_c", "Table 2", required=True)
+    leakage_m3_per_s_Pa: float = P(2.0e-14, "m^3/(s Pa)", 0.0, 1e-8, "cylinder internal + external leakage C_in + C_ec", "Table 2", required=True)
+    viscous_friction_N_s_per_m: float = P(1.0e4, "N s/m", 0.0, 1e7, "piston viscous friction F_V", "Table 2", required=True)
+    coulomb_friction_N: float = P(4.0, "N", 0.0, 1e5, "piston Coulomb friction F_C", "Table 2", required=True)
+    coulomb_smoothing_m_per_s: float = P(1e-3, "m/s", 1e-6, 1.0, "velocity scale of tanh-smoothed Coulomb friction", "assumed", lo_open=True)
+    mass_kg: float = P(40.0, "kg", 0.01, 1000.0, "mass m of the driven segment", "Table 2", lo_open=True, required=True)
+    mass_center_m: float = P(0.1, "m", 0.0, 2.0, "distance r of the mass centre from the ankle axis", "assumed (paper silent)", lo_open=True, required=True)
+    gravity_m_s2: float = P(9.81, "m/s^2", 0.0, 20.0, "gravitational acceleration g", "eq. (1)")
+    initial_volume_m3: float = P(2.0e-5, "m^3", 1e-8, 1e-2, "V0: mean chamber volume at the neutral position", "assumed (paper silent)", lo_open=True, required=True)
+    dead_length_m: float = P(0.23, "m", 0.01, 2.0, "cylinder dead (fully retracted) length", "Table 2", lo_open=True, required=True)
+    stroke_m: float = P(0.1016, "m", 1e-3, 2.0, "cylinder stroke", "Table 2", lo_open=True, required=True)
+    neutral_length_m: float = P(0.28, "m", 0.01, 4.0, "cylinder pin-to-pin length l0 at the neutral joint angle", "Table 2 l_0", lo_open=True, required=True)
+    moment_arm_m: float = P(0.05, "m", 1e-3, 1.0, "moment arm M at the neutral angle (lever perpendicular to the cylinder there)", "assumed", lo_open=True, required=True)
+    valve_voltage_limit_V: float = P(10.0, "V", 0.1, 100.0, "valve input saturation |u| <= limit", "assumed", required=True)
+    joint_angle_limit_rad: float = P(0.6, "rad", 0.01, 3.0, "mechanical joint range +- (plant clamps the stroke ends)", "assumed")
+
+
+@dataclass(frozen=True)
+class ObserverParams:
+    """RBF-NN state observer, eq. (8) with update law (11); Table 1."""
+
+    neurons: int = P(16, "", 1, 4096, "hidden neurons of the RBF net (a 4 x 2 x 2 grid over F_L, x_v, u for 16)", "Table 1")
+    learning_rate: float = P(45.0, "1/s", 0.0, 1e6, "eta in eq. (11)", "Table 1")
+    damping: float = P(1.5, "1/(N s)", 0.0, 1e6, "theta in eq. (11): e-modification gain", "Table 1")
+    weight_init_max: float = P(0.3, "", 0.0, 100.0, "initial weights uniform in [0, max]", "Table 1")
+    seed: int = P(1, "", 0, 2**31 - 1, "seed of the initial weights", "")
+    pole_fast_rad_s: float = P(6000.0, "rad/s", 1.0, 1e5, "faster pole of A - L C (sets L)", "eq. (4): A - LC Hurwitz", lo_open=True)
+    pole_slow_rad_s: float = P(1500.0, "rad/s", 1.0, 1e5, "slower pole of A - L C (sets L)", "eq. (4)", lo_open=True)
+    disturbance_pole_rad_s: float = P(0.0, "rad/s", 0.0, 1e5, "pole of an extended lumped-residual state of dF_L/dt (0: off, the paper's observer)", "extension")
+    nn_output_scale: float = P(1e-3, "", 0.0, 1e3, "gain on the NN term of eq. (8) in normalised units (1 = as printed; W0 ~ U[0, 0.3] then biases x_v_hat by ~3e-5 A, i.e. ~10 N of force)", "interpretation of eq. (7)")
+    force_range_N: float = P(400.0, "N", 1.0, 1e6, "half range of F_L spanned by the RBF centres", "", lo_open=True)
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Adaptive RBF-NN backstepping force controller, eq. (14), (18), (20); Table 1."""
+
+    neurons: int = P(256, "", 1, 65536, "hidden neurons (a square grid over x_v_hat, alpha_1)", "Table 1")
+    adaptation_gain: float = P(100.0, "1/s", 0.0, 1e6, "Gamma in eq. (20)", "Table 1 Gamma_1 = Gamma_2")
+    sigma: float = P(0.02, "", 0.0, 100.0, "sigma-modification in eq. (20)", "Table 1 sigma_1 = sigma_2")
+    weight_init_max: float = P(0.2, "V", 0.0, 100.0, "initial weights uniform in [0, max]", "Table 1")
+    nn_enabled: bool = P(True, "", doc="add the NN term W_c^T S_2(Z) of eq. (18) with update (20)", paper="eq. (18), (20)")
+    seed: int = P(2, "", 0, 2**31 - 1, "seed of the initial weights", "")
+    K1: float = P(585.0, "1/s", 0.0, 1e6, "virtual-control gain K_1, eq. (14)", "Table 1", lo_open=True)
+    K2: float = P(24.0, "1/s", 1.0, 1e6, "gain K_2, eq. (18); Theorem 2 needs K_2 > 1", "Table 1", lo_open=True)
+    feedback_pole_fast_rad_s: float = P(4000.0, "rad/s", 0.0, 1e5, "faster closed-loop error pole of the sampled law; 0 with the slow one 0: the poles of eq. (15), from K1, K2", "sampled-data design")
+    feedback_pole_slow_rad_s: float = P(600.0, "rad/s", 0.0, 1e5, "slower closed-loop error pole of the sampled law (see fast)", "sampled-data design")
+    alpha_range_N_s: float = P(4000.0, "N/s", 1.0, 1e9, "half range of alpha_1 spanned by the RBF centres", "", lo_open=True)
+    weight_norm_limit: float = P(1e3, "V", 0.0, 1e9, "divergence bound on ||W_c|| (fault above)", "safety", lo_open=True)
+
+
+@dataclass(frozen=True)
+class PidParams:
+    """PID + feedforward baseline (SIMC tuning on the first-order-plus-dead-time valve model)."""
+
+    tuning: str = P("simc", "", choices=("simc", "manual"), doc="'simc': gains from the model; 'manual': use kp/ti/td below")
+    closed_loop_time_constant_s: float = P(0.0, "s", 0.0, 1.0, "SIMC tau_c; 0 means tau_c = effective dead time", "Skogestad 2003")
+    kp_V_per_N: float = P(2.5e-3, "V/N", 0.0, 10.0, "proportional gain (manual)")
+    ti_s: float = P(3.5e-3, "s", 1e-6, 100.0, "integral time (manual)", lo_open=True)
+    td_s: float = P(0.0, "s", 0.0, 1.0, "derivative time (manual)")
+    feedforward: bool = P(True, "", doc="add the model-inverse feedforward of the reference")
+
+
+@dataclass(frozen=True)
+class LoopParams:
+    """Sampled-data loop: sample period, hold, computation delay, plant integration."""
+
+    sample_period_s: float = P(1e-3, "s", 1e-5, 0.1, "sample period T (1 kHz in the paper)", "Sec. 4.1", lo_open=True)
+    delay_samples: int = P(1, "", 0, 5, "computation delay: the command computed at t_k acts from t_{k+delay}", "sampled-data design")
+    plant_substeps: int = P(20, "", 1, 10000, "RK4 sub-steps per sample for the plant", "explicit Euler at 1 ms is unstable (n3 T > 2)")
+    eval_start_s: float = P(1.0, "s", 0.0, 1e6, "metrics window start")
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Pressure transducers and A/D (robust scenario, 4.2 Experiment)."""
+
+    pressure_noise_std_Pa: float = P(0.0, "Pa", 0.0, 1e7, "white noise standard deviation per pressure sensor")
+    pressure_range_Pa: float = P(21e6, "Pa", 1e5, 1e9, "sensor full scale (0..range)", lo_open=True)
+    adc_bits: int = P(0, "bit", 0, 32, "A/D resolution; 0 means no quantisation")
+    seed: int = P(7, "", 0, 2**31 - 1, "noise seed")
+
+
+GROUPS: dict[str, type] = {
+    "plant": PlantParams,
+    "observer": ObserverParams,
+    "controller": ControllerParams,
+    "pid": PidParams,
+    "loop": LoopParams,
+    "sensors": SensorParams,
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """A validated configuration: one instance of every group."""
+
+    plant: PlantParams = field(default_factory=PlantParams)
+    observer: ObserverParams = field(default_factory=ObserverParams)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+    pid: PidParams = field(default_factory=PidParams)
+    loop: LoopParams = field(default_factory=LoopParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+    source: str = "<defaults>"
+
+    def flat(self) -> dict[str, Any]:
+        """All values as ``{'group.field': value}``."""
+        return {f"{g}.{f.name}": getattr(getattr(self, g), f.name)
+                for g, cls in GROUPS.items() for f in dataclasses.fields(cls)}
+
+    def replace(self, **flat_values: Any) -> "Config":
+        """A new Config with ``group.field`` values changed (validated, constraints checked)."""
+        return config_from_flat({**self.flat(), **flat_values}, source=self.source, fill_defaults=False)
+
+
+@dataclass(frozen=True)
+class Spec:
+    """Schema of one flat key, as exposed to YAML, ROS descriptors and validation."""
+
+    key: str
+    type: type
+    default: Any
+    unit: str
+    lo: float | None
+    hi: float | None
+    lo_open: bool
+    choices: tuple | None
+    doc: str
+    paper: str
+    required: bool
+    runtime: bool
+
+    def allowed(self) -> str:
+        """Human-readable allowed range."""
+        if self.choices:
+            return "one of " + ", ".join(map(repr, self.choices))
+        if self.type is bool:
+            return "true or false"
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        kind = "integer" if self.type is int else "finite number"
+        return f"{kind} in {'(' if self.lo_open else '['}{lo}, {hi}]" + (f" {self.unit}" if self.unit else "")
+
+
+def _spec(group: str, f: dataclasses.Field) -> Spec:
+    m = f.metadata
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    typ = {"float": float, "int": int, "bool": bool, "str": str}[f.type] if isinstance(f.type, str) else f.type
+    return Spec(f"{group}.{f.name}", typ, default, m["unit"], m["lo"], m["hi"], m["lo_open"], m["choices"],
+                m["doc"], m["paper"], m["required"], m["runtime"])
+
+
+SCHEMA: dict[str, Spec] = {s.key: s for g, cls in GROUPS.items() for s in (_spec(g, f) for f in dataclasses.fields(cls))}
+
+
+def iter_schema() -> Iterator[Spec]:
+    """Every parameter spec, in declaration order."""
+    return iter(SCHEMA.values())
+
+
+def validate_value(key: str, value: Any, source: str = "<input>") -> Any:
+    """Check one value against the schema and return it converted to the declared type.
+
+    Raises
+    ------
+    ParameterError
+        Unknown key, wrong type, non-finite number, out of range, or not one of the choices.
+    """
+    spec = SCHEMA.get(key)
+    if spec is None:
+        raise ParameterError(source, key, value, "one of the schema keys (see docs/parameters.md)", "unknown key")
+    if spec.type is bool:
+        if not isinstance(value, bool):
+            raise ParameterError(source, key, value, spec.allowed(), "wrong type")
+        return value
+    if spec.type is str:
+        if not isinstance(value, str):
+            raise ParameterError(source, key, value, spec.allowed(), "wrong type")
+        if spec.choices and value not in spec.choices:
+            raise ParameterError(source, key, value, spec.allowed(), "not an allowed choice")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ParameterError(source, key, value, spec.allowed(), "wrong type")
+    if spec.type is int:
+        if isinstance(value, float) and not value.is_integer():
+            raise ParameterError(source, key, value, spec.allowed(), "wrong type")
+        value = int(value)
+    else:
+        value = float(value)
+        if not math.isfinite(value):
+            raise ParameterError(source, key, value, spec.allowed(), "not finite")
+    too_low = spec.lo is not None and (value <= spec.lo if spec.lo_open else value < spec.lo)
+    too_high = spec.hi is not None and value > spec.hi
+    if too_low or too_high:
+        raise ParameterError(source, key, value, spec.allowed(), "out of range")
+    return value
+
+
+def check_constraints(cfg: Config) -> list[tuple[str, Any, str]]:
+    """Cross-parameter conditions; returns ``(key, value, allowed)`` for each violation."""
+    p, c = cfg.plant, cfg.controller
+    bad = []
+    if not p.dead_length_m <= p.neutral_length_m <= p.dead_length_m + p.stroke_m:
+        bad.append(("plant.neutral_length_m", p.neutral_length_m,
+                    f"within the stroke [{p.dead_length_m:g}, {p.dead_length_m + p.stroke_m:g}] m"))
+    if p.area_B_m2 > p.area_A_m2:
+        bad.append(("plant.area_B_m2", p.area_B_m2, f"<= plant.area_A_m2 = {p.area_A_m2:g} (rod side is the annulus)"))
+    if not c.K2 > 1.0:  # Theorem 2
+        bad.append(("controller.K2", c.K2, "> 1 (Theorem 2)"))
+    if (c.feedback_pole_fast_rad_s == 0.0) != (c.feedback_pole_slow_rad_s == 0.0):
+        bad.append(("controller.feedback_pole_slow_rad_s", c.feedback_pole_slow_rad_s,
+                    "0 together with controller.feedback_pole_fast_rad_s (paper poles), or both > 0"))
+    if c.feedback_pole_slow_rad_s > c.feedback_pole_fast_rad_s:
+        bad.append(("controller.feedback_pole_slow_rad_s", c.feedback_pole_slow_rad_s,
+                    f"<= controller.feedback_pole_fast_rad_s = {c.feedback_pole_fast_rad_s:g} rad/s"))
+    if cfg.observer.pole_slow_rad_s > cfg.observer.pole_fast_rad_s:
+        bad.append(("observer.pole_slow_rad_s", cfg.observer.pole_slow_rad_s,
+                    f"<= observer.pole_fast_rad_s = {cfg.observer.pole_fast_rad_s:g} rad/s"))
+    return bad
+
+
+def config_from_flat(values: Mapping[str, Any], source: str = "<input>", fill_defaults: bool = True) -> Config:
+    """Validate ``{'group.field': value}`` into a :class:`Config` (missing keys take defaults if allowed)."""
+    checked = {k: validate_value(k, v, source) for k, v in values.items()}
+    groups = {}
+    for g, cls in GROUPS.items():
+        kw = {}
+        for f in dataclasses.fields(cls):
+            key = f"{g}.{f.name}"
+            if key in checked:
+                kw[f.name] = checked[key]
+            elif not fill_defaults or SCHEMA[key].required:
+                raise ParameterError(source, key, None, SCHEMA[key].allowed(), "missing required key")
+        groups[g] = cls(**kw)
+    cfg = Config(**groups, source=source)
+    for key, value, allowed in check_constraints(cfg):
+        raise ParameterError(source, key, value, allowed, "violates a constraint")
+    return cfg
+
+
+def flatten_mapping(data: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """Nested ``{group: {field: value}}`` to flat keys, refusing unknown groups."""
+    flat = {}
+    for group, body in data.items():
+        if group not in GROUPS:
+            raise ParameterError(source, str(group), body, "one of the groups " + ", ".join(GROUPS), "unknown key")
+        if not isinstance(body, Mapping):
+            raise ParameterError(source, str(group), body, "a mapping of parameters", "wrong type")
+        for k, v in body.items():
+            flat[f"{group}.{k}"] = v
+    return flat
+
+
+def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Config:
+    """Load and validate a rig YAML file (``plant:``, ``observer:``, ... groups).
+
+    A ROS parameter file (``node: ros__parameters: {...}``) is also accepted: the parameters of
+    every node are merged. Errors name the file, key, value and allowed range.
+    """
+    path = Path(path)
+    source = str(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ParameterError(source, "<file>", None, "a readable YAML file", f"cannot read ({exc.strerror})") from None
+    try:
+        data = yaml_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown position"
+        raise ParameterError(source, "<file>", where, "valid YAML", f"YAML syntax error ({getattr(exc, 'problem', exc)})") from None
+    if not isinstance(data, Mapping):
+        raise ParameterError(source, "<file>", type(data).__name__, "a mapping of parameter groups", "wrong top-level type")
+    if any(isinstance(v, Mapping) and "ros__parameters" in v for v in data.values()):
+        flat = {}
+        for node, body in data.items():
+            params = (body or {}).get("ros__parameters", {}) if isinstance(body, Mapping) else {}
+            flat.update(ros_params_to_flat(params, source))
+    else:
+        flat = flatten_mapping(data, source)
+    flat.update(overrides or {})
+    return config_from_flat(flat, source=source)
+
+
+def ros_params_to_flat(params: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """ROS parameter dict (nested or dotted names) to schema keys; non-schema node keys are skipped."""
+    out: dict[str, Any] = {}
+
+    def walk(prefix: str, node: Any):
+        if isinstance(node, Mapping):
+            for k, v in node.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        elif prefix.split(".")[0] in GROUPS:
+            out[prefix] = node
+
+    walk("", params)
+    return out
+
+
+def dump_config(cfg: Config) -> dict[str, dict[str, Any]]:
+    """Nested plain-dict form of a Config (for YAML/JSON output)."""
+    out: dict[str, dict[str, Any]] = {}
+    for key, value in cfg.flat().items():
+        g, f = key.split(".", 1)
+        out.setdefault(g, {})[f] = list(value) if isinstance(value, tuple) else value
+    return out

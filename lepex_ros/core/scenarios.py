@@ -1,0 +1,52 @@
+"""Shipped scenarios: which plant is the truth, what model the observer/controller get, sensors, reference.
+
+- ``paper``: eq. (1) plant, controller and observer on the same nominal model, exact F_L, 10 s of
+  200 sin(3 pi t) N (Sec. 4.1).
+- ``robust``: the two-chamber plant as truth; the observer and controller use eq. (1) with beta 20 %
+  lower, Kq 15 % higher, tau 20 % higher and leakage (Kc, Cin + Cec) half the plant's; F_L from two
+  16-bit 0-21 MPa pressure sensors with 420 Pa white noise each; 10 s (stands in for Sec. 4.2).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from .params import Config, PlantParams, SensorParams
+from .references import Reference, SineReference
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    plant: str                              # 'eq1' or 'two_chamber'
+    duration_s: float = 10.0
+    model_scale: dict = field(default_factory=dict)   # PlantParams field -> factor, for the controller's model
+    sensors: dict = field(default_factory=dict)       # SensorParams overrides
+    reference: Reference = field(default_factory=SineReference)
+    initial_force_N: float = 0.0
+    description: str = ""
+
+    def model_params(self, truth: PlantParams) -> PlantParams:
+        """The observer's and controller's model: the truth with this scenario's errors applied."""
+        return dataclasses.replace(truth, **{k: getattr(truth, k) * f for k, f in self.model_scale.items()})
+
+    def sensor_params(self, cfg: Config) -> SensorParams:
+        return dataclasses.replace(cfg.sensors, **self.sensors)
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "paper": Scenario("paper", "eq1", description="Sec. 4.1: eq. (1) plant, nominal model, exact F_L"),
+    "robust": Scenario(
+        "robust", "two_chamber",
+        model_scale={"bulk_modulus_Pa": 0.8, "flow_gain_m3_per_s_A": 1.15, "valve_time_constant_s": 1.2,
+                     "flow_pressure_coeff_m3_per_s_Pa": 0.5, "leakage_m3_per_s_Pa": 0.5},
+        sensors={"pressure_noise_std_Pa": 420.0, "pressure_range_Pa": 21e6, "adc_bits": 16},
+        description="two-chamber plant, model errors, 16-bit noisy pressure sensors"),
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; allowed: {', '.join(SCENARIOS)}") from None

@@ -1,0 +1,34 @@
+"""Packaging for lepex_ros (ament_python conventions, also installable with pip)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE_NAME = 'lepex_ros'
+
+# Executables, installed into lib/lepex_ros so `ros2 run lepex_ros <name>` works.
+# Add new ones here as "name = module:function".
+CONSOLE_SCRIPTS = [
+    'lepex = lepex_ros.cli:main',
+]
+
+setup(
+    name=PACKAGE_NAME,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE_NAME]),
+        ('share/' + PACKAGE_NAME, ['package.xml']),
+        ('share/' + PACKAGE_NAME + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE_NAME + '/launch', glob('launch/*.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='lepex team',
+    maintainer_email='lepex@example.com',
+    description='Force-tracking controller for a hydraulic exoskeleton ankle (ROS 2 Jazzy)',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': CONSOLE_SCRIPTS,
+    },
+)

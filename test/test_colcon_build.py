@@ -1,0 +1,85 @@
+"""The package builds with colcon like any ament_python package.
+
+Copies the package sources into a throwaway workspace ``<tmp>/src/lepex_ros``,
+runs ``colcon build`` with the venv's colcon and checks the install tree has
+what ``ros2 run`` / ``ros2 launch`` need.
+"""
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PKG = 'lepex_ros'
+
+# What a ROS 2 source checkout of this package contains.
+SOURCE_FILES = ['package.xml', 'setup.py', 'setup.cfg']
+SOURCE_DIRS = ['resource', 'lepex_ros', 'config', 'launch']
+
+
+def _tail(path: Path, lines: int = 80) -> str:
+    if not path.exists():
+        return f'(no {path})'
+    return '\n'.join(path.read_text(errors='replace').splitlines()[-lines:])
+
+
+def _copy_sources(repo_root: Path, dest: Path) -> None:
+    dest.mkdir(parents=True)
+    for name in SOURCE_FILES:
+        shutil.copy2(repo_root / name, dest / name)
+    ignore = shutil.ignore_patterns('__pycache__', '*.pyc', '*.egg-info')
+    for name in SOURCE_DIRS:
+        if (repo_root / name).is_dir():
+            shutil.copytree(repo_root / name, dest / name, ignore=ignore)
+
+
+@pytest.mark.timeout(600)
+def test_colcon_build_installs_ros_layout(repo_root, tmp_path):
+    colcon = Path(sys.executable).parent / 'colcon'
+    assert colcon.exists(), f'colcon not found next to {sys.executable}'
+
+    ws = tmp_path / 'ws'
+    _copy_sources(repo_root, ws / 'src' / PKG)
+
+    env = dict(os.environ)
+    env['COLCON_HOME'] = str(tmp_path / 'colcon_home')  # ignore any user config
+    env.pop('COLCON_DEFAULTS_FILE', None)
+
+    log_file = tmp_path / 'colcon_build.log'
+    with open(log_file, 'w') as log:
+        proc = subprocess.run(
+            [str(colcon), 'build', '--base-paths', 'src',
+             '--event-handlers', 'console_direct+'],
+            cwd=ws, env=env, stdout=log, stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL, timeout=540,
+        )
+    assert proc.returncode == 0, (
+        f'colcon build failed ({proc.returncode}); log tail:\n{_tail(log_file)}')
+
+    prefix = ws / 'install' / PKG
+    exe = prefix / 'lib' / PKG / 'lepex'
+    assert exe.is_file(), f'{exe} missing; log tail:\n{_tail(log_file)}'
+    assert os.access(exe, os.X_OK), f'{exe} is not executable'
+    share = prefix / 'share'
+    assert (share / PKG / 'package.xml').is_file()
+    assert (share / PKG / 'config' / 'paper_rig.yaml').is_file()
+    assert (share / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
+
+    # The installed executable runs against the installed copy of the package.
+    site = sorted(prefix.glob('lib/python*/site-packages'))
+    assert site, f'no site-packages under {prefix / "lib"}'
+    run_env = dict(os.environ)
+    run_env['PYTHONPATH'] = os.pathsep.join(
+        [str(site[0])] + ([os.environ['PYTHONPATH']] if os.environ.get('PYTHONPATH') else []))
+    res = subprocess.run([str(exe), '--help'], cwd=tmp_path, env=run_env, capture_output=True,
+                         text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert res.returncode == 0, f'lepex --help failed:\n{res.stdout}\n{res.stderr}'
+    assert 'lepex' in res.stdout
+
+    where = subprocess.run(
+        [sys.executable, '-c', 'import lepex_ros; print(lepex_ros.__file__)'],
+        cwd=tmp_path, env=run_env, capture_output=True, text=True, timeout=120, check=True)
+    assert Path(where.stdout.strip()).resolve().is_relative_to(site[0].resolve()), where.stdout
