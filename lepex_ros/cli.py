@@ -6,7 +6,11 @@ import json
 import sys
 from pathlib import Path
 
-from .core.params import ParameterError, SCHEMA, load_config, yaml_load
+import math
+
+import yaml
+
+from .core.params import ParameterError, SCHEMA, load_config, validate_value, yaml_load
 from .core.references import ReferenceSpecError, parse_reference_spec
 from .core.scenarios import SCENARIOS, get_scenario
 
@@ -23,7 +27,10 @@ def _parse_set(items: list[str]) -> dict:
         if not sep or key not in SCHEMA:
             raise ParameterError("--set", key, item, "KEY=VALUE with KEY a schema key (e.g. controller.K2=24)",
                                  "unknown key" if sep else "malformed override")
-        out[key] = yaml_load(value)
+        try:
+            out[key] = validate_value(key, yaml_load(value), source="--set")
+        except yaml.YAMLError:
+            raise ParameterError("--set", key, value, SCHEMA[key].allowed(), "not a YAML scalar") from None
     return out
 
 
@@ -77,8 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "duration", None) is not None and not args.duration > 0:
-        print("lepex: error: --duration must be > 0 s", file=sys.stderr)
+    if getattr(args, "duration", None) is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        print(f"lepex: error: --duration: got {args.duration}; allowed: finite number > 0 s", file=sys.stderr)
         return 2
     try:
         return args.func(args)

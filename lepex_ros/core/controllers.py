@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from .discrete import linear_step
+from .discrete import ackermann, linear_step
 from .model import coefficients
 from .params import ControllerParams, PidParams, PlantParams
 from .rbf import RbfLayer
@@ -89,10 +89,7 @@ class _NnCompensator:
 
 def state_feedback_gain(phi: np.ndarray, gamma: np.ndarray, z_poles) -> np.ndarray:
     """K with eig(Phi - Gamma K) = z_poles (Ackermann, single input)."""
-    wc = np.column_stack([gamma, phi @ gamma])
-    a1, a0 = -(z_poles[0] + z_poles[1]), z_poles[0] * z_poles[1]
-    char = phi @ phi + a1 * phi + a0 * np.eye(2)
-    return np.linalg.solve(wc.T, np.array([0.0, 1.0])) @ char
+    return ackermann(phi, gamma, z_poles)
 
 
 class AdaptiveBackstepping:

@@ -56,3 +56,15 @@ def linear_step(c: Coefficients, period_s: float) -> LinearStep:
     e = expm(m * period_s)
     phi, gu, gd0, gd1, gx = e[:2, :2], e[:2, 2], e[:2, 3], e[:2, 4], e[:2, 5]
     return LinearStep(phi, gu, gd0, gd1, gx, period_s)
+
+
+def ackermann(phi: np.ndarray, b: np.ndarray, z_poles) -> np.ndarray:
+    """Row gain K with eig(Phi - b K) = z_poles, single input (Ackermann's formula, any order)."""
+    n = phi.shape[0]
+    b = np.asarray(b, dtype=float).reshape(n)
+    ctrb = np.column_stack([np.linalg.matrix_power(phi, i) @ b for i in range(n)])
+    coeffs = np.poly(np.asarray(z_poles))
+    char = sum(a * np.linalg.matrix_power(phi, n - i) for i, a in enumerate(coeffs))
+    e_n = np.zeros(n)
+    e_n[-1] = 1.0
+    return np.linalg.solve(ctrb.T, e_n) @ char

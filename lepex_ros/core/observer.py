@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from .discrete import linear_step
+from .discrete import ackermann, linear_step
 from .model import coefficients
 from .params import ObserverParams, PlantParams
 from .rbf import RbfLayer
@@ -36,17 +36,11 @@ def continuous_gain(n1: float, n3: float, tau: float, p_fast: float, p_slow: flo
 
 
 def discrete_gain(phi: np.ndarray, z_poles) -> np.ndarray:
-    """Predictor-corrector gain L_d with eig((I - L_d C) Phi) = z_poles (Ackermann on (Phi, C Phi))."""
-    n = phi.shape[0]
-    c = np.zeros((1, n))
-    c[0, 0] = 1.0
-    h = c @ phi
-    obs = np.vstack([h @ np.linalg.matrix_power(phi, i) for i in range(n)])
-    coeffs = np.poly(np.asarray(z_poles))           # z^n + a_{n-1} z^{n-1} + ... + a_0
-    char = sum(a * np.linalg.matrix_power(phi, n - i) for i, a in enumerate(coeffs))
-    e_n = np.zeros(n)
-    e_n[-1] = 1.0
-    return (char @ np.linalg.solve(obs, e_n)).ravel()
+    """Predictor-corrector gain L_d with eig((I - L_d C) Phi) = z_poles, C = [1, 0, ...].
+
+    (I - L C) Phi = Phi - L (C Phi): the dual of state feedback on (Phi^T, (C Phi)^T).
+    """
+    return ackermann(phi.T, phi[0, :], z_poles)
 
 
 class RbfObserver:
@@ -76,7 +70,6 @@ class RbfObserver:
         # eq. (11) direction (y_n^T C A_cn^{-1})^T, per unit normalised output error
         self._dir = np.linalg.solve(acn.T, np.array([1.0, 0.0])) * op.nn_output_scale
         self.basis = RbfLayer(op.neurons, (op.force_range_N, c.ks * u_max, u_max))
-        self._rng = np.random.default_rng(op.seed)
         self.W = np.zeros((2, op.neurons))
         self.reset()
 

@@ -119,7 +119,7 @@ class ControllerParams:
     nn_enabled: bool = P(True, "", doc="add the NN term W_c^T S_2(Z) of eq. (18) with update (20)", paper="eq. (18), (20)")
     seed: int = P(2, "", 0, 2**31 - 1, "seed of the initial weights", "")
     K1: float = P(585.0, "1/s", 0.0, 1e6, "virtual-control gain K_1, eq. (14)", "Table 1", lo_open=True)
-    K2: float = P(24.0, "1/s", 1.0, 1e6, "gain K_2, eq. (18); Theorem 2 needs K_2 > 1", "Table 1", lo_open=True)
+    K2: float = P(24.0, "1/s", 1.0, 1e6, "gain K_2, eq. (18)", "Table 1; Theorem 2 needs K_2 > 1", lo_open=True)
     feedback_pole_fast_rad_s: float = P(4000.0, "rad/s", 0.0, 1e5, "faster closed-loop error pole of the sampled law; 0 with the slow one 0: the poles of eq. (15), from K1, K2", "sampled-data design")
     feedback_pole_slow_rad_s: float = P(600.0, "rad/s", 0.0, 1e5, "slower closed-loop error pole of the sampled law (see fast)", "sampled-data design")
     alpha_range_N_s: float = P(4000.0, "N/s", 1.0, 1e9, "half range of alpha_1 spanned by the RBF centres", "", lo_open=True)
@@ -263,13 +263,17 @@ def validate_value(key: str, value: Any, source: str = "<input>") -> Any:
             raise ParameterError(source, key, value, spec.allowed(), "wrong type")
         value = int(value)
     else:
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            raise ParameterError(source, key, value, spec.allowed(), "not finite") from None
         if not math.isfinite(value):
             raise ParameterError(source, key, value, spec.allowed(), "not finite")
     too_low = spec.lo is not None and (value <= spec.lo if spec.lo_open else value < spec.lo)
     too_high = spec.hi is not None and value > spec.hi
     if too_low or too_high:
-        raise ParameterError(source, key, value, spec.allowed(), "out of range")
+        note = f" ({spec.paper})" if spec.paper else ""
+        raise ParameterError(source, key, value, spec.allowed() + note, "out of range")
     return value
 
 
