@@ -273,3 +273,9 @@ def test_installed_lepex_exit_code_2_on_bad_reference(paper_path):
     assert "Traceback" not in proc.stderr
     for kind in ("sine", "step", "chirp", "multisine", "gait"):
         assert kind in proc.stderr
+
+
+def test_parameters_doc_is_generated_from_the_schema(repo_root):
+    from lepex_ros.cli import schema_markdown
+    assert (repo_root / "docs" / "parameters.md").read_text() == schema_markdown(), \
+        "docs/parameters.md is stale: regenerate with `.venv/bin/lepex params > docs/parameters.md`"
