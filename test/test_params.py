@@ -549,3 +549,11 @@ def test_ints_inside_range_validate_and_outside_are_refused(data):
     with pytest.raises(ParameterError) as info:
         validate_value(key, outside)
     assert info.value.key == key and key in str(info.value)
+
+
+def test_plant_substeps_below_rk4_stability_refused(paper_cfg):
+    # n3 T = 3.04 on the paper rig: one RK4 step per sample is unstable (amplification 1.45)
+    with pytest.raises(ParameterError) as info:
+        paper_cfg.replace(**{"loop.plant_substeps": 1})
+    assert "loop.plant_substeps" in str(info.value) and "RK4" in str(info.value)
+    assert paper_cfg.replace(**{"loop.plant_substeps": 2}).loop.plant_substeps == 2

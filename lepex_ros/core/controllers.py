@@ -41,6 +41,13 @@ class ControlInput:
     moment_arm_m: float = 0.05       # M(phi) at t_k
 
 
+def saturate(u_V: float, limit_V: float) -> float:
+    """Clamp to +-limit; a non-finite command becomes 0 V, the valve's safe state."""
+    if not math.isfinite(u_V):
+        return 0.0
+    return min(max(u_V, -limit_V), limit_V)
+
+
 def _ref_ahead(inp: ControlInput, h: float) -> tuple[float, float]:
     """(r, r') at t_k + h from the Taylor series of the reference at t_k."""
     return (inp.ref_N + h * inp.ref_rate_N_s + 0.5 * h * h * inp.ref_accel_N_s2,
@@ -125,8 +132,8 @@ class AdaptiveBackstepping:
         if cp.feedback_pole_fast_rad_s > 0.0:
             lam = -np.array([cp.feedback_pole_fast_rad_s, cp.feedback_pole_slow_rad_s])
         else:  # the continuous design's own error poles, eq. (15) closed by (18)
-            lam = np.linalg.eigvals(np.array([[-cp.K1, 1.0], [-1.0, -cp.K2]])).real
-        self.error_poles_z = tuple(float(z) for z in np.exp(lam * period_s))
+            lam = np.linalg.eigvals(np.array([[-cp.K1, 1.0], [-1.0, -cp.K2]]))  # complex pair if |K1-K2| < 2
+        self.error_poles_z = tuple(complex(z) if abs(complex(z).imag) > 0 else float(z.real) for z in np.exp(lam * period_s))
         k = state_feedback_gain(self.lin.phi, self.lin.gu, self.error_poles_z)
         self._kf, self._kx = float(k[0]), float(k[1])
         self.nn = _NnCompensator(cp, self.c.ks * self.u_limit_V, period_s)
@@ -183,7 +190,7 @@ class AdaptiveBackstepping:
         u = u_nom + self.nn.output(inp.spool_hat_A, alpha0)
         self.nn.adapt(zh1 * c.n3 / (c.n1 * c.ks))
         self.z1_N, self.z2_N_s = zh1, zh2
-        return min(max(u, -self.u_limit_V), self.u_limit_V)
+        return saturate(u, self.u_limit_V)
 
 
 class LiteralBackstepping(AdaptiveBackstepping):
@@ -209,7 +216,7 @@ class LiteralBackstepping(AdaptiveBackstepping):
         u = -g * (z1 + K2 * z2) + f_hat + self.nn.output(inp.spool_hat_A, alpha1)  # eq. (18)
         self.nn.adapt(z1 * c.n3 / (c.n1 * c.ks))
         self.z1_N, self.z2_N_s = z1, z2
-        return min(max(u, -self.u_limit_V), self.u_limit_V)
+        return saturate(u, self.u_limit_V)
 
 
 class PidFeedforward:
@@ -258,7 +265,7 @@ class PidFeedforward:
         p = self.kp * e
         d = self.kp * self.td * (e - self.prev_error_N) / T
         u = u_ff + p + self.integral_V + d
-        sat = min(max(u, -self.u_limit_V), self.u_limit_V)
+        sat = saturate(u, self.u_limit_V)
         if sat == u:  # conditional integration: no wind-up while saturated
             self.integral_V += self.kp * T / self.ti * e
         self.prev_error_N = e

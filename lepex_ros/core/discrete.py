@@ -63,7 +63,7 @@ def ackermann(phi: np.ndarray, b: np.ndarray, z_poles) -> np.ndarray:
     n = phi.shape[0]
     b = np.asarray(b, dtype=float).reshape(n)
     ctrb = np.column_stack([np.linalg.matrix_power(phi, i) @ b for i in range(n)])
-    coeffs = np.poly(np.asarray(z_poles))
+    coeffs = np.real_if_close(np.poly(np.asarray(z_poles)), tol=1e6).real  # conjugate pairs give real coefficients
     char = sum(a * np.linalg.matrix_power(phi, n - i) for i, a in enumerate(coeffs))
     e_n = np.zeros(n)
     e_n[-1] = 1.0

@@ -123,7 +123,6 @@ class ControllerParams:
     feedback_pole_fast_rad_s: float = P(4000.0, "rad/s", 0.0, 1e5, "faster closed-loop error pole of the sampled law; 0 with the slow one 0: the poles of eq. (15), from K1, K2", "sampled-data design")
     feedback_pole_slow_rad_s: float = P(600.0, "rad/s", 0.0, 1e5, "slower closed-loop error pole of the sampled law (see fast)", "sampled-data design")
     alpha_range_N_s: float = P(4000.0, "N/s", 1.0, 1e9, "half range of alpha_1 spanned by the RBF centres", "", lo_open=True)
-    weight_norm_limit: float = P(1e3, "V", 0.0, 1e9, "divergence bound on ||W_c|| (fault above)", "safety", lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -144,7 +143,7 @@ class LoopParams:
 
     sample_period_s: float = P(1e-3, "s", 1e-5, 0.1, "sample period T (1 kHz in the paper)", "Sec. 4.1", lo_open=True)
     delay_samples: int = P(1, "", 0, 5, "computation delay: the command computed at t_k acts from t_{k+delay}", "sampled-data design")
-    plant_substeps: int = P(20, "", 1, 10000, "RK4 sub-steps per sample for the plant", "explicit Euler at 1 ms is unstable (n3 T > 2)")
+    plant_substeps: int = P(20, "", 1, 10000, "RK4 sub-steps per sample for the plant (n3 T / substeps must stay below RK4's 2.78 stability limit)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2)")
     eval_start_s: float = P(1.0, "s", 0.0, 1e6, "metrics window start")
 
 
@@ -294,6 +293,11 @@ def check_constraints(cfg: Config) -> list[tuple[str, Any, str]]:
     if c.feedback_pole_slow_rad_s > c.feedback_pole_fast_rad_s:
         bad.append(("controller.feedback_pole_slow_rad_s", c.feedback_pole_slow_rad_s,
                     f"<= controller.feedback_pole_fast_rad_s = {c.feedback_pole_fast_rad_s:g} rad/s"))
+    n3 = p.bulk_modulus_Pa * (2 * p.flow_pressure_coeff_m3_per_s_Pa + p.leakage_m3_per_s_Pa) / p.initial_volume_m3
+    if n3 * cfg.loop.sample_period_s / cfg.loop.plant_substeps >= 2.5:  # RK4's real-axis limit is 2.785
+        need = math.ceil(n3 * cfg.loop.sample_period_s / 2.5 + 1e-9)
+        bad.append(("loop.plant_substeps", cfg.loop.plant_substeps,
+                    f">= {need} (RK4 stability: the leakage pole n3 = {n3:.0f} 1/s times the sub-step < 2.5)"))
     if cfg.observer.pole_slow_rad_s > cfg.observer.pole_fast_rad_s:
         bad.append(("observer.pole_slow_rad_s", cfg.observer.pole_slow_rad_s,
                     f"<= observer.pole_fast_rad_s = {cfg.observer.pole_fast_rad_s:g} rad/s"))

@@ -125,7 +125,7 @@ class TwoChamberPlant(_Plant):
       (valve null leakage dominates Cin + Cec by 1000x on this rig, so the paths are lumped).
     - Saturated valve input, Coulomb + viscous friction, the lever geometry, stroke end stops.
     With these choices its linearisation at (x_c = 0, p_A = p_B = p_s/2, x_v = 0) has exactly
-    eq. (1)'s n1, n2, n3 (tested in test/test_plants.py).
+    eq. (1)'s n1, n2, n3 (tested in test/test_model_plants.py).
     """
 
     def __init__(self, p: PlantParams, force_N: float = 0.0, phi_rad: float = 0.0, spool_A: float = 0.0):
