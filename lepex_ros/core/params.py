@@ -142,7 +142,7 @@ class LoopParams:
     """Sampled-data loop: sample period, hold, computation delay, plant integration."""
 
     sample_period_s: float = P(1e-3, "s", 1e-5, 0.1, "sample period T (1 kHz in the paper)", "Sec. 4.1", lo_open=True)
-    delay_samples: int = P(1, "", 0, 5, "computation delay: the command computed at t_k acts from t_{k+delay}", "sampled-data design")
+    delay_samples: int = P(1, "", 1, 5, "computation delay: the command computed at t_k acts from t_{k+delay} (>= 1: it cannot act at the sample it answers)", "sampled-data design")
     plant_substeps: int = P(20, "", 1, 10000, "RK4 sub-steps per sample for the plant (n3 T / substeps must stay below RK4's 2.78 stability limit)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2)")
     eval_start_s: float = P(1.0, "s", 0.0, 1e6, "metrics window start")
 

@@ -1,0 +1,168 @@
+"""The three steppable pieces of the loop, shared by ``lepex sim`` and the ROS nodes.
+
+``SimDriver`` (plant + sensors + the valve hold), ``Estimator`` (observer) and ``ForceLoop``
+(controller) each advance one sample per call with an explicit sample, in the manner of a
+ros2_control ``update()``. ``core.sim`` wires them in one process; the nodes wire the same objects
+over topics, so a lockstep ROS run computes exactly what ``lepex sim`` computes.
+
+Timing of sample k (t_k = k T), with the one-sample computation delay:
+- the driver samples at t_k; its measurement carries the voltage committed for [t_k, t_k+1);
+- the estimator advances from t_k-1 to t_k with the voltage of the previous measurement;
+- the controller computes the voltage for [t_k+1, t_k+2);
+- the driver integrates [t_k, t_k+1) with the committed voltage and commits the new one.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from .controllers import ControlInput, make_controller
+from .model import Geometry, coefficients, cylinder_acceleration, holding_spool_A
+from .observer import RbfObserver
+from .params import Config, PlantParams
+from .plants import make_plant
+from .scenarios import Scenario
+from .sensors import PressureSensors
+
+NAN = float("nan")
+
+
+@dataclass
+class Measurement:
+    """One sample as the driver publishes it (SI units). ``true_*`` are NaN on a rig."""
+
+    sample: int = 0
+    time_s: float = 0.0
+    pressure_A_Pa: float = 0.0
+    pressure_B_Pa: float = 0.0
+    force_N: float = 0.0                  # A1 p_A - A2 p_B from the measured pressures
+    joint_angle_rad: float = 0.0
+    joint_velocity_rad_s: float = 0.0
+    cylinder_position_m: float = 0.0
+    cylinder_velocity_m_s: float = 0.0
+    valve_command_V: float = 0.0          # held over [t_k, t_k+1)
+    true_force_N: float = NAN
+    true_spool_A: float = NAN
+
+
+@dataclass
+class Estimate:
+    """The observer's answer to one measurement."""
+
+    sample: int = 0
+    time_s: float = 0.0
+    force_N: float = 0.0
+    spool_A: float = 0.0
+    residual_force_N_s: float = 0.0       # the observer's residual model (NN term + disturbance state)
+    residual_spool_A_s: float = 0.0
+    innovation_N: float = 0.0
+
+
+def initial_spool_A(p: PlantParams, force_N: float) -> float:
+    """Spool opening holding ``force_N`` at rest under parameters ``p``."""
+    return holding_spool_A(coefficients(p), force_N)
+
+
+class SimDriver:
+    """The ``sim`` backend of ``hydraulic_driver``: truth plant, sensors and the valve hold.
+
+    The rig starts at rest holding ``scenario.initial_force_N`` (the valve open against the leakage).
+    """
+
+    def __init__(self, cfg: Config, scenario: Scenario):
+        truth = cfg.plant
+        self.T = cfg.loop.sample_period_s
+        self.substeps = cfg.loop.plant_substeps
+        x0 = initial_spool_A(truth, scenario.initial_force_N)
+        self.plant = make_plant(scenario.plant, truth, force_N=scenario.initial_force_N, spool_A=x0)
+        self.sensors = PressureSensors(scenario.sensor_params(cfg), truth)
+        self.u_limit_V = truth.valve_voltage_limit_V
+        self.hold_V = x0 / truth.valve_gain_A_per_V
+        self.u_now_V = self.hold_V
+        self.pending = deque([self.hold_V] * (cfg.loop.delay_samples - 1))
+        self.k = 0
+        self.meas = Measurement()
+
+    def sample(self) -> Measurement:
+        """Sample the plant at t_k into the (reused) measurement."""
+        o, m = self.plant.out, self.meas
+        m.pressure_A_Pa, m.pressure_B_Pa, m.force_N = self.sensors.measure(o.pressure_A_Pa, o.pressure_B_Pa)
+        m.sample, m.time_s = self.k, self.k * self.T
+        m.joint_angle_rad, m.joint_velocity_rad_s = o.joint_angle_rad, o.joint_velocity_rad_s
+        m.cylinder_position_m, m.cylinder_velocity_m_s = o.cylinder_position_m, o.cylinder_velocity_m_s
+        m.valve_command_V = self.u_now_V
+        m.true_force_N, m.true_spool_A = o.force_N, o.spool_A
+        return m
+
+    def advance(self, u_cmd_V: float) -> None:
+        """Integrate [t_k, t_k+1) with the committed voltage; commit ``u_cmd_V`` (computed at t_k)."""
+        self.plant.step(self.u_now_V, self.T, self.substeps)
+        self.pending.append(min(max(u_cmd_V, -self.u_limit_V), self.u_limit_V) if math.isfinite(u_cmd_V) else 0.0)
+        self.u_now_V = self.pending.popleft()
+        self.k += 1
+
+
+class _ModelAccel:
+    """x_c'' at a measurement from the joint model (observer and controller both need it)."""
+
+    def __init__(self, model: PlantParams):
+        self.model, self.geom = model, Geometry.from_params(model)
+
+    def __call__(self, m: Measurement) -> tuple[float, float]:
+        """(x_c'' m/s^2, M(phi) m) at the measured angle, velocity and force."""
+        _, arm, _, _ = self.geom.kinematics(m.joint_angle_rad, m.joint_velocity_rad_s)
+        return cylinder_acceleration(self.model, self.geom, m.joint_angle_rad, m.joint_velocity_rad_s, m.force_N), arm
+
+
+class Estimator:
+    """The observer node's core: eq. (8) + (11) advanced once per measurement."""
+
+    def __init__(self, model: PlantParams, cfg: Config, initial_force_N: float = 0.0):
+        self.observer = RbfObserver(model, cfg.observer, cfg.loop.sample_period_s)
+        self.accel = _ModelAccel(model)
+        self.x0_A = initial_spool_A(model, initial_force_N)
+        self.est = Estimate()
+        self._prev = None  # (u over the past sample, x_c', x_c'') of the previous measurement
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def update(self, m: Measurement) -> Estimate:
+        acc, _ = self.accel(m)
+        obs = self.observer
+        if self._prev is None:
+            obs.reset(force_N=m.force_N, spool_A=self.x0_A)
+        else:
+            obs.update(m.force_N, *self._prev)
+        self._prev = (m.valve_command_V, m.cylinder_velocity_m_s, acc)
+        e = self.est
+        e.sample, e.time_s = m.sample, m.time_s
+        e.force_N, e.spool_A = obs.force_N, obs.spool_A
+        e.residual_force_N_s, e.residual_spool_A_s = obs.nn_rate
+        e.innovation_N = obs.innovation_N
+        return e
+
+
+class ForceLoop:
+    """The controller node's core: one voltage per (measurement, estimate, reference) triple."""
+
+    def __init__(self, kind: str, model: PlantParams, cfg: Config):
+        self.ctrl = make_controller(kind, model, cfg.controller, cfg.pid, cfg.loop.sample_period_s)
+        self.accel = _ModelAccel(model)
+        self.inp = ControlInput()
+
+    def reset(self) -> None:
+        self.ctrl.reset()
+
+    def compute(self, m: Measurement, e: Estimate, ref: tuple[float, float, float]) -> float:
+        """Voltage for [t_k+1, t_k+2) from the sample at t_k."""
+        inp = self.inp
+        acc, arm = self.accel(m)
+        inp.time_s, inp.force_N = m.time_s, m.force_N
+        inp.cylinder_velocity_m_s, inp.cylinder_accel_m_s2, inp.moment_arm_m = m.cylinder_velocity_m_s, acc, arm
+        inp.force_hat_N, inp.spool_hat_A = e.force_N, e.spool_A
+        inp.nn_force_rate_N_s, inp.nn_spool_rate_A_s = e.residual_force_N_s, e.residual_spool_A_s
+        inp.ref_N, inp.ref_rate_N_s, inp.ref_accel_N_s2 = ref
+        inp.u_applied_V = m.valve_command_V
+        return self.ctrl.compute(inp)
