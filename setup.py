@@ -10,6 +10,11 @@ PACKAGE_NAME = 'lepex_ros'
 # Add new ones here as "name = module:function".
 CONSOLE_SCRIPTS = [
     'lepex = lepex_ros.cli:main',
+    'hydraulic_driver = lepex_ros.nodes.hydraulic_driver:main',
+    'rbf_observer = lepex_ros.nodes.rbf_observer:main',
+    'force_controller = lepex_ros.nodes.force_controller:main',
+    'force_reference = lepex_ros.nodes.force_reference:main',
+    'bag_recorder = lepex_ros.nodes.bag_recorder:main',
 ]
 
 setup(
