@@ -28,19 +28,30 @@ observer:                             # Table 1, NN-observer
   neurons: 16
   learning_rate: 45.0                 # eta
   damping: 1.5                        # theta
-  weight_init_max: 0.3                # W0 ~ U[0, 0.3]
+  weight_init_max: 0.3                # W0 ~ U[0, 0.3] (its output gain: nn_output_scale)
   seed: 1
+  # sampled-data design (docs/interpretation.md): error poles of the predictor-corrector and an
+  # extended lumped-residual state; 0 for disturbance_pole_rad_s gives the observer as printed
+  pole_fast_rad_s: 12000.0
+  pole_slow_rad_s: 4000.0
+  disturbance_pole_rad_s: 4000.0
+  disturbance_order: 1
 controller:                           # Table 1, adaptive controller
   neurons: 256
   adaptation_gain: 100.0              # Gamma
   sigma: 0.02
-  weight_init_max: 0.2                # W0 ~ U[0, 0.2]
+  # Table 1 prints W0 ~ U[0, 0.2]. Measured (docs/results.md): random initial weights give the NN
+  # output random slopes along alpha_1 = -K1 z1 + x_r', i.e. a random extra feedback on z1, and set up
+  # a +-20 N oscillation on `paper`; we start from W0 = 0.
+  weight_init_max: 0.0
   seed: 2
   K1: 585.0
   K2: 24.0
-  # Measured (docs/results.md): the NN term of eq. (18)+(20) with W0 ~ U[0, 0.2] degrades tracking
-  # in the sampled loop (27 N max error on `paper` vs 0.033 N without it), so it is off by default.
-  nn_enabled: false
+  nn_enabled: true
+  # sampled-data design: flat-output feedforward and the sampled feedback's error poles
+  feedforward: flat
+  feedback_pole_fast_rad_s: 4000.0
+  feedback_pole_slow_rad_s: 600.0
 loop:
   sample_period_s: 1.0e-3             # 1 kHz, Sec. 4.1
   delay_samples: 1

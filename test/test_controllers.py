@@ -94,7 +94,8 @@ def _nn(cfg, c, **over):
 
 
 def test_nn_disabled_is_inert(cfg, c):
-    nn = _NnCompensator(cfg.controller, c.ks * 10.0, T)   # paper_rig.yaml: nn_enabled false
+    cp = cfg.replace(**{"controller.nn_enabled": False, "controller.weight_init_max": 0.2}).controller
+    nn = _NnCompensator(cp, c.ks * 10.0, T)
     nn.reset()
     w0 = nn.W.copy()
     assert nn.output(1e-3, 100.0) == 0.0
@@ -196,8 +197,9 @@ def _rest_input(c, force=0.0, ref=None):
 @pytest.mark.parametrize("index", [0, 1, 2], ids=["adaptive", "literal", "pid"])
 def test_exact_model_holds_equilibrium(cfg, c, index):
     # at rest, F = F_hat = ref = 0, x_v_hat = -n4/n1 = -1.2998177e-3 A, u = -0.8440375 V:
-    # the command keeps the voltage that holds the force (nn_enabled false in paper_rig.yaml)
-    assert cfg.controller.nn_enabled is False
+    # the command keeps the voltage that holds the force (the NN term starts from W0 = 0 and sees no
+    # error, so it stays 0)
+    assert cfg.controller.weight_init_max == 0.0
     ctrl = _controllers(cfg)[index]
     inp = _rest_input(c)
     u0 = inp.u_applied_V

@@ -122,22 +122,24 @@ def test_discrete_gain_two_state(c, poles):
 def test_discrete_gain_three_state_extended_observer(cfg, c):
     # the form RbfObserver builds when observer.disturbance_pole_rad_s > 0: a lumped residual
     # delta of dF/dt held over the sample, state [F, x_v, delta]
-    cf = cfg.replace(**{"observer.disturbance_pole_rad_s": 300.0})
+    cf = cfg.replace(**{"observer.disturbance_pole_rad_s": 300.0, "observer.pole_fast_rad_s": 6000.0,
+                        "observer.pole_slow_rad_s": 1500.0, "observer.disturbance_order": 1})
     obs = RbfObserver(cf.plant, cf.observer, T)
-    assert obs.with_disturbance and len(obs.ld) == 3
+    assert obs.disturbance_order == 1 and obs.ld[3] == 0.0
     lin = linear_step(c, T)
     phi = np.zeros((3, 3))
     phi[:2, :2] = lin.phi
     phi[:2, 2] = lin.gd0
     phi[2, 2] = 1.0
-    ld = np.asarray(obs.ld)
+    ld = np.asarray(obs.ld[:3])
     closed = (np.eye(3) - np.outer(ld, [1.0, 0.0, 0.0])) @ phi
     want = [math.exp(-6000 * T), math.exp(-1500 * T), math.exp(-300 * T)]   # 0.0024788, 0.22313, 0.74082
     assert_allclose(np.poly(closed), np.poly(want), atol=1e-9)
     assert_allclose(np.sort(np.linalg.eigvals(closed).real), np.sort(want), atol=1e-6)
     # and the paper-form observer (no extension) has L3 = 0 with the 2-state poles
-    obs2 = RbfObserver(cfg.plant, cfg.observer, T)
-    assert not obs2.with_disturbance and obs2.ld[2] == 0.0
+    cf2 = cf.replace(**{"observer.disturbance_pole_rad_s": 0.0})
+    obs2 = RbfObserver(cf2.plant, cf2.observer, T)
+    assert obs2.disturbance_order == 0 and obs2.ld[2] == 0.0
     closed2 = (np.eye(2) - np.outer(obs2.ld[:2], [1.0, 0.0])) @ lin.phi
     assert_allclose(np.poly(closed2), np.poly(want[:2]), atol=1e-9)
 

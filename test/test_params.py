@@ -76,10 +76,17 @@ PAPER_REFERENCE = {
     "controller.neurons": 256,
     "controller.adaptation_gain": 100.0,
     "controller.sigma": 0.02,
-    "controller.weight_init_max": 0.2,
+    "controller.weight_init_max": 0.0,   # Table 1 prints 0.2: deviation, docs/results.md
     "controller.K1": 585.0,
     "controller.K2": 24.0,
-    "controller.nn_enabled": False,
+    "controller.nn_enabled": True,
+    "controller.feedforward": "flat",
+    "controller.feedback_pole_fast_rad_s": 4000.0,
+    "controller.feedback_pole_slow_rad_s": 600.0,
+    "observer.pole_fast_rad_s": 12000.0,
+    "observer.pole_slow_rad_s": 4000.0,
+    "observer.disturbance_pole_rad_s": 4000.0,
+    "observer.disturbance_order": 1,
     "loop.sample_period_s": 1e-3,
     "loop.delay_samples": 1,
     "loop.plant_substeps": 20,
@@ -92,7 +99,10 @@ def test_paper_rig_loads_with_reference_values(paper_cfg, paper_path):
     for key, expected in PAPER_REFERENCE.items():
         got = flat[key]
         assert type(got) is SCHEMA[key].type, (key, got)
-        assert got == pytest.approx(expected, rel=1e-12, abs=0.0), key
+        if isinstance(expected, str):
+            assert got == expected, key
+        else:
+            assert got == pytest.approx(expected, rel=1e-12, abs=0.0), key
 
 
 def test_paper_rig_every_value_is_typed_and_constraints_hold(paper_cfg):
@@ -329,7 +339,7 @@ def test_check_constraints_reports_theorem_2_directly(paper_cfg):
     ({"plant.area_B_m2": 4e-4}, "plant.area_B_m2"),                    # annulus larger than piston
     ({"controller.feedback_pole_slow_rad_s": 0.0}, "controller.feedback_pole_slow_rad_s"),
     ({"controller.feedback_pole_slow_rad_s": 5000.0}, "controller.feedback_pole_slow_rad_s"),
-    ({"observer.pole_slow_rad_s": 7000.0}, "observer.pole_slow_rad_s"),
+    ({"observer.pole_slow_rad_s": 13000.0}, "observer.pole_slow_rad_s"),
 ])
 def test_cross_parameter_constraints(paper_cfg, changes, key):
     with pytest.raises(ParameterError) as info:

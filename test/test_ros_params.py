@@ -196,7 +196,7 @@ def test_startup_open_bound_and_constraint_raise(make_node):
     with pytest.raises(ParameterError, match=r"controller\.K2"):
         declare_schema(node)
     node = make_node("other_node", parameter_overrides=[
-        Parameter("observer.pole_slow_rad_s", value=9000.0)])  # > pole_fast = 6000
+        Parameter("observer.pole_slow_rad_s", value=15000.0)])  # > pole_fast = 12000
     with pytest.raises(ParameterError, match=r"observer\.pole_slow_rad_s.*violates a constraint"):
         declare_schema(node)
 

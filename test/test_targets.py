@@ -29,6 +29,7 @@ def _repo_cwd(repo_root, monkeypatch):
 
 
 def test_paper_adaptive_meets_the_papers_simulation_figure():
+    """Sec. 4.1: 0.774 N; mode adaptive with config/paper_rig.yaml (NN term on)."""
     m = metrics("paper", "adaptive")
     assert m["max_abs_error_N"] <= PAPER_SIM_MAX_ERROR_N
     assert m["peak_abs_u_V"] <= 10.0
@@ -43,33 +44,38 @@ def test_literal_law_misses_by_orders_of_magnitude():
 
 
 def test_paper_error_poles_amplify_prediction_error():
-    """Eq. (15)'s own poles (-24, -585 1/s) in the sampled loop: worse than the default poles."""
+    """Eq. (15)'s own poles (-24, -585 1/s) in the sampled loop: far worse than the default poles."""
     paper_poles = metrics("paper", "adaptive", controller__feedback_pole_fast_rad_s=0.0,
                           controller__feedback_pole_slow_rad_s=0.0)
     assert paper_poles["max_abs_error_N"] > 10 * metrics("paper", "adaptive")["max_abs_error_N"]
 
 
-@pytest.mark.xfail(strict=True, reason="measured 27.5 N: the eq. (18)/(20) NN term with W0 ~ U[0, 0.2] "
-                   "degrades the sampled loop (docs/results.md)")
-def test_paper_with_nn_term_meets_the_papers_simulation_figure():
-    assert metrics("paper", "adaptive", controller__nn_enabled=True)["max_abs_error_N"] <= PAPER_SIM_MAX_ERROR_N
+def test_paper_nn_term_is_on_by_default():
+    """The target above is met with the eq. (18)/(20) NN term active, not by switching it off."""
+    m = metrics("paper", "adaptive")
+    assert m["controller_weight_norm"] > 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="measured 9.4 N with the disturbance state, 252 N without; "
-                   "model static gain is 2.3x the truth (docs/results.md)")
+@pytest.mark.xfail(strict=True, reason="measured 25 N (+-20 N oscillation): Table 1's W0 ~ U[0, 0.2] gives the "
+                   "NN random slopes along alpha_1 = -K1 z1 + x_r', a random extra feedback on z1 (docs/results.md)")
+def test_paper_with_table1_initial_weights_meets_the_papers_simulation_figure():
+    m = metrics("paper", "adaptive", controller__weight_init_max=0.2)
+    assert m["max_abs_error_N"] <= PAPER_SIM_MAX_ERROR_N
+
+
+@pytest.mark.xfail(strict=True, reason="measured 0.984 N (0.90-1.25 N over sensor-noise seeds 1-7) against "
+                   "0.966 N (docs/results.md)")
 def test_robust_meets_the_papers_experimental_figure():
-    m = metrics("robust", "adaptive", observer__disturbance_pole_rad_s=300.0)
-    assert m["max_abs_error_N"] <= PAPER_EXP_MAX_ERROR_N
+    assert metrics("robust", "adaptive")["max_abs_error_N"] <= PAPER_EXP_MAX_ERROR_N
 
 
-@pytest.mark.xfail(strict=True, reason="measured 9.4 N vs PID 20.4 N: 2.2x, not 5x (docs/results.md)")
 def test_robust_is_five_times_better_than_pid():
-    m = metrics("robust", "adaptive", observer__disturbance_pole_rad_s=300.0)
-    assert 5 * m["max_abs_error_N"] <= metrics("robust", "pid")["max_abs_error_N"]
-
-
-def test_robust_disturbance_state_beats_pid():
-    """What the design does achieve on `robust` today: better than the PID baseline, bounded u."""
-    m = metrics("robust", "adaptive", observer__disturbance_pole_rad_s=300.0)
-    assert m["max_abs_error_N"] < metrics("robust", "pid")["max_abs_error_N"]
+    m, pid = metrics("robust", "adaptive"), metrics("robust", "pid")
+    assert 5 * m["max_abs_error_N"] <= pid["max_abs_error_N"]
     assert m["peak_abs_u_V"] <= 10.0
+
+
+def test_robust_needs_the_nn_term():
+    """On `robust` the adaptive NN term carries the result: without it the error is several times larger."""
+    with_nn, without = metrics("robust", "adaptive"), metrics("robust", "adaptive", controller__nn_enabled=False)
+    assert without["max_abs_error_N"] > 3 * with_nn["max_abs_error_N"]

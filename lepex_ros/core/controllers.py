@@ -34,6 +34,7 @@ class ControlInput:
     spool_hat_A: float = 0.0
     nn_force_rate_N_s: float = 0.0   # the observer's NN term (its residual model), N/s and A/s
     nn_spool_rate_A_s: float = 0.0
+    nn_force_accel_N_s2: float = 0.0  # rate of the residual (observer with disturbance_order 2)
     ref_N: float = 0.0
     ref_rate_N_s: float = 0.0
     ref_accel_N_s2: float = 0.0
@@ -136,7 +137,7 @@ class AdaptiveBackstepping:
         self.error_poles_z = tuple(complex(z) if abs(complex(z).imag) > 0 else float(z.real) for z in np.exp(lam * period_s))
         k = state_feedback_gain(self.lin.phi, self.lin.gu, self.error_poles_z)
         self._kf, self._kx = float(k[0]), float(k[1])
-        self.nn = _NnCompensator(cp, self.c.ks * self.u_limit_V, period_s)
+        self.nn = _NnCompensator(cp, cp.spool_range_A, period_s)
         inertia = model.mass_kg * model.mass_center_m**2
         self._accel_per_force = 1.0 / inertia                       # x_c'' per N, times M^2
         self._accel_per_vel = model.viscous_friction_N_s_per_m / inertia
@@ -170,11 +171,23 @@ class AdaptiveBackstepping:
             self._u_ff = inp.u_applied_V
         # 1. predicted state at t_k+1 under the committed voltage
         f1, x1 = lin.propagate(inp.force_hat_N, inp.spool_hat_A, inp.u_applied_V, d0_k, d1, nx)
-        # 2. reference state at t_k+1 and the feedforward that holds F = x_r at t_k+2
-        _, w1 = lin.propagate(0.0, 0.0, 0.0, d0_k, d1, nx)
-        xi1 = p22 * self._xi + gu1 * self._u_ff + w1
-        w0, _ = lin.propagate(0.0, 0.0, 0.0, d0_1, d1_next, nx)
-        u_ff = (r2 - p11 * r1 - p12 * xi1 - w0) / gu0
+        if self.cp.feedforward == "exact":
+            # 2. reference state at t_k+1 and the feedforward that holds F = x_r at t_k+2
+            _, w1 = lin.propagate(0.0, 0.0, 0.0, d0_k, d1, nx)
+            xi1 = p22 * self._xi + gu1 * self._u_ff + w1
+            w0, _ = lin.propagate(0.0, 0.0, 0.0, d0_1, d1_next, nx)
+            u_ff = (r2 - p11 * r1 - p12 * xi1 - w0) / gu0
+        else:
+            # 2'. flat-output feedforward of eq. (1): x_v = (x_r' + n3 x_r - d)/n1, u = (tau x_v' + x_v)/k_s,
+            # x_v at t_k+1 and u at the middle of the held interval (no one-step inversion)
+            _, dr1 = _ref_ahead(inp, T)
+            xi1 = (dr1 + c.n3 * r1 - d0_1) / c.n1
+            rm, drm = _ref_ahead(inp, 1.5 * T)
+            ddr = inp.ref_accel_N_s2
+            d0_m = d0_1 - c.n2 * 0.5 * T * acc1
+            xim = (drm + c.n3 * rm - d0_m) / c.n1
+            dxim = (ddr + c.n3 * drm + c.n2 * acc1 - inp.nn_force_accel_N_s2) / c.n1
+            u_ff = (c.tau * (dxim - nx) + xim) / c.ks
         self._xi, self._u_ff = xi1, u_ff
         # 3. feedback with the design's error poles
         return u_ff - self._kf * (f1 - r1) - self._kx * (x1 - xi1)

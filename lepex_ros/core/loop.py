@@ -56,6 +56,7 @@ class Estimate:
     spool_A: float = 0.0
     residual_force_N_s: float = 0.0       # the observer's residual model (NN term + disturbance state)
     residual_spool_A_s: float = 0.0
+    residual_force_accel_N_s2: float = 0.0  # rate of the force residual (disturbance_order 2)
     innovation_N: float = 0.0
 
 
@@ -140,6 +141,7 @@ class Estimator:
         e.sample, e.time_s = m.sample, m.time_s
         e.force_N, e.spool_A = obs.force_N, obs.spool_A
         e.residual_force_N_s, e.residual_spool_A_s = obs.nn_rate
+        e.residual_force_accel_N_s2 = obs.disturbance_rate_N_s2
         e.innovation_N = obs.innovation_N
         return e
 
@@ -163,6 +165,7 @@ class ForceLoop:
         inp.cylinder_velocity_m_s, inp.cylinder_accel_m_s2, inp.moment_arm_m = m.cylinder_velocity_m_s, acc, arm
         inp.force_hat_N, inp.spool_hat_A = e.force_N, e.spool_A
         inp.nn_force_rate_N_s, inp.nn_spool_rate_A_s = e.residual_force_N_s, e.residual_spool_A_s
+        inp.nn_force_accel_N_s2 = e.residual_force_accel_N_s2
         inp.ref_N, inp.ref_rate_N_s, inp.ref_accel_N_s2 = ref
         inp.u_applied_V = m.valve_command_V
         return self.ctrl.compute(inp)

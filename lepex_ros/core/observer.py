@@ -52,15 +52,19 @@ class RbfObserver:
         self.period_s = period_s
         self.lin = linear_step(c, period_s)
         zp = [math.exp(-op.pole_fast_rad_s * period_s), math.exp(-op.pole_slow_rad_s * period_s)]
-        self.with_disturbance = op.disturbance_pole_rad_s > 0.0
-        if self.with_disturbance:
-            # extended state: a lumped residual delta of dF_L/dt, held constant over a sample
-            phi = np.zeros((3, 3))
-            phi[:2, :2], phi[:2, 2], phi[2, 2] = self.lin.phi, self.lin.gd0, 1.0
-            zp.append(math.exp(-op.disturbance_pole_rad_s * period_s))
-        else:
-            phi = self.lin.phi
-        self.ld = tuple(discrete_gain(phi, zp).tolist()) + ((0.0,) if not self.with_disturbance else ())
+        # optional extended states: a lumped residual delta of dF_L/dt (order 1: held over a sample;
+        # order 2: with its rate, ramped over a sample), estimated by the same predictor-corrector
+        self.disturbance_order = op.disturbance_order if op.disturbance_pole_rad_s > 0.0 else 0
+        n = 2 + self.disturbance_order
+        phi = np.zeros((n, n))
+        phi[:2, :2] = self.lin.phi
+        if self.disturbance_order >= 1:
+            phi[:2, 2], phi[2, 2] = self.lin.gd0, 1.0
+        if self.disturbance_order == 2:
+            phi[:2, 3], phi[2, 3], phi[3, 3] = self.lin.gd1, period_s, 1.0
+        zp += [math.exp(-op.disturbance_pole_rad_s * period_s)] * self.disturbance_order
+        ld = discrete_gain(phi, zp).tolist()
+        self.ld = tuple(ld + [0.0] * (4 - n))
         l1, l2 = continuous_gain(c.n1, c.n3, c.tau, op.pole_fast_rad_s, op.pole_slow_rad_s)
         ac = np.array([[-c.n3 - l1, c.n1], [-l2, -1.0 / c.tau]])
         u_max = model.valve_voltage_limit_V
@@ -79,6 +83,7 @@ class RbfObserver:
         self.W[:] = np.random.default_rng(self.op.seed).uniform(0.0, self.op.weight_init_max, self.W.shape)
         self.innovation_N = 0.0
         self.disturbance_N_s = 0.0
+        self.disturbance_rate_N_s2 = 0.0
         self.nn_rate = (0.0, 0.0)   # NN term of eq. (8) in physical units (N/s, A/s)
 
     def nn_term(self, force_N: float, spool_A: float, u_V: float) -> tuple[float, float]:
@@ -100,11 +105,13 @@ class RbfObserver:
         c = self.c
         nf, nx = self.nn_term(self.force_N, self.spool_A, u_applied_V)
         d0 = -c.n2 * dxc_m_s + c.n4 + nf + self.disturbance_N_s
-        f_pred, x_pred = self.lin.propagate(self.force_N, self.spool_A, u_applied_V, d0, -c.n2 * ddxc_m_s2, nx)
+        d1 = -c.n2 * ddxc_m_s2 + self.disturbance_rate_N_s2
+        f_pred, x_pred = self.lin.propagate(self.force_N, self.spool_A, u_applied_V, d0, d1, nx)
         innov = y_force_N - f_pred
         self.force_N = f_pred + self.ld[0] * innov
         self.spool_A = x_pred + self.ld[1] * innov
-        self.disturbance_N_s += self.ld[2] * innov
+        self.disturbance_N_s += self.period_s * self.disturbance_rate_N_s2 + self.ld[2] * innov
+        self.disturbance_rate_N_s2 += self.ld[3] * innov
         # eq. (11): W' = -eta (y~^T C A_c^{-1})^T S^T - theta |y~| W  (normalised y~), one Euler step
         yn = innov / self.op.force_range_N
         s = self.basis.out  # activations at the prediction's start, as used in the prediction

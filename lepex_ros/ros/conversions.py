@@ -86,7 +86,7 @@ def fill_estimate(msg: JointState, e: Estimate, stamp_ns: int) -> JointState:
     set_stamp_ns(msg.header.stamp, stamp_ns)
     msg.position = [e.force_N, e.spool_A]
     msg.velocity = [e.residual_force_N_s, e.residual_spool_A_s]
-    msg.effort = [e.innovation_N, NAN]
+    msg.effort = [e.innovation_N, e.residual_force_accel_N_s2]
     return msg
 
 
@@ -137,6 +137,7 @@ def parse_estimate(msg: JointState, out: Estimate) -> Estimate:
     out.force_N, out.spool_A = msg.position
     out.residual_force_N_s, out.residual_spool_A_s = msg.velocity
     out.innovation_N = msg.effort[0]
+    out.residual_force_accel_N_s2 = msg.effort[1] if math.isfinite(msg.effort[1]) else 0.0
     return out
 
 
