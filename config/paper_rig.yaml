@@ -52,6 +52,7 @@ controller:                           # Table 1, adaptive controller
   feedforward: flat
   feedback_pole_fast_rad_s: 4000.0
   feedback_pole_slow_rad_s: 600.0
+  residual_filter_rad_s: 1500.0       # noise of the observer's residual vs lag the NN learns
 loop:
   sample_period_s: 1.0e-3             # 1 kHz, Sec. 4.1
   delay_samples: 1

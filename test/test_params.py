@@ -83,6 +83,7 @@ PAPER_REFERENCE = {
     "controller.feedforward": "flat",
     "controller.feedback_pole_fast_rad_s": 4000.0,
     "controller.feedback_pole_slow_rad_s": 600.0,
+    "controller.residual_filter_rad_s": 1500.0,
     "observer.pole_fast_rad_s": 12000.0,
     "observer.pole_slow_rad_s": 4000.0,
     "observer.disturbance_pole_rad_s": 4000.0,

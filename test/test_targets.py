@@ -63,10 +63,15 @@ def test_paper_with_table1_initial_weights_meets_the_papers_simulation_figure():
     assert m["max_abs_error_N"] <= PAPER_SIM_MAX_ERROR_N
 
 
-@pytest.mark.xfail(strict=True, reason="measured 0.984 N (0.90-1.25 N over sensor-noise seeds 1-7) against "
-                   "0.966 N (docs/results.md)")
 def test_robust_meets_the_papers_experimental_figure():
-    assert metrics("robust", "adaptive")["max_abs_error_N"] <= PAPER_EXP_MAX_ERROR_N
+    m = metrics("robust", "adaptive")
+    assert m["max_abs_error_N"] <= PAPER_EXP_MAX_ERROR_N
+    assert m["peak_abs_u_V"] <= 10.0
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_robust_target_holds_for_other_noise_seeds(seed):
+    assert metrics("robust", "adaptive", sensors__seed=seed)["max_abs_error_N"] <= PAPER_EXP_MAX_ERROR_N
 
 
 def test_robust_is_five_times_better_than_pid():

@@ -138,6 +138,8 @@ class AdaptiveBackstepping:
         k = state_feedback_gain(self.lin.phi, self.lin.gu, self.error_poles_z)
         self._kf, self._kx = float(k[0]), float(k[1])
         self.nn = _NnCompensator(cp, cp.spool_range_A, period_s)
+        w = cp.residual_filter_rad_s
+        self._a_res = 1.0 - math.exp(-w * period_s) if w > 0.0 else 1.0
         inertia = model.mass_kg * model.mass_center_m**2
         self._accel_per_force = 1.0 / inertia                       # x_c'' per N, times M^2
         self._accel_per_vel = model.viscous_friction_N_s_per_m / inertia
@@ -147,13 +149,22 @@ class AdaptiveBackstepping:
         self.nn.reset()
         self.z1_N = self.z2_N_s = 0.0
         self._xi = None      # reference spool at t_k, A
+        self._nf = None      # filtered residual of dF_L/dt, N/s
         self._u_ff = 0.0     # feedforward over [t_k, t_k+1), V
 
     def _nominal(self, inp: ControlInput) -> float:
         c, T, lin = self.c, self.T, self.lin
         (p11, p12), (_, p22) = lin._phi
         gu0, gu1 = lin._g[0]
-        nf, nx = inp.nn_force_rate_N_s, inp.nn_spool_rate_A_s
+        nx = inp.nn_spool_rate_A_s
+        # why: the residual estimate carries the sensor noise at the observer's bandwidth straight into
+        # the spool feedforward; a first-order filter trades that noise for a periodic lag error,
+        # which the NN term learns (noise it cannot)
+        if self._nf is None or self._a_res >= 1.0:
+            self._nf = inp.nn_force_rate_N_s
+        else:
+            self._nf += self._a_res * (inp.nn_force_rate_N_s - self._nf)
+        nf = self._nf
         v0, acc = inp.cylinder_velocity_m_s, inp.cylinder_accel_m_s2
         d0_k = -c.n2 * v0 + c.n4 + nf
         # x_c'' changes within a sample as F_L changes (hydraulic-mechanical coupling, ~260 rad/s):

@@ -124,6 +124,7 @@ class ControllerParams:
     feedback_pole_fast_rad_s: float = P(4000.0, "rad/s", 0.0, 1e5, "faster closed-loop error pole of the sampled law; 0 with the slow one 0: the poles of eq. (15), from K1, K2", "sampled-data design")
     feedback_pole_slow_rad_s: float = P(600.0, "rad/s", 0.0, 1e5, "slower closed-loop error pole of the sampled law (see fast)", "sampled-data design")
     feedforward: str = P("flat", "", choices=("exact", "flat"), doc="'exact': one-step model inverse of the sampled eq. (1); 'flat': continuous flat-output inverse of eq. (1) at mid-interval", paper="sampled-data design")
+    residual_filter_rad_s: float = P(1500.0, "rad/s", 0.0, 1e6, "first-order filter on the observer's residual before the feedforward (0: off)", "sampled-data design")
     spool_range_A: float = P(0.0154, "A", 1e-6, 1.0, "half range of x_v_hat spanned by the RBF centres (default k_s * 10 V)", "")
     alpha_range_N_s: float = P(8000.0, "N/s", 1.0, 1e9, "half range of alpha_1 spanned by the RBF centres (8000: wide RBFs smooth the learned map, noise-free robust error 0.57 -> 0.42 N)", "", lo_open=True)
 
