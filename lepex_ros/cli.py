@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import math
+import signal
 
 import yaml
 
@@ -35,8 +36,7 @@ def _parse_set(items: list[str]) -> dict:
 
 
 def _summary(m: dict) -> str:
-    rows = [f"  {k:<28} {m[k]:.6g}" if isinstance(m.get(k), float) else f"  {k:<28} {m.get(k)}" for k in SUMMARY_KEYS]
-    return "\n".join([f"lepex sim: scenario={m['scenario']} controller={m['controller']} duration={m['duration_s']:g} s"] + rows)
+    return _summary_rows("lepex sim", m, SUMMARY_KEYS)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -63,6 +63,87 @@ def cmd_sim(args: argparse.Namespace) -> int:
                                    u_limit_V=cfg.plant.valve_voltage_limit_V)
         print(f"  figures: {', '.join(str(p) for p in paths)}")
     return 0
+
+
+RUN_SUMMARY_KEYS = SUMMARY_KEYS[:6] + ("deadline_miss_ratio", "late_command_ratio", "sample_to_command_latency_ms",
+                                      "wall_s")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Start every node as its own process, run, stop them cleanly, and measure from the bag."""
+    import time
+
+    from .analysis.bagdata import load_run
+    from .analysis.run_metrics import run_metrics
+    from .launch_spec import stack_spec
+    from .run import StackProcesses, ros_env, wait_until_finished
+
+    cfg = load_config(args.config, overrides=_parse_set(args.set))
+    scenario = get_scenario(args.scenario)
+    reference = parse_reference_spec(args.reference) if args.reference else scenario.reference
+    duration = scenario.duration_s if args.duration is None else args.duration
+    record = args.record.resolve()
+    if record.exists() and any(record.iterdir()):
+        raise ValueError(f"--record {record}: directory exists and is not empty; choose a new one")
+    logs = record.parent / f"{record.name}_logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    spec = stack_spec(cfg, scenario=scenario.name, controller=args.controller, mode=args.mode, duration_s=duration,
+                      record_dir=record, reference=reference, backend=args.backend)
+    params = spec.write_params_file(logs / "params.yaml")
+    env = ros_env(args.domain_id, localhost_only=not args.network_discovery)
+    timeout = args.timeout or (60.0 + duration * (40.0 if args.mode == "lockstep" else 2.0))
+    procs = StackProcesses(spec, env, logs)
+    print(f"lepex run: {len(spec.nodes)} nodes, ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, mode={args.mode}, "
+          f"{duration:g} s, bag {record}, logs {logs}")
+    wall0 = time.monotonic()
+    try:
+        procs.start(params)
+        driver_status = wait_until_finished(env, procs, timeout)
+    finally:
+        procs.stop()
+    wall = time.monotonic() - wall0
+    run = load_run(record)
+    m = run_metrics(run, eval_start_s=cfg.loop.eval_start_s if duration > cfg.loop.eval_start_s else 0.0,
+                    u_limit_V=cfg.plant.valve_voltage_limit_V, sample_period_s=cfg.loop.sample_period_s)
+    m.update({"mode": args.mode, "controller": args.controller, "scenario": scenario.name, "duration_s": float(duration),
+              "wall_s": float(wall), "bag": str(record), "config": str(args.config), "exit_codes": procs.exit_codes,
+              "driver_diagnostics": driver_status, "warnings": list(run.warnings)})
+    print(_summary_rows("lepex run", m, RUN_SUMMARY_KEYS))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(m, indent=2, sort_keys=True, default=str) + "\n")
+        print(f"  metrics written to {args.json}")
+    if args.plot:
+        from .plots import plot_histograms, plot_paper_figures
+
+        d = run.as_dict()
+        force = d["force_true_N"] if m.get("error_source") == "true" else d["force_meas_N"]
+        paths = plot_paper_figures(args.plot, d["t_s"], force, d["ref_N"], d["u_applied_V"], est_FL_N=d["force_hat_N"],
+                                   title=f"{scenario.name} / {args.controller} / {args.mode}",
+                                   u_limit_V=cfg.plant.valve_voltage_limit_V)
+        import numpy as np
+
+        lat = d["latency_stamp_s"] if args.mode == "realtime" else d["latency_log_s"]
+        paths += plot_histograms(args.plot, latency_ms=1e3 * lat[np.isfinite(lat)], period_ms=1e3 * d["period_s"],
+                                 nominal_period_ms=1e3 * cfg.loop.sample_period_s)
+        print(f"  figures: {', '.join(str(p) for p in paths)}")
+    bad = {n: c for n, c in procs.exit_codes.items() if c not in (0, -signal.SIGINT)}
+    if bad:
+        print(f"lepex run: warning: nodes exited with {bad} (logs in {logs})", file=sys.stderr)
+    return 0
+
+
+def _summary_rows(title: str, m: dict, keys) -> str:
+    rows = []
+    for k in keys:
+        v = m.get(k)
+        if isinstance(v, dict):
+            v = ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
+        elif isinstance(v, float):
+            v = f"{v:.6g}"
+        rows.append(f"  {k:<30} {v}")
+    return "\n".join([f"{title}: scenario={m['scenario']} controller={m['controller']} duration={m['duration_s']:g} s"]
+                     + rows)
 
 
 def schema_markdown() -> str:
@@ -96,6 +177,23 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--reference", help="override the reference: KIND:key=value,... e.g. sine:amplitude_N=200,frequency_hz=1.5")
     sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter (repeatable)")
     sim.set_defaults(func=cmd_sim)
+    run = sub.add_parser("run", help="run the ROS 2 node stack (each node its own process) and record it")
+    run.add_argument("--config", required=True, type=Path, help="rig YAML, e.g. config/paper_rig.yaml")
+    run.add_argument("--scenario", required=True, choices=sorted(SCENARIOS))
+    run.add_argument("--controller", default="adaptive", choices=CONTROLLERS)
+    run.add_argument("--duration", type=float, default=None, help="seconds of (sim or wall) time")
+    run.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
+                     help="lockstep: sim time, one sample per command (deterministic); realtime: wall-clock 1 kHz")
+    run.add_argument("--record", required=True, type=Path, help="new rosbag2 directory (MCAP) to record into")
+    run.add_argument("--json", type=Path, help="write the metrics JSON here")
+    run.add_argument("--plot", type=Path, help="write figures (Figs. 4-7, latency and period histograms)")
+    run.add_argument("--reference", help="override the reference: KIND:key=value,...")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter")
+    run.add_argument("--backend", default="sim", choices=("sim", "daq"), help="driver backend")
+    run.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random)")
+    run.add_argument("--network-discovery", action="store_true", help="allow discovery beyond localhost")
+    run.add_argument("--timeout", type=float, default=None, help="give up after this many wall seconds")
+    run.set_defaults(func=cmd_run)
     params = sub.add_parser("params", help="print the parameter schema (Markdown)")
     params.set_defaults(func=cmd_params)
     return parser

@@ -1,0 +1,57 @@
+"""Launch the ankle stack on a full ROS 2 install: ``ros2 launch lepex_ros ankle.launch.py``.
+
+Built from ``lepex_ros.launch_spec.stack_spec``, the same list of nodes and parameters that
+``lepex run`` starts, so the two cannot drift apart (test/test_launch_spec.py checks it).
+
+Arguments: ``config`` (rig YAML, default the installed paper_rig.yaml), ``scenario`` (paper),
+``controller`` (adaptive), ``mode`` (lockstep|realtime), ``duration`` (s, 0 = for ever),
+``record`` (bag directory; empty = no recorder), ``reference`` (KIND:key=value,...).
+"""
+from pathlib import Path
+import tempfile
+
+from lepex_ros.core.params import load_config
+from lepex_ros.core.references import parse_reference_spec
+from lepex_ros.core.scenarios import get_scenario
+from lepex_ros.launch_spec import stack_spec
+
+ARGUMENTS = {"config": "", "scenario": "paper", "controller": "adaptive", "mode": "lockstep", "duration": "10.0",
+             "record": "", "reference": ""}
+
+
+def nodes_for(values: dict):
+    """(StackSpec, params file path) for launch-argument ``values`` (strings, as launch gives them)."""
+    config = values.get("config") or str(_share() / "config" / "paper_rig.yaml")
+    scenario = get_scenario(values.get("scenario") or "paper")
+    ref = parse_reference_spec(values["reference"]) if values.get("reference") else scenario.reference
+    spec = stack_spec(load_config(config), scenario=scenario.name, controller=values.get("controller") or "adaptive",
+                      mode=values.get("mode") or "lockstep", duration_s=float(values.get("duration") or 0.0),
+                      record_dir=values.get("record") or None, reference=ref)
+    params = spec.write_params_file(Path(tempfile.mkdtemp(prefix="lepex_launch_")) / "params.yaml")
+    return spec, params
+
+
+def _share() -> Path:
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        return Path(get_package_share_directory("lepex_ros"))
+    except Exception:  # noqa: BLE001 - source tree fallback
+        return Path(__file__).resolve().parents[1]
+
+
+def _launch_setup(context, *args, **kwargs):
+    from launch.substitutions import LaunchConfiguration
+    from launch_ros.actions import Node
+
+    values = {k: LaunchConfiguration(k).perform(context) for k in ARGUMENTS}
+    spec, params = nodes_for(values)
+    return [Node(package="lepex_ros", executable=n.executable, name=n.name, output="screen",
+                 parameters=[str(params)]) for n in spec.nodes]
+
+
+def generate_launch_description():
+    from launch import LaunchDescription
+    from launch.actions import DeclareLaunchArgument, OpaqueFunction
+
+    return LaunchDescription([DeclareLaunchArgument(k, default_value=v) for k, v in ARGUMENTS.items()]
+                             + [OpaqueFunction(function=_launch_setup)])

@@ -1,0 +1,78 @@
+"""The one list of nodes and their parameters, used by ``lepex run`` and ``launch/ankle.launch.py``.
+
+Parameters go to the nodes as a ROS parameter file: the schema (``core.params``) for every node
+under ``/**``, plus each node's own keys under its name.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .core.params import Config, dump_config
+from .core.references import Reference, format_reference_spec
+
+RECORDED_TOPICS = {
+    "/lepex/measurement": "sensor_msgs/msg/JointState",
+    "/lepex/sim_truth": "sensor_msgs/msg/JointState",
+    "/lepex/estimate": "sensor_msgs/msg/JointState",
+    "/lepex/reference": "trajectory_msgs/msg/JointTrajectory",
+    "/lepex/valve_command": "sensor_msgs/msg/JointState",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+}
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One process of the stack: ROS node name, executable (``lib/lepex_ros/<executable>``), own params."""
+
+    name: str
+    executable: str
+    parameters: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StackSpec:
+    nodes: tuple[NodeSpec, ...]
+    schema: dict          # nested schema parameters shared by every node
+
+    def node(self, name: str) -> NodeSpec:
+        return next(n for n in self.nodes if n.name == name)
+
+    def params_document(self) -> dict:
+        """The ROS parameter file as a dict (``/**`` plus one section per node)."""
+        doc = {"/**": {"ros__parameters": self.schema}}
+        for n in self.nodes:
+            if n.parameters:
+                doc[n.name] = {"ros__parameters": dict(n.parameters)}
+        return doc
+
+    def write_params_file(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.write_text(yaml.safe_dump(self.params_document(), sort_keys=False))
+        return path
+
+
+def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode: str = "lockstep",
+               duration_s: float = 10.0, record_dir: str | Path | None = None,
+               reference: Reference | None = None, backend: str = "sim",
+               command_timeout_s: float = 0.005) -> StackSpec:
+    """Nodes and parameters of one run. Start order is the tuple order (the recorder first)."""
+    nodes = []
+    if record_dir is not None:
+        nodes.append(NodeSpec("bag_recorder", "bag_recorder", {
+            "output_dir": str(record_dir),
+            "topics": list(RECORDED_TOPICS),
+            "topic_types": [f"{t}:{ty}" for t, ty in RECORDED_TOPICS.items()],
+        }))
+    ref_params = {"reference": format_reference_spec(reference)} if reference is not None else {}
+    nodes += [
+        NodeSpec("rbf_observer", "rbf_observer", {"scenario": scenario}),
+        NodeSpec("force_reference", "force_reference", ref_params),
+        NodeSpec("force_controller", "force_controller", {"scenario": scenario, "controller_kind": controller}),
+        NodeSpec("hydraulic_driver", "hydraulic_driver", {
+            "backend": backend, "scenario": scenario, "mode": mode, "duration_s": float(duration_s),
+            "command_timeout_s": float(command_timeout_s), "autostart": True}),
+    ]
+    return StackSpec(tuple(nodes), dump_config(cfg))

@@ -1,0 +1,868 @@
+"""``hydraulic_driver``: the valve/sensor side of the loop as a ROS 2 lifecycle node.
+
+The node is thin: the plant, the sensors and the valve hold are :class:`lepex_ros.core.loop.SimDriver`
+(the ``sim`` backend); the node decides *which* voltage the driver gets each sample (fresh command,
+hold, or the safe 0 V), stamps and publishes the samples, and reports what it did.
+
+Interfaces (docs/ros_interfaces.md is the contract)
+---------------------------------------------------
+Publishes ``/lepex/measurement`` and ``/lepex/sim_truth`` (sensor_msgs/JointState, one per sample,
+stamped with the sample's stamp), ``/clock`` (rosgraph_msgs/Clock, lockstep only, published before
+the measurement of the same sample) and ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, 1 Hz on
+the steady clock, in every lifecycle state). Subscribes ``/lepex/valve_command``. Services
+``~/estop`` and ``~/reset_estop`` (std_srvs/Trigger) plus the standard lifecycle services
+(``~/change_state``, ``~/get_state``, ...).
+
+Parameters: the ``plant``, ``loop`` and ``sensors`` groups of the schema (:func:`declare_schema`)
+and the node's own (read at configure; a change takes effect at the next configure):
+
+``backend``            'sim' ('daq' is refused at configure: "daq backend not available yet")
+``scenario``           'paper' | 'robust': which plant and sensors the sim backend runs
+``mode``               'lockstep' | 'realtime'
+``command_timeout_s``  0.005: command watchdog (realtime, wall clock)
+``valve_limit_V``      plant.valve_voltage_limit_V: command saturation (<= the plant's limit)
+``duration_s``         0 = forever; else sampling stops after round(duration_s / T) + 1 samples
+``autostart``          false; true: configure + activate at start (``lepex run``)
+``lockstep_resend_s``  1.0: lockstep only, re-publish the current sample (same stamp) when no
+                       command answered it for this long (a sample published before the controller
+                       subscribed is otherwise lost for ever); 0 disables. A repeated stamp
+                       *replaces* the earlier message of that stamp.
+``sampling_priority``  0: realtime only, SCHED_FIFO priority of the sampling thread (0: normal
+                       scheduling; refused priorities are logged and the thread runs normally)
+
+Valve voltage, precisely
+------------------------
+The measurement of sample k reports the voltage the driver holds over [t_k, t_k+1), and the sim
+integrates that interval with exactly that voltage.
+
+* Unconfigured / inactive / finished: nothing is sampled or integrated, nothing is published, no
+  command is stored (commands received then are dropped, not queued: ``ignored_inactive_commands``).
+* Right after configure the SimDriver is at rest with the valve at its rest voltage
+  (``SimDriver.hold_V``, -0.844 V on the paper rig: the opening that holds the scenario's initial
+  force against the leakage), which ``lepex sim`` also starts from, so a lockstep run equals
+  ``lepex sim`` sample for sample. The first measurement after configure + activate therefore
+  reports ``hold_V``.
+* deactivate / cleanup / shutdown / error / SIGINT / SIGTERM / the end of ``duration_s`` set the
+  held voltage to 0 V; the first measurement after a re-activation reports 0.0 V (lockstep
+  re-publishes the current sample, same stamp k*T, with 0 V; realtime commits 0 V for the next
+  sample, the interval already integrated keeps the voltage its measurement reported).
+* The e-stop, the watchdog and persistent bad commands act at the next commit, i.e. from the next
+  sample on (realtime: within one period; the sim never changes the voltage of an interval whose
+  measurement is already published). A DAQ backend would write 0 V to the output at once.
+
+realtime mode
+    A dedicated thread samples every T on absolute CLOCK_MONOTONIC deadlines with
+    ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` called through ctypes (Python has no
+    binding; the call releases the GIL), falling back to ``time.sleep`` of the remaining time to
+    the same absolute deadlines where libc's call is unavailable (diagnostics ``timing`` says
+    which). A deadline passed by more than one period is skipped (counted as ``overruns``); the
+    plant always advances exactly T per tick. ``main()`` lowers CPython's GIL switch interval to
+    0.1 ms so that a busy executor thread delays a tick by at most that. The stamp is the wall
+    clock (``time.time_ns``) at the tick. Tick k: take the newest command, choose the voltage (that
+    command if it answers sample k-1, i.e. its stamp equals that sample's; otherwise the voltage
+    held is kept and the tick counted as late), commit it, sample, publish, then integrate
+    [t_k, t_k+1). The integration does not depend on the next command, so it runs while the
+    controller computes and the measurement leaves before it (0.16 ms paper, 0.24 ms robust)
+    instead of after it. The command subscription is not served by the executor: the sampling
+    thread takes from it at each tick (it lives on a hidden node of the same context,
+    ``_hydraulic_driver_commands``, that no executor spins), so a command only has to reach the
+    DDS reader before the deadline, without a wake-up of the executor thread on the critical path;
+    its arrival time is the DDS ``received_timestamp``. No fresh command for more than
+    ``command_timeout_s`` since the arrival of the last applied one (or since activation) trips
+    the watchdog: 0 V until a fresh command arrives (one warning per trip, at most one per second
+    if it flaps; one info on recovery).
+lockstep mode
+    Sample k is stamped k*T (sim time; /clock carries it too); the driver advances exactly one
+    sample (``SimDriver.advance``) per command whose stamp equals the current sample's, from the
+    command callback (all in the executor thread). Other stamps are ignored
+    (``unmatched_commands``). The first sample of an activation is published once the measurement
+    publisher has matched a reader and the command subscription a writer (checked every 10 ms;
+    a sample published before the controller matched would be lost and the loop would wait for
+    ever); ``lockstep_resend_s`` re-sends an unanswered sample as a further guard. The watchdog
+    does not apply: sim time stands still without commands, so no command can be stale.
+
+Commands are saturated at +-``valve_limit_V``; a malformed or non-finite command
+(:class:`~lepex_ros.ros.conversions.BadMessage`) is rejected and counted, the held voltage is kept
+(lockstep: the sim does not advance), and after more than ``REJECT_LIMIT`` consecutive rejected
+commands the valve is held at 0 V until a valid one arrives. The e-stop latches 0 V (commands are
+ignored) across all lifecycle transitions until ``~/reset_estop``, which is refused while a fault
+persists (realtime watchdog tripped, commands being rejected, a sampling-thread failure).
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Optional
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from lifecycle_msgs.srv import ChangeState
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from lepex_ros.core.loop import SimDriver
+from lepex_ros.core.scenarios import SCENARIOS, get_scenario
+from lepex_ros.ros import conversions as conv
+from lepex_ros.ros.params import declare_schema
+
+NODE_NAME = "hydraulic_driver"
+MEASUREMENT_TOPIC = "/lepex/measurement"
+TRUTH_TOPIC = "/lepex/sim_truth"
+COMMAND_TOPIC = "/lepex/valve_command"
+CLOCK_TOPIC = "/clock"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+BACKENDS = ("sim", "daq")
+MODES = ("lockstep", "realtime")
+REJECT_LIMIT = 3          # more consecutive rejected commands than this: valve held at 0 V
+DIAGNOSTICS_PERIOD_S = 1.0
+SCHEMA_GROUPS = ("plant", "loop", "sensors")
+GIL_SWITCH_INTERVAL_S = 1e-4
+LOCKSTEP_POLL_S = 0.01    # lockstep: first-sample gate and re-send check
+LOG_THROTTLE_S = 1.0      # watchdog trip/recovery and reject logs: at most one per second each
+
+# QoS of docs/ros_interfaces.md (local until node_utils is merged).
+LOOP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10,
+                      durability=DurabilityPolicy.VOLATILE)
+COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
+                         durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = COMMAND_QOS
+DIAGNOSTICS_QOS = LOOP_QOS
+
+_SUCCESS, _FAILURE, _ERROR = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
+                              TransitionCallbackReturn.ERROR)
+
+
+# ----------------------------------------------------------------------------- timing
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class AbsoluteSleeper:
+    """Sleep to absolute ``time.monotonic_ns()`` deadlines (Linux CLOCK_MONOTONIC)."""
+
+    CLOCK_MONOTONIC = 1
+    TIMER_ABSTIME = 1
+    EINTR = 4
+
+    def __init__(self):
+        self._fn = None
+        if sys.platform.startswith("linux"):
+            try:
+                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+                fn = libc.clock_nanosleep
+                fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.POINTER(_Timespec)]
+                fn.restype = ctypes.c_int
+                self._fn, self._ts = fn, _Timespec()
+            except (OSError, AttributeError):
+                self._fn = None
+        self.method = ("clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)" if self._fn is not None
+                       else "time.sleep to absolute monotonic deadlines")
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        if self._fn is None:
+            remaining = deadline_ns - time.monotonic_ns()
+            if remaining > 0:
+                time.sleep(remaining * 1e-9)
+            return
+        ts = self._ts
+        ts.tv_sec, ts.tv_nsec = divmod(deadline_ns, 1_000_000_000)
+        while self._fn(self.CLOCK_MONOTONIC, self.TIMER_ABSTIME, ctypes.byref(ts), None) == self.EINTR:
+            pass
+
+
+class PeriodStats:
+    """Sample-to-sample wall periods: a window (reset per diagnostics message) and total misses."""
+
+    def __init__(self, period_ns: int):
+        self.period_ns = period_ns
+        self.miss_ns = 1.5 * period_ns
+        self.misses = 0
+        self.last: Optional[int] = None
+        self.reset_window()
+
+    def reset_window(self) -> None:
+        self.n, self.sum, self.sumsq, self.max, self.window_misses = 0, 0.0, 0.0, 0, 0
+
+    def restart(self) -> None:
+        """Forget the last sample instant (the period across an inactive gap is not a period)."""
+        self.last = None
+
+    def add(self, t_ns: int, count_misses: bool) -> None:
+        if self.last is not None:
+            p = t_ns - self.last
+            self.n += 1
+            self.sum += p
+            self.sumsq += float(p) * p
+            self.max = max(self.max, p)
+            if count_misses and p > self.miss_ns:
+                self.misses += 1
+                self.window_misses += 1
+        self.last = t_ns
+
+    def summary(self) -> tuple[float, float, float]:
+        """(mean, std, max) of the window in seconds (NaN when empty)."""
+        if self.n == 0:
+            return math.nan, math.nan, math.nan
+        mean = self.sum / self.n
+        std = math.sqrt(max(self.sumsq / self.n - mean * mean, 0.0))
+        return mean * 1e-9, std * 1e-9, self.max * 1e-9
+
+
+def _integrate(sim: SimDriver) -> None:
+    """First half of ``SimDriver.advance``: integrate [t_k, t_k+1) with the voltage held.
+
+    realtime splits ``advance(u)`` so that a tick is commit + sample + publish and the integration
+    runs right after the publish, while the controller computes (it does not depend on the next
+    command); ``_integrate`` then ``_commit(u)`` is ``advance(u)`` operation for operation (a test
+    checks it). These two belong in SimDriver (``integrate()`` / ``commit(u)``).
+    """
+    sim.plant.step(sim.u_now_V, sim.T, sim.substeps)
+
+
+def _commit(sim: SimDriver, u_V: float) -> None:
+    """Second half of ``SimDriver.advance``: commit the command computed at t_k, move to k+1."""
+    sim.pending.append(min(max(u_V, -sim.u_limit_V), sim.u_limit_V) if math.isfinite(u_V) else 0.0)
+    sim.u_now_V = sim.pending.popleft()
+    sim.k += 1
+
+
+def _force_valve(sim: SimDriver, u_V: float) -> None:
+    """Put ``u_V`` on the valve now and flush the commands in flight (the safe state for 0 V).
+
+    (Reaches into SimDriver; a ``SimDriver.force_valve(u)`` method would be the clean home.)
+    """
+    sim.u_now_V = u_V
+    for i in range(len(sim.pending)):
+        sim.pending[i] = u_V
+
+
+# ----------------------------------------------------------------------------- the node
+class HydraulicDriver(LifecycleNode):
+    """The lifecycle driver node (see the module docstring for the behaviour)."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._guard_change_state_service()
+        self.bridge = declare_schema(self, groups=SCHEMA_GROUPS)
+        self._declare("backend", "sim", f"hardware backend, one of {', '.join(BACKENDS)} ('daq' not available yet)")
+        self._declare("scenario", "paper", f"sim backend plant/sensors, one of {', '.join(SCENARIOS)}")
+        self._declare("mode", "realtime",
+                      "'realtime': 1 kHz on the wall clock; 'lockstep': one sample per command, sim time on /clock")
+        self._declare("command_timeout_s", 0.005,
+                      "command watchdog: no fresh command for this long (wall clock) -> valve 0 V [unit: s]")
+        self._declare("valve_limit_V", float(self.bridge.config.plant.valve_voltage_limit_V),
+                      "command saturation +- (at most plant.valve_voltage_limit_V) [unit: V]")
+        self._declare("duration_s", 0.0, "0: sample for ever; else stop after round(duration_s/T)+1 samples [unit: s]")
+        self._declare("autostart", False, "configure and activate at start")
+        self._declare("lockstep_resend_s", 1.0,
+                      "lockstep: re-publish an unanswered sample after this long; 0: never [unit: s]")
+        self._declare("sampling_priority", 0,
+                      "realtime: SCHED_FIFO priority of the sampling thread (1..99); 0: normal scheduling")
+
+        self._lock = threading.RLock()
+        self._sleeper = AbsoluteSleeper()
+        self._sim: Optional[SimDriver] = None
+        self._pubs: dict = {}
+        self._cmd_sub = None
+        self._cmd_node = None
+        self._lockstep_timer = None
+        self._thread: Optional[threading.Thread] = None
+        self._sampling = False           # True while active and not finished
+        self._stopping = False           # SIGINT/SIGTERM: valve safe, publish nothing more
+        self._estop = False              # the e-stop latch (survives every lifecycle transition)
+        self._fault = ""                 # an exception in the sampling thread
+        self._reset_counters()
+        self._mode, self._backend, self._scenario = "", "", ""
+        self._priority = "normal"
+        self._period_ns = int(round(self.bridge.config.loop.sample_period_s * 1e9))
+
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics, clock=steady)
+        self.create_service(Trigger, "~/estop", self._on_estop)
+        self.create_service(Trigger, "~/reset_estop", self._on_reset_estop)
+
+    # ------------------------------------------------------------------ setup helpers
+    def _declare(self, name, default, description):
+        # numbers are dynamically typed so that `valve_limit_V: 5` (an integer in YAML) is accepted
+        d = ParameterDescriptor(name=name, description=description, dynamic_typing=isinstance(default, float))
+        self.declare_parameter(name, default, d)
+
+    def _guard_change_state_service(self) -> None:
+        """An invalid transition requested over ``~/change_state`` makes rclpy 7.1 raise RCLError out of
+        the service callback, i.e. out of ``executor.spin`` (it would kill the node): answer
+        ``success=False`` instead."""
+        srv = getattr(self, "_service_change_state", None)
+        if srv is None:
+            return
+        inner = srv.callback
+
+        def change_state(req: ChangeState.Request, resp: ChangeState.Response):
+            try:
+                return inner(req, resp)
+            except _rclpy.RCLError as exc:
+                self.get_logger().warning(f"transition {req.transition.id} {req.transition.label!r} refused in state "
+                                          f"{self.lifecycle_state}: {exc}")
+                resp.success = False
+                return resp
+
+        srv.callback = change_state
+
+    def _reset_counters(self) -> None:
+        self._k_published: Optional[int] = None  # sim.k of the sample last published (for re-activation)
+        self._prev_stamp_ns: Optional[int] = None  # stamp of the last published sample in this activation
+        self._cmd = None                 # newest valid command: (stamp_ns, u_V, arrival monotonic ns)
+        self._u_committed = 0.0
+        self._cmd_fresh_ns = 0
+        self._ahead = False              # realtime: the plant is integrated over the interval of the last sample
+        self._wd_tripped = False
+        self._wd_trips = 0
+        self._wd_last_reaction_s = math.nan
+        self._late = 0
+        self._applied = 0
+        self._unmatched = 0
+        self._clamped = 0
+        self._rejected = 0
+        self._reject_streak = 0
+        self._last_reject = ""
+        self._ignored_inactive = 0
+        self._overruns = 0
+        self._resends = 0
+        self._finished = False
+        self._awaiting_peers = False     # lockstep: first sample of the activation not yet published
+        self._last_publish_ns = 0
+        self._stats = PeriodStats(getattr(self, "_period_ns", 1_000_000))
+        self._cmd_lat_n, self._cmd_lat_sum, self._cmd_lat_max = 0, 0, 0   # realtime, per diagnostics window
+
+    @property
+    def lifecycle_state(self) -> str:
+        sm = getattr(self, "_state_machine", None)
+        return sm.current_state[1] if sm is not None else "unknown"
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            return self._configure()
+        except Exception as exc:  # noqa: BLE001 - rclpy would swallow it silently
+            self.get_logger().error(f"configure failed: {exc!r}")
+            self._teardown()
+            return _ERROR
+
+    def _configure(self) -> TransitionCallbackReturn:
+        log = self.get_logger()
+        p = {n: self.get_parameter(n).value for n in ("backend", "scenario", "mode", "command_timeout_s",
+                                                      "valve_limit_V", "duration_s", "lockstep_resend_s")}
+        for n in ("command_timeout_s", "valve_limit_V", "duration_s", "lockstep_resend_s"):
+            v = p[n]
+            p[n] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
+        cfg = self.bridge.config
+        problem = None
+        if p["backend"] == "daq":
+            problem = "backend 'daq': daq backend not available yet (only 'sim' is implemented)"
+        elif p["backend"] not in BACKENDS:
+            problem = f"backend {p['backend']!r}: unknown; allowed: {', '.join(BACKENDS)}"
+        elif p["scenario"] not in SCENARIOS:
+            problem = f"scenario {p['scenario']!r}: unknown; allowed: {', '.join(SCENARIOS)}"
+        elif p["mode"] not in MODES:
+            problem = f"mode {p['mode']!r}: unknown; allowed: {', '.join(MODES)}"
+        elif not (math.isfinite(p["command_timeout_s"]) and p["command_timeout_s"] > 0):
+            problem = f"command_timeout_s {p['command_timeout_s']!r}: must be a finite number > 0"
+        elif not 0 < p["valve_limit_V"] <= cfg.plant.valve_voltage_limit_V:
+            problem = (f"valve_limit_V {p['valve_limit_V']!r}: must be in (0, plant.valve_voltage_limit_V = "
+                       f"{cfg.plant.valve_voltage_limit_V:g}] V")
+        elif not (math.isfinite(p["duration_s"]) and p["duration_s"] >= 0):
+            problem = f"duration_s {p['duration_s']!r}: must be a finite number >= 0 (0: for ever)"
+        elif not p["lockstep_resend_s"] >= 0:
+            problem = f"lockstep_resend_s {p['lockstep_resend_s']!r}: must be a number >= 0 (0: never)"
+        if problem:
+            log.error(f"configure refused: {problem}")
+            return _FAILURE
+
+        self._backend, self._scenario, self._mode = p["backend"], p["scenario"], p["mode"]
+        self._timeout_ns = int(round(p["command_timeout_s"] * 1e9))
+        self._limit_V = p["valve_limit_V"]
+        self._resend_ns = int(round(p["lockstep_resend_s"] * 1e9))
+        T = cfg.loop.sample_period_s
+        self._period_ns = int(round(T * 1e9))
+        self._n_samples = int(round(p["duration_s"] / T)) + 1 if p["duration_s"] > 0 else 0
+        with self._lock:
+            self._sim = SimDriver(cfg, get_scenario(self._scenario))
+            self._reset_counters()
+            self._u_committed = self._sim.u_now_V
+            self._fault = ""
+        self._meas_msg, self._truth_msg, self._clock_msg = conv.new_measurement_msg(), conv.new_truth_msg(), ClockMsg()
+        self._pubs = {
+            "measurement": self.create_publisher(JointState, MEASUREMENT_TOPIC, LOOP_QOS),
+            "truth": self.create_publisher(JointState, TRUTH_TOPIC, LOOP_QOS),
+        }
+        if self._mode == "lockstep":
+            self._pubs["clock"] = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
+            self._lockstep_timer = self.create_timer(LOCKSTEP_POLL_S, self._lockstep_poll,
+                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
+        if self._mode == "realtime":
+            # Polled by the sampling thread at each tick instead of delivered by the executor: the
+            # command then needs only to reach the DDS reader before the deadline, not also to be
+            # scheduled through the executor thread (one wake-up less on the critical path). A
+            # subscription of this node would be waited on by the executor, so it lives on a private
+            # node of the same context that no executor spins (hidden name, no global arguments:
+            # the topic is resolved with this node's remappings first).
+            self._cmd_node = rclpy.create_node(f"_{self.get_name()}_commands", context=self.context,
+                                               namespace=self.get_namespace(), use_global_arguments=False,
+                                               enable_rosout=False, start_parameter_services=False)
+            self._cmd_sub = self._cmd_node.create_subscription(
+                JointState, self.resolve_topic_name(COMMAND_TOPIC), lambda msg: None, COMMAND_QOS)
+        else:
+            self._cmd_sub = self.create_subscription(JointState, COMMAND_TOPIC, self._on_command, COMMAND_QOS)
+        log.info(f"configured: backend {self._backend}, scenario {self._scenario}, mode {self._mode}, T {T:g} s, "
+                 f"command timeout {self._timeout_ns * 1e-9:g} s, valve limit +-{self._limit_V:g} V, "
+                 f"{'duration for ever' if not self._n_samples else f'{self._n_samples} samples'}"
+                 + (f", timing: {self._sleeper.method}" if self._mode == "realtime" else ""))
+        return _SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            with self._lock:
+                if self._finished:
+                    self.get_logger().error("activate refused: the configured duration has been run; "
+                                            "clean up and configure again")
+                    return _FAILURE
+                self._stats.restart()
+                self._prev_stamp_ns = None
+                self._cmd = None
+                self._cmd_fresh_ns = time.monotonic_ns()
+                self._wd_tripped = False
+                self._sampling = True
+                if self._mode == "lockstep":
+                    self._awaiting_peers = True
+                    self._lockstep_poll()        # publishes the first sample now if a controller is there
+            if self._mode == "realtime":
+                self._drain_commands()
+                self._thread = threading.Thread(target=self._run_realtime, name="hydraulic_driver_sampling",
+                                                daemon=True)
+                self._thread.start()
+            self.get_logger().info(f"active: sampling ({self._mode})")
+            return _SUCCESS
+        except Exception as exc:  # noqa: BLE001
+            self.get_logger().error(f"activate failed: {exc!r}")
+            self.make_safe()
+            return _ERROR
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.make_safe()
+        self.get_logger().info("inactive: valve 0 V")
+        return _SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._teardown()
+        return _SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._teardown()
+        return _SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.get_logger().error(f"lifecycle error (from {state.label}): valve 0 V, back to unconfigured")
+        self._teardown()
+        return _SUCCESS
+
+    def make_safe(self) -> None:
+        """Stop sampling and put 0 V on the valve (idempotent; any thread but the sampling one)."""
+        with self._lock:
+            self._sampling = False
+            if self._sim is not None:
+                _force_valve(self._sim, 0.0)
+            self._u_committed = 0.0
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout=1.0)
+        self._thread = None
+
+    def _teardown(self) -> None:
+        self.make_safe()
+        for pub in self._pubs.values():
+            self.destroy_publisher(pub)
+        self._pubs = {}
+        if self._cmd_node is not None:
+            self._cmd_node.destroy_node()
+            self._cmd_node = None
+        elif self._cmd_sub is not None:
+            self.destroy_subscription(self._cmd_sub)
+        self._cmd_sub = None
+        if self._lockstep_timer is not None:
+            self.destroy_timer(self._lockstep_timer)
+            self._lockstep_timer = None
+        with self._lock:
+            self._sim = None
+
+    def request_stop(self) -> None:
+        """From a signal handler: no lock taken; the next tick puts 0 V on the valve and publishes nothing."""
+        self._stopping = True
+        self._sampling = False
+        sim = self._sim
+        if sim is not None:
+            _force_valve(sim, 0.0)
+
+    def autostart(self) -> bool:
+        """Configure and activate (the ``autostart`` parameter); False (logged) if either fails."""
+        for name, trigger in (("configure", self.trigger_configure), ("activate", self.trigger_activate)):
+            try:
+                ok = trigger() == _SUCCESS
+            except _rclpy.RCLError as exc:
+                self.get_logger().error(f"autostart: {name} not possible in state {self.lifecycle_state}: {exc}")
+                return False
+            if not ok:
+                self.get_logger().error(f"autostart: {name} failed (state {self.lifecycle_state})")
+                return False
+        return True
+
+    # ------------------------------------------------------------------ the loop
+    def _publish_sample(self, stamp_ns: int, now_ns: int) -> None:
+        """Sample (or re-publish the stored sample after a re-activation) and publish it; caller holds the lock."""
+        sim = self._sim
+        if self._k_published == sim.k:
+            m = sim.meas                       # same plant state: keep the sample, report the voltage now held
+            m.valve_command_V = sim.u_now_V
+        else:
+            m = sim.sample()
+        if self._mode == "lockstep":
+            c = self._clock_msg
+            conv.set_stamp_ns(c.clock, stamp_ns)
+            self._pubs["clock"].publish(c)
+        self._pubs["measurement"].publish(conv.fill_measurement(self._meas_msg, m, stamp_ns))
+        self._pubs["truth"].publish(conv.fill_truth(self._truth_msg, m, stamp_ns))
+        self._k_published = sim.k
+        self._prev_stamp_ns = stamp_ns
+        self._last_publish_ns = now_ns
+        self._stats.add(now_ns, count_misses=self._mode == "realtime")
+        if self._n_samples and sim.k + 1 >= self._n_samples:
+            self._finished = True
+            self._sampling = False
+            _force_valve(sim, 0.0)
+            self._u_committed = 0.0
+            self.get_logger().info(f"duration reached after {sim.k + 1} samples: sampling stopped, valve 0 V")
+
+    def _run_realtime(self) -> None:
+        prio = self.get_parameter("sampling_priority").value
+        if prio > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(int(prio), 99)))  # this thread only
+                self._priority = f"SCHED_FIFO {prio}"
+            except (OSError, AttributeError) as exc:
+                self._priority = f"normal (SCHED_FIFO {prio} refused: {exc})"
+                self.get_logger().warning(f"sampling thread: {self._priority}")
+        else:
+            self._priority = "normal"
+        T = self._period_ns
+        deadline = time.monotonic_ns()
+        try:
+            while self._sampling:
+                self._sleeper.sleep_until(deadline)
+                now = time.monotonic_ns()
+                lag = now - deadline
+                if lag >= T:                       # skip the deadlines already passed
+                    skipped = lag // T
+                    self._overruns += skipped
+                    deadline += skipped * T
+                with self._lock:
+                    if not self._sampling or self._stopping:
+                        break
+                    stamp = time.time_ns()
+                    self._poll_commands(now)
+                    sim = self._sim
+                    if self._ahead:
+                        # the first tick of a re-activation has no sample to answer: it commits the held (safe) voltage
+                        u = self._realtime_voltage(now) if self._prev_stamp_ns is not None else self._u_committed
+                        _commit(sim, u)
+                        self._u_committed = u
+                        self._ahead = False
+                    self._publish_sample(stamp, now)
+                    if self._sampling:
+                        _integrate(sim)
+                        self._ahead = True
+                deadline += T
+        except Exception as exc:  # noqa: BLE001 - report, go safe, stop
+            self._fault = f"sampling thread failed: {exc!r}"
+            self.get_logger().error(self._fault + "; valve 0 V, sampling stopped")
+            with self._lock:
+                self._sampling = False
+                if self._sim is not None:
+                    _force_valve(self._sim, 0.0)
+
+    def _realtime_voltage(self, now_ns: int) -> float:
+        """The voltage to commit at this tick (caller holds the lock)."""
+        cmd = self._cmd
+        fresh = cmd is not None and cmd[0] == self._prev_stamp_ns
+        if fresh:
+            self._cmd = None
+            self._cmd_fresh_ns = cmd[2]
+            self._applied += 1
+        else:
+            self._late += 1
+        starved = now_ns - self._cmd_fresh_ns > self._timeout_ns
+        if starved and not self._wd_tripped:
+            self._wd_tripped = True
+            self._wd_trips += 1
+            self._wd_last_reaction_s = (now_ns - self._cmd_fresh_ns) * 1e-9
+            # one warning per trip (not per tick), and at most one per second when the watchdog flaps
+            self.get_logger().warning(f"command watchdog tripped (trip {self._wd_trips}): no fresh valve command for "
+                                      f"{self._wd_last_reaction_s * 1e3:.1f} ms (> {self._timeout_ns * 1e-6:g} ms): "
+                                      "valve 0 V", throttle_duration_sec=LOG_THROTTLE_S)
+        elif not starved and self._wd_tripped:
+            self._wd_tripped = False
+            self.get_logger().info(f"valve commands resumed: watchdog cleared (trip {self._wd_trips})",
+                                   throttle_duration_sec=LOG_THROTTLE_S)
+        if self._estop or self._wd_tripped or self._reject_streak > REJECT_LIMIT:
+            return 0.0
+        return self._saturate(cmd[1]) if fresh else self._u_committed
+
+    def _saturate(self, u: float) -> float:
+        if abs(u) > self._limit_V:
+            self._clamped += 1
+            return math.copysign(self._limit_V, u)
+        return u
+
+    def _parse(self, msg: JointState) -> Optional[float]:
+        """The command's voltage, or None (rejected and counted) for a malformed or non-finite one."""
+        try:
+            u = conv.parse_command(msg)
+        except conv.BadMessage as exc:
+            self._rejected += 1
+            self._reject_streak += 1
+            self._last_reject = str(exc)
+            self.get_logger().warning(f"valve command rejected ({self._rejected} so far): {exc}",
+                                      throttle_duration_sec=LOG_THROTTLE_S)
+            return None
+        self._reject_streak = 0
+        return u
+
+    def _poll_commands(self, now_ns: int) -> None:
+        """realtime: take what the command subscription holds (from the sampling thread, at the tick)."""
+        sub = self._cmd_sub
+        wall = time.time_ns()
+        with sub.handle:
+            while True:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    return
+                msg, info = taken
+                if not self._sampling:
+                    self._ignored_inactive += 1
+                    continue
+                u = self._parse(msg)
+                if u is None:
+                    continue
+                stamp = conv.stamp_to_ns(msg.header.stamp)
+                received = info.get("received_timestamp", 0) or wall      # DDS arrival, system clock
+                self._cmd = (stamp, u, now_ns - max(0, wall - received))  # arrival on the monotonic clock
+                latency = received - stamp                                # sample stamp -> command arrival
+                if 0 <= latency < 1_000_000_000:
+                    self._cmd_lat_n += 1
+                    self._cmd_lat_sum += latency
+                    self._cmd_lat_max = max(self._cmd_lat_max, latency)
+
+    def _drain_commands(self) -> None:
+        """realtime, at activation: drop what arrived while inactive (commands are never queued)."""
+        if self._mode == "realtime" and self._cmd_sub is not None:
+            sampling, self._sampling = self._sampling, False
+            self._poll_commands(time.monotonic_ns())
+            self._sampling = sampling
+
+    def _on_command(self, msg: JointState) -> None:
+        """lockstep: the command answering the current sample advances the sim by one sample."""
+        if not self._sampling:
+            self._ignored_inactive += 1
+            return
+        u = self._parse(msg)
+        if u is None:
+            return
+        stamp = conv.stamp_to_ns(msg.header.stamp)
+        with self._lock:
+            if not self._sampling or stamp != self._prev_stamp_ns:
+                self._unmatched += 1
+                return
+            v = 0.0 if self._estop else self._saturate(u)
+            self._applied += 1
+            self._sim.advance(v)
+            self._u_committed = v
+            self._publish_sample(self._sim.k * self._period_ns, time.monotonic_ns())
+
+    def _peers(self) -> bool:
+        """A measurement reader and a command writer matched (DDS matches, not the graph cache)."""
+        return (self._pubs["measurement"].get_subscription_count() > 0
+                and self._cmd_sub.get_publisher_count() > 0)
+
+    def _lockstep_poll(self) -> None:
+        """lockstep, every LOCKSTEP_POLL_S: publish the first sample of an activation once a controller is
+        matched (a sample nobody receives would leave the loop waiting for ever), re-send an unanswered one."""
+        with self._lock:
+            if not self._sampling:
+                return
+            now = time.monotonic_ns()
+            if self._awaiting_peers:
+                if self._peers():
+                    self._awaiting_peers = False
+                    self._publish_sample(self._sim.k * self._period_ns, now)
+            elif self._resend_ns > 0 and now - self._last_publish_ns > self._resend_ns:
+                self._resends += 1
+                self._publish_sample(self._prev_stamp_ns, now)
+
+    # ------------------------------------------------------------------ e-stop
+    def _on_estop(self, req: Trigger.Request, resp: Trigger.Response) -> Trigger.Response:
+        with self._lock:               # the next commit (next sample) is 0 V
+            was = self._estop
+            self._estop = True
+        if not was:
+            self.get_logger().warning("E-STOP latched: valve 0 V until ~/reset_estop")
+        resp.success, resp.message = True, "e-stop latched: valve 0 V" + (" (already latched)" if was else "")
+        return resp
+
+    def _on_reset_estop(self, req: Trigger.Request, resp: Trigger.Response) -> Trigger.Response:
+        with self._lock:
+            faults = self._faults()
+            if not self._estop:
+                resp.success, resp.message = True, "e-stop was not latched"
+            elif faults:
+                resp.success, resp.message = False, "reset refused while a fault persists: " + "; ".join(faults)
+            else:
+                self._estop = False
+                resp.success, resp.message = True, "e-stop cleared: valve follows commands again"
+        if self._estop and not resp.success:
+            self.get_logger().warning(resp.message)
+        elif resp.message.startswith("e-stop cleared"):
+            self.get_logger().info(resp.message)
+        return resp
+
+    def _faults(self) -> list[str]:
+        out = []
+        if self._sampling and self._mode == "realtime" and self._wd_tripped:
+            out.append("command watchdog tripped (no fresh valve commands)")
+        if self._reject_streak > REJECT_LIMIT:
+            out.append(f"valve commands being rejected ({self._last_reject})")
+        if self._fault:
+            out.append(self._fault)
+        return out
+
+    # ------------------------------------------------------------------ diagnostics
+    def publish_diagnostics(self) -> None:
+        with self._lock:
+            mean, std, mx = self._stats.summary()
+            window_misses = self._stats.window_misses
+            self._stats.reset_window()
+            lat_mean = self._cmd_lat_sum / self._cmd_lat_n * 1e-9 if self._cmd_lat_n else math.nan
+            lat_max = self._cmd_lat_max * 1e-9 if self._cmd_lat_n else math.nan
+            self._cmd_lat_n, self._cmd_lat_sum, self._cmd_lat_max = 0, 0, 0
+            state = self.lifecycle_state
+            sim = self._sim
+            applied = sim.u_now_V if (sim is not None and self._sampling) else 0.0
+            realtime = self._mode == "realtime"
+            watchdog = ("tripped" if self._wd_tripped else "ok") if (realtime and self._sampling) else (
+                "n/a (lockstep)" if self._mode == "lockstep" else "idle")
+            values = {
+                "lifecycle_state": state,
+                "backend": self._backend, "scenario": self._scenario, "mode": self._mode,
+                "timing": (f"{self._sleeper.method}, thread priority {self._priority}" if realtime
+                           else "lockstep (one sample per command)"),
+                "sampling": str(self._sampling).lower(),
+                "sample": "" if sim is None else str(sim.k),
+                "sim_time_s": "" if sim is None else f"{sim.k * self._period_ns * 1e-9:.6f}",
+                "loop_period_mean_s": f"{mean:.6g}", "loop_period_std_s": f"{std:.6g}",
+                "loop_period_max_s": f"{mx:.6g}",
+                "deadline_misses": str(self._stats.misses), "deadline_misses_window": str(window_misses),
+                "overruns": str(self._overruns),
+                "late_commands": str(self._late), "applied_commands": str(self._applied),
+                "command_latency_mean_s": f"{lat_mean:.6g}", "command_latency_max_s": f"{lat_max:.6g}",
+                "unmatched_commands": str(self._unmatched), "clamped_commands": str(self._clamped),
+                "ignored_inactive_commands": str(self._ignored_inactive),
+                "watchdog": watchdog, "watchdog_trips": str(self._wd_trips),
+                "watchdog_last_reaction_s": f"{self._wd_last_reaction_s:.6g}",
+                "estop": "latched" if self._estop else "clear",
+                "rejected_commands": str(self._rejected), "last_reject_reason": self._last_reject,
+                "lockstep_resends": str(self._resends),
+                "applied_voltage_V": f"{applied:.6g}",
+                "finished": str(self._finished).lower(),
+            }
+            level, message = self._summary(state, watchdog, window_misses)
+        status = DiagnosticStatus(level=level, name=f"{self.get_name()}: loop", message=message,
+                                  hardware_id=f"{self._backend or 'none'}:{self._scenario or 'none'}",
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        arr = DiagnosticArray(status=[status])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(arr)
+
+    def _summary(self, state: str, watchdog: str, window_misses: int) -> tuple[bytes, str]:
+        if self._fault:
+            return DiagnosticStatus.ERROR, self._fault + ": valve 0 V"
+        if self._estop:
+            return DiagnosticStatus.ERROR, "e-stop latched: valve 0 V"
+        if self._sampling and self._reject_streak > REJECT_LIMIT:
+            return DiagnosticStatus.WARN, "rejecting valve commands: valve 0 V"
+        if watchdog == "tripped":
+            return DiagnosticStatus.WARN, "command watchdog tripped: valve 0 V"
+        if self._finished:
+            return DiagnosticStatus.OK, "duration reached: sampling stopped, valve 0 V"
+        if not self._sampling:
+            return DiagnosticStatus.OK, f"{state}: not sampling, valve 0 V"
+        if self._awaiting_peers:
+            return DiagnosticStatus.OK, "lockstep: waiting for a controller (measurement reader + command writer)"
+        if window_misses:
+            return DiagnosticStatus.WARN, f"{window_misses} deadline misses (period > 1.5 T) in the last second"
+        return DiagnosticStatus.OK, f"sampling ({self._mode})"
+
+
+# ----------------------------------------------------------------------------- entry point
+def main(args=None) -> int:
+    """Run the node until SIGINT/SIGTERM; the valve goes safe before anything is torn down."""
+    # The sampling thread shares the GIL with the executor: with CPython's default 5 ms switch
+    # interval a busy executor delays a tick by up to 5 ms; 0.1 ms bounds that wait.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = HydraulicDriver()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        node.request_stop()            # valve safe first, no lock taken in the handler
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    rc = 0
+    try:
+        if node.get_parameter("autostart").value and not node.autostart():
+            rc = 1
+            stop.set()
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)   # returns at least every 0.1 s so a signal is seen
+    finally:
+        node.make_safe()
+        node.get_logger().info("shutting down: valve 0 V")
+        if node.lifecycle_state in ("unconfigured", "inactive", "active"):
+            try:
+                node.trigger_shutdown()
+            except Exception as exc:  # noqa: BLE001 - best effort; the valve is already safe
+                node.get_logger().warning(f"lifecycle shutdown transition failed: {exc!r}")
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

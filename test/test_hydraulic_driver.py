@@ -1,0 +1,572 @@
+"""Topic-level tests of the ``hydraulic_driver`` lifecycle node (real ROS 2, driver in a subprocess).
+
+The driver runs as its installed executable with a parameter file built from
+``config/paper_rig.yaml``; the test process is the lifecycle manager (``~/change_state``) and,
+where needed, the controller (it answers each measurement with a valve command at the same stamp).
+
+Timing tolerances are for a loaded 2-core machine (other simulations may be running): the rate
+check accepts 800..1200 samples/s, the watchdog must put 0 V on the valve within
+command_timeout_s + 1 sample + 20 ms (the 20 ms cover the measurement->command round trip and
+scheduling jitter of two Python processes sharing two cores). Tests that are not about the
+watchdog use a 50 ms command timeout so that a scheduling hiccup does not trip it.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from lepex_ros.core.loop import SimDriver
+from lepex_ros.core.params import dump_config, load_config
+from lepex_ros.core.scenarios import get_scenario
+from lepex_ros.ros import conversions as conv
+
+REPO = Path(__file__).resolve().parent.parent
+EXE = Path(sys.executable).parent / "hydraulic_driver"
+CONFIG = REPO / "config" / "paper_rig.yaml"
+# A domain of our own in 90..101 (test_ros_params uses 40..89), discovery on this host only. Other
+# sessions on the same host may run ROS tests at the same time, so each test probes its candidate
+# domain (first 90 + pid % 12, then the next ones) and takes the first one where no other node shows up.
+DOMAINS = [90 + (os.getpid() + i) % 12 for i in range(12)]
+PROBE_S = 0.4
+T_NS = 1_000_000
+VALVE = conv.MEASUREMENT_NAMES.index("valve")
+WATCHDOG_TOLERANCE_S = 0.020
+
+pytestmark = pytest.mark.skipif(not EXE.exists(), reason=f"{EXE} not installed (pip install -e .)")
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(CONFIG)
+
+
+@pytest.fixture
+def harness(monkeypatch, tmp_path):
+    """The test's node in a domain no other node is using (the driver is started in the same one)."""
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "ros_log"))
+    busy = {}
+    for domain in DOMAINS:
+        monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+        h = Harness(domain)
+        time.sleep(PROBE_S)
+        others = h.foreign_nodes()
+        if not others:
+            break
+        busy[domain] = others
+        h.close()
+    else:
+        pytest.skip(f"every ROS domain in {DOMAINS[0]}..{DOMAINS[-1]} is in use: {busy}")
+    yield h
+    h.close()
+
+
+# ----------------------------------------------------------------------------- the driver process
+class Driver:
+    def __init__(self, cfg, tmp_path: Path, env: dict, name: str, **params):
+        doc = {"/**": {"ros__parameters": {**dump_config(cfg), **params}}}
+        self.params_file = tmp_path / f"{name}.yaml"
+        self.params_file.write_text(yaml.safe_dump(doc))
+        self.log_file = tmp_path / f"{name}.log"
+        self._log = open(self.log_file, "wb")
+        self.proc = subprocess.Popen([str(EXE), "--ros-args", "--params-file", str(self.params_file)],
+                                     stdout=self._log, stderr=subprocess.STDOUT, env=env)
+
+    def log(self) -> str:
+        if not self._log.closed:
+            self._log.flush()
+        return self.log_file.read_text(errors="replace")
+
+    def stop(self, sig=signal.SIGINT, timeout=5.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5.0)
+        self._log.close()
+        return self.proc.returncode
+
+
+@pytest.fixture
+def start_driver(cfg, tmp_path, harness):
+    started = []
+
+    def start(**params) -> Driver:
+        d = Driver(cfg, tmp_path, dict(os.environ), f"driver{len(started)}", **params)
+        started.append(d)
+        return d
+
+    yield start
+    hung = []
+    for d in started:                      # SIGINT, wait, SIGKILL: every process, even if the test failed
+        running = d.proc.poll() is None
+        rc = d.stop()
+        if running and rc != 0:
+            hung.append((d.log_file.name, rc))
+    assert not hung, f"driver did not exit cleanly on SIGINT: {hung}"
+
+
+# ----------------------------------------------------------------------------- the test's own node
+class Harness:
+    """Lifecycle manager + controller + recorder, spun in a background thread."""
+
+    def __init__(self, domain: int):
+        self.domain = domain
+        self.truth_sub = None
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node("driver_test", context=self.ctx)
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.lock = threading.Lock()
+        self.meas: list[tuple[float, int, list[float], list[float]]] = []  # (recv wall s, stamp ns, position, velocity)
+        self.truth: list[tuple[int, list[float]]] = []
+        self.clock: list[int] = []
+        self.diags: list[tuple[float, int, str, dict]] = []               # (recv monotonic, level, message, values)
+        self.answer = None     # callable(stamp_ns, position) -> u (float) or None for no answer
+        self.answered: list[int] = []
+        self.valve_counts: dict[float, int] = {}
+        self.cmd_pub = self.node.create_publisher(JointState, "/lepex/valve_command",
+                                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+        self.node.create_subscription(JointState, "/lepex/measurement", self._on_meas, qos)
+        self.node.create_subscription(ClockMsg, "/clock", lambda m: self.clock.append(conv.stamp_to_ns(m.clock)), qos)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, qos)
+        self.change = self.node.create_client(ChangeState, "/hydraulic_driver/change_state")
+        self.get = self.node.create_client(GetState, "/hydraulic_driver/get_state")
+        self.estop = self.node.create_client(Trigger, "/hydraulic_driver/estop")
+        self.reset = self.node.create_client(Trigger, "/hydraulic_driver/reset_estop")
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self):
+        try:
+            self.executor.spin()
+        except Exception:  # noqa: BLE001 - context shut down during close()
+            pass
+
+    def record_truth(self):
+        """Also record /lepex/sim_truth (off by default: one 1 kHz stream less to process in Python)."""
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.truth_sub = self.node.create_subscription(
+            JointState, "/lepex/sim_truth",
+            lambda m: self.truth.append((conv.stamp_to_ns(m.header.stamp), list(m.position))), qos)
+
+    def _on_meas(self, m: JointState):
+        stamp = conv.stamp_to_ns(m.header.stamp)
+        answer = self.answer
+        if answer is not None:             # answer first: the realtime driver waits for it
+            u = answer(stamp, m.position)
+            if u is not None:
+                self.send(u, stamp)
+                self.answered.append(stamp)
+        with self.lock:
+            self.meas.append((time.time(), stamp, list(m.position), list(m.velocity)))
+            self.valve_counts[m.position[VALVE]] = self.valve_counts.get(m.position[VALVE], 0) + 1
+
+    def n(self) -> int:
+        return len(self.meas)
+
+    def count(self, valve: float) -> int:
+        return self.valve_counts.get(valve, 0)
+
+    def _on_diag(self, msg: DiagnosticArray):
+        for s in msg.status:
+            if s.name.startswith("hydraulic_driver"):
+                with self.lock:
+                    self.diags.append((time.monotonic(), s.level[0] if isinstance(s.level, bytes) else int(s.level),
+                                       s.message, {kv.key: kv.value for kv in s.values}))
+
+    def send(self, u: float, stamp_ns: int, names=("valve",)):
+        msg = JointState(name=list(names), position=[u])
+        conv.set_stamp_ns(msg.header.stamp, stamp_ns)
+        self.cmd_pub.publish(msg)
+
+    # ---- helpers
+    def foreign_nodes(self) -> list[str]:
+        return [f"{ns.rstrip('/')}/{n}" for n, ns in self.node.get_node_names_and_namespaces()
+                if n != self.node.get_name()]
+
+    def call(self, client, request, timeout=5.0):
+        assert client.wait_for_service(timeout_sec=10.0), f"{client.srv_name} not available"
+        fut = client.call_async(request)
+        end = time.monotonic() + timeout
+        while not fut.done() and time.monotonic() < end:
+            time.sleep(0.005)
+        assert fut.done(), f"{client.srv_name}: no answer in {timeout} s"
+        return fut.result()
+
+    def transition(self, tid: int) -> bool:
+        return self.call(self.change, ChangeState.Request(transition=Transition(id=tid))).success
+
+    def state(self) -> str:
+        return self.call(self.get, GetState.Request()).current_state.label
+
+    def trigger(self, client) -> Trigger.Response:
+        return self.call(client, Trigger.Request())
+
+    def wait_matched(self, timeout=10.0):
+        """Until the driver's publishers and command subscription (created at configure) are discovered."""
+        ok = wait_for(lambda: self.node.count_publishers("/lepex/measurement") >= 1
+                      and self.cmd_pub.get_subscription_count() >= 1, timeout)
+        assert ok, "driver endpoints not discovered"
+        time.sleep(0.2)   # graph discovery can precede the DDS endpoint match by a little
+        assert self.node.count_publishers("/lepex/measurement") == 1, (
+            f"another session publishes /lepex/measurement on domain {self.domain}: {self.foreign_nodes()}")
+
+    def measurements(self):
+        with self.lock:
+            return list(self.meas)
+
+    def diag(self, after: float, pred=lambda lvl, msg, v: True, timeout=3.0):
+        """The first diagnostics status received after monotonic time ``after`` satisfying ``pred``."""
+        found = []
+
+        def check():
+            with self.lock:
+                for t, lvl, msg, v in self.diags:
+                    if t > after and pred(lvl, msg, v):
+                        found.append((lvl, msg, v))
+                        return True
+            return False
+
+        assert wait_for(check, timeout), f"no matching diagnostics in {timeout} s; last: {self.diags[-1:]}"
+        return found[0]
+
+    def close(self):
+        self.answer = None
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+        self.thread.join(timeout=2.0)
+
+
+def wait_for(pred, timeout: float, step: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+
+
+CONFIGURE, ACTIVATE, DEACTIVATE, CLEANUP = (Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE,
+                                            Transition.TRANSITION_DEACTIVATE, Transition.TRANSITION_CLEANUP)
+
+
+def bring_up(h: Harness, activate=True):
+    assert h.transition(CONFIGURE)
+    h.wait_matched()
+    if activate:
+        assert h.transition(ACTIVATE)
+
+
+def replay(cfg, commands: list[float], limit: float):
+    """The offline SimDriver fed the same (saturated) commands: the samples the driver must publish."""
+    sim = SimDriver(cfg, get_scenario("paper"))
+    out = []
+    for u in [None] + commands:
+        if u is not None:
+            sim.advance(min(max(u, -limit), limit))
+        m = sim.sample()
+        msg = conv.fill_measurement(conv.new_measurement_msg(), m, 0)
+        out.append((list(msg.position), list(msg.velocity)[:2], [m.true_force_N, m.true_spool_A]))
+    return out
+
+
+# ----------------------------------------------------------------------------- (1) inactive = safe
+def test_inactive_driver_publishes_nothing_and_applies_no_command(start_driver, harness, cfg):
+    """Inactive: no sample, commands dropped (not queued). The first measurement after configure +
+    activate holds the sim's rest voltage SimDriver.hold_V (as ``lepex sim``), after a later
+    re-activation 0 V exactly."""
+    start_driver(mode="lockstep", lockstep_resend_s=0.0)
+    assert harness.state() == "unconfigured"
+    bring_up(harness, activate=False)
+    assert harness.state() == "inactive"
+    for _ in range(50):                    # commands for sample 0 (and others) while inactive
+        harness.send(5.0, 0)
+        harness.send(5.0, time.time_ns())
+        time.sleep(0.005)
+    time.sleep(0.2)
+    assert harness.measurements() == [] and harness.clock == []
+
+    harness.node.destroy_publisher(harness.cmd_pub)      # lockstep waits for a controller before sample 0
+    time.sleep(0.2)
+    t = time.monotonic()
+    assert harness.transition(ACTIVATE)
+    _, msg, _ = harness.diag(t, lambda lvl, msg, v: v["lifecycle_state"] == "active")
+    assert "waiting for a controller" in msg and harness.n() == 0
+    harness.cmd_pub = harness.node.create_publisher(JointState, "/lepex/valve_command",
+                                                    QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+    assert wait_for(lambda: harness.n() >= 1, 3.0)
+    time.sleep(0.3)                        # a queued stale command would advance the plant now
+    [(_, stamp, pos, vel)] = harness.measurements()
+    expected = replay(cfg, [], 10.0)[0]
+    assert stamp == 0 and harness.clock == [0]
+    assert pos[VALVE] == SimDriver(cfg, get_scenario("paper")).hold_V == expected[0][VALVE]
+    assert pos == expected[0]
+
+    harness.send(3.0, 0)                   # the answer to sample 0 advances one sample
+    assert wait_for(lambda: harness.n() >= 2, 3.0)
+    assert harness.measurements()[1][1] == T_NS and harness.measurements()[1][2][VALVE] == 3.0
+
+    assert harness.transition(DEACTIVATE)
+    assert harness.state() == "inactive"
+    for _ in range(40):
+        harness.send(4.0, T_NS)
+        time.sleep(0.005)
+    time.sleep(0.2)
+    assert harness.n() == 2
+    assert harness.transition(ACTIVATE)    # re-activation re-publishes sample 1, now with the safe 0 V
+    assert wait_for(lambda: harness.n() >= 3, 3.0)
+    _, stamp, pos, _ = harness.measurements()[2]
+    assert stamp == T_NS and pos[VALVE] == 0.0
+    assert pos[:VALVE] == harness.measurements()[1][2][:VALVE]
+    t = time.monotonic()
+    _, _, v = harness.diag(t, lambda lvl, msg, v: v["lifecycle_state"] == "active")
+    assert int(v["ignored_inactive_commands"]) >= 10 and v["applied_commands"] == "1"
+
+
+# ----------------------------------------------------------------------------- (2) realtime rate
+def test_realtime_rate_about_1kHz_and_clean_sigterm(start_driver, harness, cfg):
+    drv = start_driver(mode="realtime", command_timeout_s=0.05)
+    bring_up(harness, activate=False)
+    harness.answer = lambda stamp, pos: 1.0
+    assert harness.transition(ACTIVATE)
+    time.sleep(0.5)
+    n0, t0 = harness.n(), time.monotonic()
+    time.sleep(2.0)
+    n1, t1 = harness.n(), time.monotonic()
+    rate = (n1 - n0) / (t1 - t0)
+    stamps = [m[1] for m in harness.measurements()]
+    periods = [b - a for a, b in zip(stamps, stamps[1:])]
+    _, _, v = harness.diag(time.monotonic(), timeout=2.5)
+    print(f"\nrealtime: {rate:.0f} measurements/s received; stamp period mean "
+          f"{sum(periods) / len(periods) * 1e-6:.4f} ms, max {max(periods) * 1e-6:.2f} ms; "
+          f"driver: period mean {v['loop_period_mean_s']} s std {v['loop_period_std_s']} "
+          f"max {v['loop_period_max_s']}, deadline misses {v['deadline_misses']}, overruns {v['overruns']}, "
+          f"late {v['late_commands']} / applied {v['applied_commands']}, watchdog trips {v['watchdog_trips']}, "
+          f"command latency mean {v['command_latency_mean_s']} max {v['command_latency_max_s']} s, "
+          f"timing {v['timing']}")
+    assert 800 <= rate <= 1200
+    assert harness.measurements()[0][2][VALVE] == SimDriver(cfg, get_scenario("paper")).hold_V, "rest voltage first"
+    assert all(p > 0 for p in periods), "stamps must increase"
+    assert 0.0009 <= float(v["loop_period_mean_s"]) <= 0.0012
+    assert "clock_nanosleep" in v["timing"]
+    assert any(m[2][VALVE] == 1.0 for m in harness.measurements()), "the answered voltage is applied"
+    assert not harness.clock, "/clock is published in lockstep only"
+
+    assert drv.stop(signal.SIGTERM) == 0
+    assert "shutting down: valve 0 V" in drv.log()
+
+
+# ----------------------------------------------------------------------------- (3) lockstep
+def test_lockstep_one_sample_per_command_equals_offline_simdriver(start_driver, harness, cfg):
+    n = 200                                 # duration_s = n T: samples 0..n, then nothing more
+    start_driver(mode="lockstep", duration_s=n * 1e-3, valve_limit_V=5.0, lockstep_resend_s=0.0)
+    harness.record_truth()
+    bring_up(harness, activate=False)
+    commands = [7.0 * math.sin(k / 15.0) for k in range(n)]     # exceeds the 5 V limit at the crests
+    harness.answer = lambda stamp, pos: commands[stamp // T_NS] if stamp // T_NS < n else None
+    t0 = time.monotonic()
+    assert harness.transition(ACTIVATE)
+    assert wait_for(lambda: harness.n() >= n + 1, 15.0, step=0.001), harness.n()
+    print(f"\nlockstep: {n + 1} samples in {time.monotonic() - t0:.3f} s (incl. the activate call)")
+    time.sleep(0.3)
+    harness.send(1.0, n * T_NS)             # past the duration: ignored
+    time.sleep(0.2)
+    got = harness.measurements()
+    assert [m[1] for m in got] == [k * T_NS for k in range(n + 1)], "one sample per command, stamped k T"
+    assert harness.clock == [k * T_NS for k in range(n + 1)], "/clock carries each sample's k T"
+    assert [t[0] for t in harness.truth] == [k * T_NS for k in range(n + 1)]
+    expected = replay(cfg, commands, 5.0)
+    for k, ((_, _, pos, vel), (epos, evel, etruth)) in enumerate(zip(got, expected)):
+        assert pos == epos and vel[:2] == evel, f"sample {k} differs from the offline SimDriver"
+        assert harness.truth[k][1] == etruth
+    assert max(abs(m[2][VALVE]) for m in got) == 5.0
+    _, _, v = harness.diag(time.monotonic(), timeout=2.5)
+    assert v["finished"] == "true" and v["sample"] == str(n) and int(v["clamped_commands"]) > 0
+
+
+# ----------------------------------------------------------------------------- (4) watchdog
+def test_watchdog_valve_safe_when_commands_stop(start_driver, harness):
+    timeout = 0.005
+    drv = start_driver(mode="realtime", command_timeout_s=timeout)
+    bring_up(harness, activate=False)
+    harness.answer = lambda stamp, pos: 2.0
+    assert harness.transition(ACTIVATE)
+    assert wait_for(lambda: harness.count(2.0) > 200, 5.0)
+    harness.answer = None                   # the controller goes silent
+    time.sleep(0.05)
+    last = harness.answered[-1]
+    t_stop = time.monotonic()
+    time.sleep(0.3)
+    after = [m for m in harness.measurements() if m[1] > last]
+    first_zero = next(m for m in after if m[2][VALVE] == 0.0)
+    reaction = (first_zero[1] - last) * 1e-9
+    held = [m[2][VALVE] for m in after if m[1] < first_zero[1]]
+    zeros = [m for m in after if m[1] >= first_zero[1]]
+    _, msg, v = harness.diag(t_stop, lambda lvl, msg, v: v["watchdog"] == "tripped")
+    print(f"\nwatchdog: valve 0 V {reaction * 1e3:.2f} ms after the last answered sample "
+          f"(driver: {float(v['watchdog_last_reaction_s']) * 1e3:.2f} ms after the last command's arrival), "
+          f"{v['watchdog_trips']} trips in the run")
+    assert reaction <= timeout + 1e-3 + WATCHDOG_TOLERANCE_S
+    assert all(u == 2.0 for u in held), "until the watchdog trips the last command is held"
+    assert len(zeros) > 200 and all(m[2][VALVE] == 0.0 for m in zeros), "0 V until commands resume"
+    assert "watchdog tripped" in msg and int(v["watchdog_trips"]) >= 1
+    assert float(v["watchdog_last_reaction_s"]) <= timeout + 1e-3 + WATCHDOG_TOLERANCE_S
+    # one warning per trip (throttled), not one per tick at 0 V
+    assert 1 <= drv.log().count("command watchdog tripped") <= int(v["watchdog_trips"]) < len(zeros)
+
+    harness.answer = lambda stamp, pos: 2.0  # commands resume -> the valve follows again
+    n = harness.count(2.0)
+    assert wait_for(lambda: harness.count(2.0) > n, 3.0)
+
+
+# ----------------------------------------------------------------------------- (5) e-stop
+def test_estop_latches_until_reset(start_driver, harness):
+    start_driver(mode="realtime", command_timeout_s=0.05)
+    bring_up(harness, activate=False)
+    harness.answer = lambda stamp, pos: 2.0
+    assert harness.transition(ACTIVATE)
+    assert wait_for(lambda: harness.count(2.0) > 0, 5.0)
+
+    r = harness.trigger(harness.estop)
+    t_latched = time.time_ns()
+    assert r.success and "latched" in r.message
+    time.sleep(0.3)
+    latched = [m for m in harness.measurements() if m[1] > t_latched]
+    assert len(latched) > 100 and all(m[2][VALVE] == 0.0 for m in latched), "commands ignored while latched"
+    lvl, msg, v = harness.diag(time.monotonic(), timeout=2.5)
+    assert v["estop"] == "latched" and lvl == 2 and "e-stop" in msg
+
+    assert harness.transition(DEACTIVATE) and harness.transition(ACTIVATE)   # the latch survives transitions
+    time.sleep(0.2)
+    assert all(m[2][VALVE] == 0.0 for m in harness.measurements() if m[1] > t_latched)
+
+    harness.answer = None                   # a fault (watchdog tripped) refuses the reset
+    time.sleep(0.2)
+    r = harness.trigger(harness.reset)
+    assert not r.success and "watchdog" in r.message
+    harness.answer = lambda stamp, pos: 2.0
+    time.sleep(0.2)
+    assert all(m[2][VALVE] == 0.0 for m in harness.measurements() if m[1] > t_latched), "no self-reset"
+    n = harness.count(2.0)
+    for _ in range(20):                     # a scheduling hiccup may trip the 50 ms watchdog just now
+        r = harness.trigger(harness.reset)
+        if r.success or "watchdog" not in r.message:
+            break
+        time.sleep(0.1)
+    assert r.success and "cleared" in r.message
+    assert wait_for(lambda: harness.count(2.0) > n, 3.0)
+    _, _, v = harness.diag(time.monotonic(), timeout=2.5)
+    assert v["estop"] == "clear"
+
+
+# ----------------------------------------------------------------------------- (6) bad commands
+def test_nan_and_malformed_commands_rejected_and_counted(start_driver, harness):
+    """Lockstep: a rejected command does not advance the sim (the unanswered sample is re-sent)."""
+    start_driver(mode="lockstep", lockstep_resend_s=0.25)
+    bring_up(harness)
+    assert wait_for(lambda: harness.n() == 1, 3.0)
+    for bad in ((math.nan, ("valve",)), (1.0, ("spool",)), (math.inf, ("valve",))):
+        harness.send(bad[0], 0, names=bad[1])
+        time.sleep(0.1)                     # the command topic keeps only the newest message
+    time.sleep(0.2)
+    resent = harness.measurements()
+    assert len(resent) >= 2 and {m[1] for m in resent} == {0}, "no advance; sample 0 re-sent with its stamp"
+    assert all(m[2] == resent[0][2] for m in resent)
+    _, _, v = harness.diag(time.monotonic(), timeout=2.5)
+    assert v["rejected_commands"] == "3" and "not finite" in v["last_reject_reason"]
+    assert int(v["lockstep_resends"]) >= 1
+    n = harness.n()
+    harness.send(1.5, 0)
+    assert wait_for(lambda: harness.n() > n, 3.0)
+    _, stamp, pos, _ = harness.measurements()[n]
+    assert stamp == T_NS and pos[VALVE] == 1.5 and all(math.isfinite(x) for x in pos)
+
+
+def test_persistent_nan_commands_hold_valve_safe(start_driver, harness):
+    start_driver(mode="realtime", command_timeout_s=0.05)
+    bring_up(harness, activate=False)
+    harness.answer = lambda stamp, pos: 2.0
+    assert harness.transition(ACTIVATE)
+    assert wait_for(lambda: harness.count(2.0) > 100, 5.0)
+    nan_stamps = []
+
+    def nan_answer(stamp, pos):
+        nan_stamps.append(stamp)
+        return math.nan
+
+    harness.answer = nan_answer
+    time.sleep(0.3)
+    first_nan = nan_stamps[0]
+    after = [m for m in harness.measurements() if m[1] > first_nan]
+    assert all(math.isfinite(m[2][VALVE]) for m in after)
+    zero = next(m for m in after if m[2][VALVE] == 0.0)
+    # REJECT_LIMIT + 1 = 4 rejected commands, well before the 50 ms watchdog
+    assert (zero[1] - first_nan) * 1e-9 < 0.04
+    lvl, msg, v = harness.diag(time.monotonic(), timeout=2.5)
+    assert int(v["rejected_commands"]) > 100 and "rejecting" in msg and lvl == 1
+    harness.answer = lambda stamp, pos: 2.0
+    n = harness.count(2.0)
+    assert wait_for(lambda: harness.count(2.0) > n, 3.0)
+
+
+# ----------------------------------------------------------------------------- lifecycle edges
+def test_daq_backend_refused_and_invalid_transition_survived(start_driver, harness):
+    drv = start_driver(backend="daq")
+    assert not harness.transition(CONFIGURE)
+    assert harness.state() == "unconfigured"
+    assert "daq backend not available yet" in drv.log()
+    assert not harness.transition(ACTIVATE)          # not a transition of 'unconfigured'
+    assert harness.state() == "unconfigured", "the node survives an invalid transition request"
+    assert drv.stop(signal.SIGINT) == 0
+    auto = start_driver(backend="daq", autostart=True)     # `lepex run` must see the failure
+    assert auto.proc.wait(timeout=15.0) == 1
+    assert "daq backend not available yet" in auto.log() and "autostart: configure failed" in auto.log()
+
+
+def test_autostart_and_duration(start_driver, harness):
+    start_driver(mode="realtime", autostart=True, duration_s=0.3, command_timeout_s=0.05)
+    lvl, msg, v = harness.diag(0.0, lambda lvl, msg, v: v["finished"] == "true", timeout=10.0)
+    assert v["lifecycle_state"] == "active" and v["sample"] == "300" and "duration reached" in msg
+    n = harness.n()
+    time.sleep(0.3)
+    assert harness.n() == n <= 301, "nothing is published after the duration"
+
+
+# ----------------------------------------------------------------------------- offline (no ROS)
+@pytest.mark.parametrize("scenario", ["paper", "robust"])
+def test_realtime_split_advance_equals_simdriver_advance(cfg, scenario):
+    """The realtime tick's integrate-then-commit is SimDriver.advance, bit for bit."""
+    from lepex_ros.nodes.hydraulic_driver import _commit, _integrate
+    a, b = SimDriver(cfg, get_scenario(scenario)), SimDriver(cfg, get_scenario(scenario))
+    for k, u in enumerate([1.0, -3.0, 12.0, math.nan, -15.0, 0.5] * 10):
+        ma, mb = vars(a.sample()).copy(), vars(b.sample()).copy()
+        assert ma == mb or all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(ma.values(), mb.values())), k
+        a.advance(u)
+        _integrate(b)
+        _commit(b, u)
+    assert a.k == b.k and a.u_now_V == b.u_now_V and a.plant.x == b.plant.x
