@@ -1,5 +1,5 @@
 # lepex_ros developer entry points.
-#   make demo   run the paper-scenario simulation (sets up .venv first if needed)
+#   make demo   run the paper scenario on the node stack, realtime (sets up .venv first if needed)
 #   make test   run the test suite (sets up .venv first if needed)
 #   make setup  create/refresh .venv explicitly
 #   make clean  remove the venv, colcon trees, caches and demo outputs
@@ -33,10 +33,12 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 	test -x $(VENV)/bin/lepex
 	touch $@
 
+# The main job: the paper scenario on the ROS 2 node stack (one process per node), realtime, 10 s,
+# recorded under bags/, summary table printed, figures written.
 demo: $(STAMP)
-	mkdir -p bags
-	$(VENV)/bin/lepex sim --config config/paper_rig.yaml --scenario paper \
-		--duration 10 --json bags/demo_sim.json --plot bags/demo_figures
+	rm -rf bags/demo_run bags/demo_run_logs bags/demo_figures
+	$(VENV)/bin/lepex run --config config/paper_rig.yaml --scenario paper --mode realtime \
+		--duration 10 --record bags/demo_run --json bags/demo_run.json --plot bags/demo_figures
 
 test: $(STAMP)
 	$(PY) -m pytest -q --timeout=600 test/

@@ -76,7 +76,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .analysis.bagdata import load_run
     from .analysis.run_metrics import run_metrics
     from .launch_spec import stack_spec
-    from .run import StackProcesses, ros_env, wait_until_finished
+    from .run import Monitor, StackProcesses, ros_env
 
     cfg = load_config(args.config, overrides=_parse_set(args.set))
     scenario = get_scenario(args.scenario)
@@ -96,9 +96,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"lepex run: {len(spec.nodes)} nodes, ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, mode={args.mode}, "
           f"{duration:g} s, bag {record}, logs {logs}")
     wall0 = time.monotonic()
+    others = [n.name for n in spec.nodes if n.name != "hydraulic_driver"]
     try:
-        procs.start(params)
-        driver_status = wait_until_finished(env, procs, timeout)
+        with Monitor(env) as monitor:
+            # everything but the driver first, and all of it connected, so no sample goes unrecorded
+            procs.start(params, others)
+            monitor.wait_for_graph(spec.expected_graph(), procs, timeout_s=60.0)
+            procs.start(params)
+            driver_status = monitor.wait_until_finished(procs, timeout)
     finally:
         procs.stop()
     wall = time.monotonic() - wall0
@@ -117,7 +122,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         from .plots import plot_histograms, plot_paper_figures
 
         d = run.as_dict()
-        force = d["force_true_N"] if m.get("error_source") == "true" else d["force_meas_N"]
+        force = d["force_true_N"] if m.get("error_source") == "sim_truth" else d["force_meas_N"]
         paths = plot_paper_figures(args.plot, d["t_s"], force, d["ref_N"], d["u_applied_V"], est_FL_N=d["force_hat_N"],
                                    title=f"{scenario.name} / {args.controller} / {args.mode}",
                                    u_limit_V=cfg.plant.valve_voltage_limit_V)

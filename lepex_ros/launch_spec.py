@@ -40,6 +40,16 @@ class StackSpec:
     def node(self, name: str) -> NodeSpec:
         return next(n for n in self.nodes if n.name == name)
 
+    def expected_graph(self) -> dict[str, tuple[int, int]]:
+        """(publishers, subscribers) each loop topic has once every node but the driver is up."""
+        recorder = 1 if any(n.executable == "bag_recorder" for n in self.nodes) else 0
+        return {
+            "/lepex/measurement": (0, 3 + recorder),       # observer, reference, controller
+            "/lepex/estimate": (1, 1 + recorder),
+            "/lepex/reference": (1, 1 + recorder),
+            "/lepex/valve_command": (1, recorder),
+        }
+
     def params_document(self) -> dict:
         """The ROS parameter file as a dict (``/**`` plus one section per node)."""
         doc = {"/**": {"ros__parameters": self.schema}}

@@ -55,9 +55,12 @@ class StackProcesses:
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     exit_codes: dict[str, int] = field(default_factory=dict)
 
-    def start(self, params_file: Path) -> None:
+    def start(self, params_file: Path, names: list[str] | None = None) -> None:
+        """Start the named nodes (default all, in spec order) that are not running yet."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         for node in self.spec.nodes:
+            if node.name in self.procs or (names is not None and node.name not in names):
+                continue
             log = open(self.log_dir / f"{node.name}.log", "wb")
             cmd = [str(executable_path(node.executable)), "--ros-args", "-r", f"__node:={node.name}",
                    "--params-file", str(params_file)]
@@ -86,50 +89,79 @@ class StackProcesses:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else ""
 
 
-def wait_until_finished(env: dict, procs: StackProcesses, timeout_s: float, driver: str = "hydraulic_driver") -> dict:
-    """Listen on /diagnostics (in ``env``'s domain) until the driver reports ``finished: true``.
+class Monitor:
+    """A small rclpy participant of ``lepex run`` in the stack's domain: graph and diagnostics."""
 
-    Returns the driver's last diagnostic values. Raises RuntimeError if a node dies or on timeout.
-    """
-    old = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ.update({k: env[k] for k in old if k in env})
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.context import Context
+    def __init__(self, env: dict, driver: str = "hydraulic_driver"):
+        self._old = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+        os.environ.update({k: env[k] for k in self._old if k in env})
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
 
-    from .ros.node_utils import DIAGNOSTICS_QOS
+        from .ros.node_utils import DIAGNOSTICS_QOS
 
-    ctx = Context()
-    rclpy.init(context=ctx)
-    last: dict = {}
-    try:
-        node = rclpy.create_node("lepex_run_monitor", context=ctx)
+        self._rclpy = rclpy
+        self.ctx = Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node("lepex_run_monitor", context=self.ctx)
+        self.driver = driver
+        self.driver_status: dict = {}
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, DIAGNOSTICS_QOS)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
 
-        def on_diag(msg):
-            for st in msg.status:
-                if st.name.startswith(f"{driver}:"):
-                    last.clear()
-                    last.update({kv.key: kv.value for kv in st.values})
-                    last["_message"] = st.message
+    def _on_diag(self, msg) -> None:
+        for st in msg.status:
+            if st.name.startswith(f"{self.driver}:"):
+                self.driver_status = {kv.key: kv.value for kv in st.values}
+                self.driver_status["_message"] = st.message
 
-        node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, DIAGNOSTICS_QOS)
-        executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
-        executor.add_node(node)
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.2)
-            if last.get("finished") == "true":
-                return dict(last)
-            dead = procs.dead()
-            if dead:
-                raise RuntimeError(f"node(s) exited early: {', '.join(dead)}\n" +
-                                   "\n".join(f"--- {n}.log ---\n{procs.log_tail(n)}" for n in dead))
-        raise RuntimeError(f"the run did not finish within {timeout_s:.0f} s (last driver status: "
-                           f"{last.get('_message', 'none')}, sample {last.get('sample', '?')})")
-    finally:
-        rclpy.try_shutdown(context=ctx)
-        for k, v in old.items():
+    def close(self) -> None:
+        self._rclpy.try_shutdown(context=self.ctx)
+        for k, v in self._old.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _spin_until(self, done, procs: StackProcesses, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.1)
+            if done():
+                return
+            dead = procs.dead()
+            if dead:
+                raise RuntimeError(f"node(s) exited early: {', '.join(dead)}\n" +
+                                   "\n".join(f"--- {n}.log ---\n{procs.log_tail(n)}" for n in dead))
+        raise RuntimeError(f"{what} within {timeout_s:.0f} s")
+
+    def wait_for_graph(self, expected: dict[str, tuple[int, int]], procs: StackProcesses, timeout_s: float) -> None:
+        """Until every topic has at least (publishers, subscribers) in the graph, plus a settle time
+        for the endpoints to match (messages sent before a match are lost on volatile topics)."""
+        def ok():
+            return all(self.node.count_publishers(t) >= p and self.node.count_subscribers(t) >= s
+                       for t, (p, s) in expected.items())
+        self._spin_until(ok, procs, timeout_s, "the nodes did not discover each other")
+        settle = time.monotonic() + 0.5
+        while time.monotonic() < settle:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def wait_until_finished(self, procs: StackProcesses, timeout_s: float) -> dict:
+        """Until the driver's diagnostics say ``finished: true``; returns its last values."""
+        try:
+            self._spin_until(lambda: self.driver_status.get("finished") == "true", procs, timeout_s,
+                             "the run did not finish")
+        except RuntimeError as exc:
+            st = self.driver_status
+            raise RuntimeError(f"{exc} (last driver status: {st.get('_message', 'none')}, "
+                               f"sample {st.get('sample', '?')})") from None
+        return dict(self.driver_status)

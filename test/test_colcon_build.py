@@ -5,10 +5,13 @@ runs ``colcon build`` with the venv's colcon and checks the install tree has
 what ``ros2 run`` / ``ros2 launch`` need.
 """
 
+import json
 import os
+import signal
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -83,3 +86,32 @@ def test_colcon_build_installs_ros_layout(repo_root, tmp_path):
         [sys.executable, '-c', 'import lepex_ros; print(lepex_ros.__file__)'],
         cwd=tmp_path, env=run_env, capture_output=True, text=True, timeout=120, check=True)
     assert Path(where.stdout.strip()).resolve().is_relative_to(site[0].resolve()), where.stdout
+
+    # Every node executable is installed under lib/lepex_ros (where `ros2 run lepex_ros NAME` looks).
+    nodes = ('hydraulic_driver', 'rbf_observer', 'force_controller', 'force_reference', 'bag_recorder')
+    for name in nodes:
+        assert os.access(prefix / 'lib' / PKG / name, os.X_OK), f'{name} not installed'
+    assert (share / PKG / 'launch' / 'ankle.launch.py').is_file()
+
+    # The installed `lepex sim` runs the core from the install space, with the installed config.
+    out = tmp_path / 'sim.json'
+    res = subprocess.run([str(exe), 'sim', '--config', str(share / PKG / 'config' / 'paper_rig.yaml'),
+                          '--scenario', 'paper', '--duration', '0.3', '--json', str(out)],
+                         cwd=tmp_path, env=run_env, capture_output=True, text=True, timeout=120,
+                         stdin=subprocess.DEVNULL)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(out.read_text())['scenario'] == 'paper'
+
+    # An installed node starts (its own domain, localhost only) and stops cleanly on SIGINT.
+    node_env = dict(run_env, ROS_DOMAIN_ID=str(160 + os.getpid() % 40), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.Popen([str(prefix / 'lib' / PKG / 'rbf_observer')], cwd=tmp_path, env=node_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    try:
+        time.sleep(3.0)
+        assert proc.poll() is None, proc.stdout.read().decode(errors='replace')
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

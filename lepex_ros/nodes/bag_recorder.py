@@ -37,6 +37,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from ..ros.bag import BagError, BagSummary, BagWriter
+from ..ros.node_utils import OK, WARN, DiagnosticsPublisher
 
 NODE_NAME = "bag_recorder"
 DEFAULT_TOPICS = [
@@ -165,6 +166,8 @@ class BagRecorder(Node):
         self._resolve_from_graph()
         self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._resolve_from_graph)
         self._tick_timer = self.create_timer(TICK_PERIOD_S, self.bag.tick)
+        self._last_counts: dict[str, int] = {}
+        self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
         self.get_logger().info(
             f"recording {len(topics)} topic(s) to {self.bag.path}: {', '.join(topics)}")
 
@@ -238,6 +241,18 @@ class BagRecorder(Node):
             if topic in self._waiting_qos:
                 self._update_qos(topic)
         self.bag.write(topic, self._now().nanoseconds, data)
+
+    def _diagnostics(self):
+        """1 Hz: bag path, per-topic counts and rates, topics still waiting for a type."""
+        counts = self.bag.counts
+        rates = {f"rate_{t}": counts.get(t, 0) - self._last_counts.get(t, 0) for t in counts}
+        self._last_counts = dict(counts)
+        values = {"bag": str(self.bag.path), "messages": self.bag.message_count,
+                  **{f"count_{t}": c for t, c in counts.items()}, **rates,
+                  "waiting_topics": ",".join(self.waiting_topics)}
+        if self.waiting_topics:
+            return WARN, f"recording; waiting for {len(self.waiting_topics)} topic(s)", values
+        return OK, "recording", values
 
     # ----------------------------------------------------------------- closing
 

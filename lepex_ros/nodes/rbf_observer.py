@@ -46,6 +46,8 @@ class RbfObserverNode(Node):
         self._pub = self.create_publisher(JointState, ESTIMATE_TOPIC, LOOP_QOS)
         self._sub = self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement, LOOP_QOS)
         self._window_rejected = 0
+        self._last_ns = None
+        self.repeated = 0
         self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
 
     # ------------------------------------------------------------ parameters
@@ -55,6 +57,7 @@ class RbfObserverNode(Node):
 
     def _build(self) -> None:
         cfg = self.params.config
+        self._last_ns = None
         self.period_s = cfg.loop.sample_period_s
         self.estimator = Estimator(self.scenario.model_params(cfg.plant), cfg, self.scenario.initial_force_N)
         self.rebuilds += 1
@@ -63,6 +66,13 @@ class RbfObserverNode(Node):
     def _on_measurement(self, msg: JointState) -> None:
         t0 = time.perf_counter()
         ns, sample, time_s = stamp_sample(msg.header.stamp, self.period_s)
+        if self._last_ns is not None and ns <= self._last_ns:
+            # a lockstep resend (same stamp) is answered again without integrating the sample twice;
+            # an older stamp is dropped
+            self.repeated += 1
+            if ns == self._last_ns:
+                self._pub.publish(self._msg)
+            return
         try:
             m = parse_measurement(msg, sample, time_s, self._meas)
         except BadMessage as exc:
@@ -70,6 +80,7 @@ class RbfObserverNode(Node):
             self.last_rejection = str(exc)
             return
         self._pub.publish(fill_estimate(self._msg, self.estimator.update(m), ns))
+        self._last_ns = ns
         self.answered += 1
         self.timing.add(time.perf_counter() - t0)
 
@@ -82,6 +93,7 @@ class RbfObserverNode(Node):
             "scenario": self.scenario.name,
             "answered": self.answered,
             "rejected": self.rejected,
+            "repeated_or_old_stamps": self.repeated,
             "last_rejection": self.last_rejection,
             "last_sample": est.sample,
             "force_hat_N": f"{est.force_N:.6g}",

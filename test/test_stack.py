@@ -1,0 +1,110 @@
+"""The whole node stack over real ROS 2 topics, started the way `lepex run` starts it.
+
+Each test uses its own ROS_DOMAIN_ID with localhost-only discovery and stops every process it
+started by PID (StackProcesses.stop: SIGINT, wait, SIGKILL).
+"""
+import json
+import os
+import time
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+from rosbags.rosbag2 import Reader
+
+from lepex_ros.analysis.bagdata import load_run
+from lepex_ros.cli import main
+from lepex_ros.core.params import load_config
+from lepex_ros.core.scenarios import get_scenario
+from lepex_ros.core.sim import run_closed_loop
+from lepex_ros.launch_spec import RECORDED_TOPICS, stack_spec
+from lepex_ros.run import StackProcesses, ros_env
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _domain(offset: int) -> int:
+    return 110 + (os.getpid() + offset) % 50
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory, repo_root):
+    out = tmp_path_factory.mktemp("lockstep")
+    argv = ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper",
+            "--duration", "1.5", "--mode", "lockstep", "--record", str(out / "bag"), "--json", str(out / "m.json"),
+            "--domain-id", str(_domain(0))]
+    assert main(argv) == 0
+    return out
+
+
+def test_lockstep_run_equals_lepex_sim(lockstep_run, repo_root):
+    run = json.loads((lockstep_run / "m.json").read_text())
+    sim = run_closed_loop(load_config(repo_root / "config" / "paper_rig.yaml"), get_scenario("paper"),
+                          "adaptive", duration_s=1.5).metrics
+    assert run["error_source"] == "sim_truth"
+    for key in ("max_abs_error_N", "rms_error_N", "max_abs_error_all_N", "observer_rms_error_FL_N"):
+        assert abs(run[key] - sim[key]) <= 1e-6, key
+    assert abs(run["peak_abs_u_V"] - sim["peak_abs_u_V"]) <= 1e-9
+    assert run["mode"] == "lockstep" and run["late_command_ratio"] == 0.0
+    assert run["sample_to_command_latency_ms"]["n"] == 1501
+    assert all(code == 0 for code in run["exit_codes"].values()), run["exit_codes"]
+
+
+def test_recorded_bag_opens_with_rosbags_and_mcap(lockstep_run):
+    bag = lockstep_run / "bag"
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["storage_identifier"] == "mcap"
+    with Reader(bag) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    for topic, typ in RECORDED_TOPICS.items():
+        assert types[topic] == typ
+    for topic in ("/lepex/measurement", "/lepex/sim_truth", "/lepex/estimate", "/lepex/reference", "/lepex/valve_command"):
+        assert counts[topic] == 1501, (topic, counts[topic])
+    assert counts["/diagnostics"] >= 1
+    mcap_file = next(bag.glob("*.mcap"))
+    with open(mcap_file, "rb") as f:
+        reader = make_reader(f)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        assert header.profile == "ros2"
+        assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+        assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+        assert {c.topic for c in summary.channels.values()} == set(RECORDED_TOPICS)
+
+
+def test_bag_alone_reproduces_the_run(lockstep_run):
+    run = load_run(lockstep_run / "bag")
+    assert run.mode == "lockstep" and run.complete
+    d = run.as_dict()
+    np.testing.assert_allclose(d["t_s"][:3], [0.0, 1e-3, 2e-3], atol=1e-12)
+    assert np.all(np.isfinite(d["u_cmd_V"])) and np.all(np.abs(d["u_applied_V"]) <= 10.0)
+
+
+def test_killing_the_controller_sends_the_valve_safe(tmp_path, repo_root):
+    """Realtime stack; SIGKILL the controller: every sample later than the watchdog timeout + one
+    sample after the last command's arrival (+ 20 ms of scheduling slack for Python processes on a
+    loaded 2-core machine) holds the valve at 0 V."""
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    spec = stack_spec(cfg, scenario="paper", mode="realtime", duration_s=0.0, record_dir=tmp_path / "bag",
+                      command_timeout_s=0.005)
+    procs = StackProcesses(spec, ros_env(_domain(7)), tmp_path / "logs")
+    try:
+        procs.start(spec.write_params_file(tmp_path / "params.yaml"))
+        time.sleep(6.0)   # start-up (discovery, lifecycle) and some realtime samples
+        assert not procs.dead(), procs.dead()
+        procs.procs["force_controller"].kill()
+        procs.procs["force_controller"].wait()
+        time.sleep(1.0)
+    finally:
+        procs.stop()
+    run = load_run(tmp_path / "bag", mode="realtime")
+    d = run.as_dict()
+    cmd_log = run.command_log_ns[run.command_log_ns != np.iinfo(np.int64).min]
+    assert cmd_log.size > 0, "no command was recorded before the kill"
+    last_cmd_ns = int(cmd_log.max())
+    limit_ns = last_cmd_ns + int((0.005 + 1e-3 + 0.020) * 1e9)
+    after = run.samples > limit_ns
+    assert after.sum() > 100, "too few samples recorded after the kill to judge"
+    assert np.all(d["u_applied_V"][after] == 0.0)
