@@ -561,12 +561,11 @@ def test_autostart_and_duration(start_driver, harness):
 @pytest.mark.parametrize("scenario", ["paper", "robust"])
 def test_realtime_split_advance_equals_simdriver_advance(cfg, scenario):
     """The realtime tick's integrate-then-commit is SimDriver.advance, bit for bit."""
-    from lepex_ros.nodes.hydraulic_driver import _commit, _integrate
     a, b = SimDriver(cfg, get_scenario(scenario)), SimDriver(cfg, get_scenario(scenario))
     for k, u in enumerate([1.0, -3.0, 12.0, math.nan, -15.0, 0.5] * 10):
         ma, mb = vars(a.sample()).copy(), vars(b.sample()).copy()
         assert ma == mb or all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(ma.values(), mb.values())), k
         a.advance(u)
-        _integrate(b)
-        _commit(b, u)
+        b.integrate()
+        b.commit(u)
     assert a.k == b.k and a.u_now_V == b.u_now_V and a.plant.x == b.plant.x

@@ -98,10 +98,27 @@ class SimDriver:
 
     def advance(self, u_cmd_V: float) -> None:
         """Integrate [t_k, t_k+1) with the committed voltage; commit ``u_cmd_V`` (computed at t_k)."""
+        self.integrate()
+        self.commit(u_cmd_V)
+
+    def integrate(self) -> None:
+        """First half of :meth:`advance` (a realtime driver runs it while the controller computes)."""
         self.plant.step(self.u_now_V, self.T, self.substeps)
+
+    def commit(self, u_cmd_V: float) -> None:
+        """Second half of :meth:`advance`: commit the command computed at t_k and move to k+1.
+
+        Saturated at the valve limit; a non-finite command becomes 0 V (the safe state).
+        """
         self.pending.append(min(max(u_cmd_V, -self.u_limit_V), self.u_limit_V) if math.isfinite(u_cmd_V) else 0.0)
         self.u_now_V = self.pending.popleft()
         self.k += 1
+
+    def force_valve(self, u_V: float) -> None:
+        """Put ``u_V`` on the valve now and flush the commands in flight (0 V: the safe state)."""
+        self.u_now_V = u_V
+        for i in range(len(self.pending)):
+            self.pending[i] = u_V
 
 
 class _ModelAccel:

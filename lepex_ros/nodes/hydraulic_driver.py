@@ -223,34 +223,6 @@ class PeriodStats:
         return mean * 1e-9, std * 1e-9, self.max * 1e-9
 
 
-def _integrate(sim: SimDriver) -> None:
-    """First half of ``SimDriver.advance``: integrate [t_k, t_k+1) with the voltage held.
-
-    realtime splits ``advance(u)`` so that a tick is commit + sample + publish and the integration
-    runs right after the publish, while the controller computes (it does not depend on the next
-    command); ``_integrate`` then ``_commit(u)`` is ``advance(u)`` operation for operation (a test
-    checks it). These two belong in SimDriver (``integrate()`` / ``commit(u)``).
-    """
-    sim.plant.step(sim.u_now_V, sim.T, sim.substeps)
-
-
-def _commit(sim: SimDriver, u_V: float) -> None:
-    """Second half of ``SimDriver.advance``: commit the command computed at t_k, move to k+1."""
-    sim.pending.append(min(max(u_V, -sim.u_limit_V), sim.u_limit_V) if math.isfinite(u_V) else 0.0)
-    sim.u_now_V = sim.pending.popleft()
-    sim.k += 1
-
-
-def _force_valve(sim: SimDriver, u_V: float) -> None:
-    """Put ``u_V`` on the valve now and flush the commands in flight (the safe state for 0 V).
-
-    (Reaches into SimDriver; a ``SimDriver.force_valve(u)`` method would be the clean home.)
-    """
-    sim.u_now_V = u_V
-    for i in range(len(sim.pending)):
-        sim.pending[i] = u_V
-
-
 # ----------------------------------------------------------------------------- the node
 class HydraulicDriver(LifecycleNode):
     """The lifecycle driver node (see the module docstring for the behaviour)."""
@@ -485,7 +457,7 @@ class HydraulicDriver(LifecycleNode):
         with self._lock:
             self._sampling = False
             if self._sim is not None:
-                _force_valve(self._sim, 0.0)
+                self._sim.force_valve(0.0)
             self._u_committed = 0.0
         t = self._thread
         if t is not None and t is not threading.current_thread():
@@ -515,7 +487,7 @@ class HydraulicDriver(LifecycleNode):
         self._sampling = False
         sim = self._sim
         if sim is not None:
-            _force_valve(sim, 0.0)
+            sim.force_valve(0.0)
 
     def autostart(self) -> bool:
         """Configure and activate (the ``autostart`` parameter); False (logged) if either fails."""
@@ -552,7 +524,7 @@ class HydraulicDriver(LifecycleNode):
         if self._n_samples and sim.k + 1 >= self._n_samples:
             self._finished = True
             self._sampling = False
-            _force_valve(sim, 0.0)
+            sim.force_valve(0.0)
             self._u_committed = 0.0
             self.get_logger().info(f"duration reached after {sim.k + 1} samples: sampling stopped, valve 0 V")
 
@@ -587,12 +559,12 @@ class HydraulicDriver(LifecycleNode):
                     if self._ahead:
                         # the first tick of a re-activation has no sample to answer: it commits the held (safe) voltage
                         u = self._realtime_voltage(now) if self._prev_stamp_ns is not None else self._u_committed
-                        _commit(sim, u)
+                        sim.commit(u)
                         self._u_committed = u
                         self._ahead = False
                     self._publish_sample(stamp, now)
                     if self._sampling:
-                        _integrate(sim)
+                        sim.integrate()
                         self._ahead = True
                 deadline += T
         except Exception as exc:  # noqa: BLE001 - report, go safe, stop
@@ -601,7 +573,7 @@ class HydraulicDriver(LifecycleNode):
             with self._lock:
                 self._sampling = False
                 if self._sim is not None:
-                    _force_valve(self._sim, 0.0)
+                    self._sim.force_valve(0.0)
 
     def _realtime_voltage(self, now_ns: int) -> float:
         """The voltage to commit at this tick (caller holds the lock)."""
