@@ -12,15 +12,8 @@ import yaml
 
 from .core.params import Config, dump_config
 from .core.references import Reference, format_reference_spec
+from .interfaces import RECORDED_TOPICS
 
-RECORDED_TOPICS = {
-    "/lepex/measurement": "sensor_msgs/msg/JointState",
-    "/lepex/sim_truth": "sensor_msgs/msg/JointState",
-    "/lepex/estimate": "sensor_msgs/msg/JointState",
-    "/lepex/reference": "trajectory_msgs/msg/JointTrajectory",
-    "/lepex/valve_command": "sensor_msgs/msg/JointState",
-    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-}
 
 
 @dataclass(frozen=True)

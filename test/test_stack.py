@@ -60,8 +60,13 @@ def test_recorded_bag_opens_with_rosbags_and_mcap(lockstep_run):
         counts = {c.topic: c.msgcount for c in reader.connections}
     for topic, typ in RECORDED_TOPICS.items():
         assert types[topic] == typ
+    # one message per sample; a lockstep re-send of an unanswered sample (driver, after 1 s on a
+    # loaded machine) repeats a stamp, so count distinct stamps
     for topic in ("/lepex/measurement", "/lepex/sim_truth", "/lepex/estimate", "/lepex/reference", "/lepex/valve_command"):
-        assert counts[topic] == 1501, (topic, counts[topic])
+        assert counts[topic] >= 1501, (topic, counts[topic])
+    run = load_run(bag)
+    assert len(run.samples) == 1501
+    assert all(run.has_estimate) and all(run.has_reference) and all(run.has_command)
     assert counts["/diagnostics"] >= 1
     mcap_file = next(bag.glob("*.mcap"))
     with open(mcap_file, "rb") as f:

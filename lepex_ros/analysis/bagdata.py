@@ -82,30 +82,17 @@ __all__ = [
     "scan_mcap",
 ]
 
-MEASUREMENT_TOPIC = "/lepex/measurement"
-TRUTH_TOPIC = "/lepex/sim_truth"
-ESTIMATE_TOPIC = "/lepex/estimate"
-REFERENCE_TOPIC = "/lepex/reference"
-COMMAND_TOPIC = "/lepex/valve_command"
+# The contract of docs/ros_interfaces.md, shared with the nodes (lepex_ros.interfaces is ROS-free).
+from ..interfaces import COMMAND_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, REFERENCE_TOPIC  # noqa: E402
+from ..interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, JOINT_STATE, JOINT_TRAJECTORY,  # noqa: E402,F401
+                          MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES)
+from ..interfaces import LOOP_TOPIC_TYPES as CONTRACT_TYPES  # noqa: E402
+from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC  # noqa: E402
 
-JOINT_STATE = "sensor_msgs/msg/JointState"
-JOINT_TRAJECTORY = "trajectory_msgs/msg/JointTrajectory"
-CONTRACT_TYPES = {
-    MEASUREMENT_TOPIC: JOINT_STATE,
-    TRUTH_TOPIC: JOINT_STATE,
-    ESTIMATE_TOPIC: JOINT_STATE,
-    REFERENCE_TOPIC: JOINT_TRAJECTORY,
-    COMMAND_TOPIC: JOINT_STATE,
-}
 REQUIRED_TOPICS = (MEASUREMENT_TOPIC, ESTIMATE_TOPIC, REFERENCE_TOPIC, COMMAND_TOPIC)
 
-# The layouts of docs/ros_interfaces.md (lepex_ros.ros.conversions holds the same lists but imports
-# the rclpy message classes).
-MEASUREMENT_NAMES = ["ankle", "cylinder", "load_force", "pressure_A", "pressure_B", "valve"]
-TRUTH_NAMES = ["load_force", "spool"]
-ESTIMATE_NAMES = ["load_force", "spool"]
-COMMAND_NAMES = ["valve"]
-REFERENCE_JOINTS = ["load_force"]
+
+REFERENCE_JOINTS = [REFERENCE_JOINT]
 
 WALL_CLOCK_MIN_NS = 10**17           # stamps from here on are epoch (wall clock) ns, not sim time
 MISSING_NS = np.iinfo(np.int64).min  # the *_log_ns value of a sample without that message

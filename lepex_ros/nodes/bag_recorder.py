@@ -37,17 +37,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from ..ros.bag import BagError, BagSummary, BagWriter
+from ..interfaces import RECORDED_TOPICS
 from ..ros.node_utils import OK, WARN, DiagnosticsPublisher
 
 NODE_NAME = "bag_recorder"
-DEFAULT_TOPICS = [
-    "/lepex/measurement",
-    "/lepex/sim_truth",
-    "/lepex/estimate",
-    "/lepex/reference",
-    "/lepex/valve_command",
-    "/diagnostics",
-]
+DEFAULT_TOPICS = list(RECORDED_TOPICS)
 SUBSCRIPTION_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=100,
     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)

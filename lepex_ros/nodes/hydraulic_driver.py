@@ -120,11 +120,8 @@ from lepex_ros.ros import conversions as conv
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "hydraulic_driver"
-MEASUREMENT_TOPIC = "/lepex/measurement"
-TRUTH_TOPIC = "/lepex/sim_truth"
-COMMAND_TOPIC = "/lepex/valve_command"
-CLOCK_TOPIC = "/clock"
-DIAGNOSTICS_TOPIC = "/diagnostics"
+from ..interfaces import CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, MEASUREMENT_TOPIC  # noqa: E402
+from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC  # noqa: E402
 
 BACKENDS = ("sim", "daq")
 MODES = ("lockstep", "realtime")

@@ -14,12 +14,9 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..core.loop import Estimate, Measurement
 
+from ..interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES
+
 NAN = float("nan")
-MEASUREMENT_NAMES = ["ankle", "cylinder", "load_force", "pressure_A", "pressure_B", "valve"]
-ESTIMATE_NAMES = ["load_force", "spool"]
-TRUTH_NAMES = ["load_force", "spool"]
-COMMAND_NAMES = ["valve"]
-REFERENCE_JOINT = "load_force"
 
 
 class BadMessage(ValueError):

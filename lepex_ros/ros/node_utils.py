@@ -39,13 +39,8 @@ __all__ = [
 ]
 
 # ------------------------------------------------------------------ topics and QoS (the contract)
-MEASUREMENT_TOPIC = "/lepex/measurement"
-SIM_TRUTH_TOPIC = "/lepex/sim_truth"
-ESTIMATE_TOPIC = "/lepex/estimate"
-REFERENCE_TOPIC = "/lepex/reference"
-COMMAND_TOPIC = "/lepex/valve_command"
-CLOCK_TOPIC = "/clock"
-DIAGNOSTICS_TOPIC = "/diagnostics"
+from ..interfaces import (CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, ESTIMATE_TOPIC,  # noqa: F401 (re-exported)
+                          MEASUREMENT_TOPIC, REFERENCE_TOPIC, SIM_TRUTH_TOPIC)
 
 
 def _reliable(depth: int) -> QoSProfile:
