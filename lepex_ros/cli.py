@@ -201,6 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_run)
     params = sub.add_parser("params", help="print the parameter schema (Markdown)")
     params.set_defaults(func=cmd_params)
+    __import__("lepex_ros.replay", fromlist=["register"]).register(sub)   # lepex replay (rclpy imported lazily)
+    __import__("lepex_ros.analysis.commands", fromlist=["register"]).register(sub)   # lepex analyze, lepex export
     return parser
 
 

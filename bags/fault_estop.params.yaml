@@ -1,0 +1,105 @@
+/**:
+  ros__parameters:
+    plant:
+      bulk_modulus_Pa: 1517000000.0
+      density_kg_m3: 830.4
+      supply_pressure_Pa: 5500000.0
+      area_A_m2: 0.000325
+      area_B_m2: 0.00021
+      flow_gain_m3_per_s_A: 0.0182
+      valve_gain_A_per_V: 0.00154
+      valve_time_constant_s: 0.0035
+      flow_pressure_coeff_m3_per_s_Pa: 2.0e-11
+      leakage_m3_per_s_Pa: 2.0e-14
+      viscous_friction_N_s_per_m: 10000.0
+      coulomb_friction_N: 4.0
+      coulomb_smoothing_m_per_s: 0.001
+      mass_kg: 40.0
+      mass_center_m: 0.1
+      gravity_m_s2: 9.81
+      initial_volume_m3: 2.0e-05
+      dead_length_m: 0.23
+      stroke_m: 0.1016
+      neutral_length_m: 0.28
+      moment_arm_m: 0.05
+      valve_voltage_limit_V: 10.0
+      joint_angle_limit_rad: 0.6
+    observer:
+      neurons: 16
+      learning_rate: 45.0
+      damping: 1.5
+      weight_init_max: 0.3
+      seed: 1
+      pole_fast_rad_s: 12000.0
+      pole_slow_rad_s: 4000.0
+      disturbance_pole_rad_s: 4000.0
+      disturbance_order: 1
+      nn_output_scale: 0.001
+      force_range_N: 400.0
+    controller:
+      neurons: 256
+      adaptation_gain: 100.0
+      sigma: 0.02
+      weight_init_max: 0.0
+      nn_enabled: true
+      seed: 2
+      K1: 585.0
+      K2: 24.0
+      feedback_pole_fast_rad_s: 4000.0
+      feedback_pole_slow_rad_s: 600.0
+      feedforward: flat
+      residual_filter_rad_s: 1500.0
+      spool_range_A: 0.0154
+      alpha_range_N_s: 8000.0
+    pid:
+      tuning: simc
+      closed_loop_time_constant_s: 0.0
+      kp_V_per_N: 0.0025
+      ti_s: 0.0035
+      td_s: 0.0
+      feedforward: true
+    loop:
+      sample_period_s: 0.001
+      delay_samples: 1
+      plant_substeps: 20
+      eval_start_s: 1.0
+    sensors:
+      pressure_noise_std_Pa: 0.0
+      pressure_range_Pa: 21000000.0
+      adc_bits: 0
+      seed: 7
+bag_recorder:
+  ros__parameters:
+    output_dir: /work/main/bags/fault_estop
+    topics:
+    - /lepex/measurement
+    - /lepex/sim_truth
+    - /lepex/estimate
+    - /lepex/reference
+    - /lepex/valve_command
+    - /diagnostics
+    topic_types:
+    - /lepex/measurement:sensor_msgs/msg/JointState
+    - /lepex/sim_truth:sensor_msgs/msg/JointState
+    - /lepex/estimate:sensor_msgs/msg/JointState
+    - /lepex/reference:trajectory_msgs/msg/JointTrajectory
+    - /lepex/valve_command:sensor_msgs/msg/JointState
+    - /diagnostics:diagnostic_msgs/msg/DiagnosticArray
+rbf_observer:
+  ros__parameters:
+    scenario: paper
+force_reference:
+  ros__parameters:
+    reference: sine:amplitude_N=200,frequency_hz=1.5,phase_rad=0,offset_N=0
+force_controller:
+  ros__parameters:
+    scenario: paper
+    controller_kind: adaptive
+hydraulic_driver:
+  ros__parameters:
+    backend: sim
+    scenario: paper
+    mode: lockstep
+    duration_s: 2.5
+    command_timeout_s: 0.005
+    autostart: true

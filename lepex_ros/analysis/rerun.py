@@ -1,0 +1,377 @@
+"""Re-run the observer or the controller offline on a recorded run (what-if tuning without the rig).
+
+ROS-free: no rclpy import. The cores are the ones the nodes run (:class:`~lepex_ros.core.loop.Estimator`,
+:class:`~lepex_ros.core.loop.ForceLoop`), fed sample by sample, in stamp order, with exactly what the
+nodes were fed, rebuilt from the bag the way ``lepex_ros.ros.conversions`` parses the messages:
+
+* a :class:`~lepex_ros.core.loop.Measurement` from the recorded ``/lepex/measurement`` fields
+  (angle, x_c, F_L, p_A, p_B, **the held valve voltage u over [t_k, t_k+1)**, phi', x_c'), with
+  ``time_s`` = stamp seconds and ``sample`` = round(time_s / T) (``stamp_sample`` of the nodes).
+  A sample whose measurement has a non-finite value is skipped, as ``parse_measurement`` rejects it;
+* which samples (``feed``): ``"answered"`` (default) the samples the recorded node answered, i.e.
+  that have a recorded estimate (observer) or command (controller): a node integrates exactly the
+  samples it answers, and in realtime it does not answer them all (a node that falls behind loses
+  measurements from its keep-last-10 queue; the controller skips incomplete samples). Measured on
+  ``bags/paper_realtime``: feeding every recorded measurement diverges at the first sample the
+  observer missed (x_v_hat 8e-6 A off), feeding the answered ones reproduces it bit for bit. The price:
+  a sample the node answered but whose answer the recorder lost is skipped too. ``"all"``: every
+  recorded sample with valid inputs (in lockstep, where every sample is answered, the two agree);
+* observer: :meth:`Estimator.update` on each fed measurement. The first one re-initialises it (as
+  at node start), so a bag whose recorder missed the first samples, or a run whose parameters were
+  changed while it ran (the nodes rebuild their cores then), is not reproduced from the start;
+* controller: :meth:`ForceLoop.compute` on each fed sample that has a measurement, an estimate and a
+  reference (the node answers only complete samples), with the **recorded** estimate (``parse_estimate``:
+  position and velocity finite, a non-finite ``effort[1]`` read as 0) and the recorded reference.
+  It is an open-loop re-run: the recorded plant never saw the new commands, so from the first
+  differing command on, the controller is fed measurements it would not have seen in closed loop.
+
+The model is ``get_scenario(scenario).model_params(cfg.plant)``, the observer's initial state
+``scenario.initial_force_N``, as in the nodes. With the parameters, scenario and controller kind the
+run was recorded with, the re-run reproduces the recorded estimates / commands (bit for bit on a
+lockstep bag of ``lepex run``).
+
+Reported (:class:`RerunResult`): the re-run's outputs per sample, the per-sample differences
+re-run - recorded (max |.|, rms, where) on the samples both have, and the re-run's own metrics
+next to the recorded ones: for the observer the estimation errors against ``/lepex/sim_truth``
+(when recorded) and the estimate-minus-measured-force residual; for the controller the command
+effort (peak, rms, saturation) -- tracking cannot be re-measured open loop.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..core.loop import Estimate, Estimator, ForceLoop, Measurement
+from ..core.metrics import observer_metrics
+from ..core.params import Config
+from ..core.scenarios import Scenario, get_scenario
+from .bagdata import RunData
+
+__all__ = ["COMPONENTS", "FEEDS", "OBSERVER_FIELDS", "RerunResult", "diff_stats", "rerun", "rerun_controller",
+           "rerun_observer"]
+
+COMPONENTS = ("observer", "controller")
+FEEDS = ("answered", "all")
+OBSERVER_FIELDS = ("force_hat_N", "spool_hat_A", "residual_force_N_s", "residual_spool_A_s", "innovation_N",
+                   "residual_force_accel_N_s2")
+MEASUREMENT_FIELDS = ("joint_angle_rad", "cylinder_position_m", "force_meas_N", "pressure_A_Pa",
+                      "pressure_B_Pa", "u_applied_V", "joint_velocity_rad_s", "cylinder_velocity_m_s")
+REPRODUCTION_RTOL = 1e-9   # |re-run - recorded| <= RTOL * max|recorded| counts as reproduced
+
+Progress = Callable[[int], None]
+
+
+@dataclass
+class RerunResult:
+    """What a re-run computed and how it differs from the recording.
+
+    ``fields``: the re-run's outputs per sample on the run's grid (NaN where it computed nothing):
+    the six estimate fields of :data:`OBSERVER_FIELDS` (observer) or ``u_cmd_V`` (controller).
+    ``computed``: bool per sample. ``diff``: ``re-run - recorded`` per compared field (NaN where
+    either is missing). ``summary``: the JSON-ready report (see :func:`rerun`)."""
+
+    component: str
+    run: RunData
+    fields: dict[str, np.ndarray]
+    computed: np.ndarray
+    diff: dict[str, np.ndarray]
+    summary: dict = field(default_factory=dict)
+
+    @property
+    def reproduced(self) -> bool:
+        return bool(self.summary.get("reproduced"))
+
+
+# --------------------------------------------------------------------------- helpers
+
+def _scenario(scenario: str | Scenario) -> Scenario:
+    return scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
+
+
+def _float(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def diff_stats(t_s: np.ndarray, rerun_values: np.ndarray, recorded: np.ndarray) -> dict:
+    """``{max_abs, rms, n, t_max_s, first_t_s, peak_abs_recorded, tolerance, reproduced}`` of
+    ``rerun - recorded`` over the samples where both are finite (``first_t_s``: the first sample
+    whose difference exceeds ``tolerance`` = :data:`REPRODUCTION_RTOL` x max|recorded|)."""
+    ok = np.isfinite(rerun_values) & np.isfinite(recorded)
+    n = int(ok.sum())
+    if n == 0:
+        return {"max_abs": None, "rms": None, "n": 0, "t_max_s": None, "first_t_s": None,
+                "peak_abs_recorded": None, "tolerance": None, "reproduced": None}
+    d = rerun_values[ok] - recorded[ok]
+    ad = np.abs(d)
+    k = int(np.argmax(ad))
+    peak = float(np.max(np.abs(recorded[ok])))
+    tol = REPRODUCTION_RTOL * peak
+    above = np.flatnonzero(ad > tol)
+    t = t_s[ok]
+    return {
+        "max_abs": float(ad[k]),
+        "rms": float(np.sqrt(np.mean(d * d))),
+        "n": n,
+        "t_max_s": float(t[k]),
+        "first_t_s": float(t[above[0]]) if above.size else None,
+        "peak_abs_recorded": peak,
+        "tolerance": tol,
+        "reproduced": bool(above.size == 0),
+    }
+
+
+def _eval_start(run: RunData, eval_start_s: float) -> float:
+    # as run_metrics / lepex sim: a run not longer than the evaluation start is evaluated whole
+    return float(eval_start_s) if float(run.t_s[-1]) > eval_start_s else 0.0
+
+
+def _measurement_rows(run: RunData, T: float):
+    """Per sample: (valid, sample index, time s, the eight measurement values) as Python floats."""
+    cols = [run.fields[name].tolist() for name in MEASUREMENT_FIELDS]
+    stamps = run.samples.tolist()
+    valid = np.all(np.isfinite(np.column_stack([run.fields[n] for n in MEASUREMENT_FIELDS])), axis=1).tolist()
+    for k, ns in enumerate(stamps):
+        time_s = ns / 1e9
+        yield valid[k], round(time_s / T), time_s, [c[k] for c in cols]
+
+
+def _fill(m: Measurement, sample: int, time_s: float, v: list[float]) -> Measurement:
+    m.sample, m.time_s = sample, time_s
+    (m.joint_angle_rad, m.cylinder_position_m, m.force_N, m.pressure_A_Pa, m.pressure_B_Pa,
+     m.valve_command_V, m.joint_velocity_rad_s, m.cylinder_velocity_m_s) = v
+    return m
+
+
+# --------------------------------------------------------------------------- observer
+
+def _feed_mask(run: RunData, feed: str, answered: np.ndarray) -> np.ndarray:
+    if feed == "answered":
+        return answered.copy()
+    if feed == "all":
+        return np.ones(len(run), dtype=bool)
+    raise ValueError(f"feed must be one of {', '.join(FEEDS)}, not {feed!r}")
+
+
+def rerun_observer(run: RunData, cfg: Config, scenario: str | Scenario = "paper", *, feed: str = "answered",
+                   eval_start_s: float | None = None, progress: Progress | None = None) -> RerunResult:
+    """Run the observer core on the recorded measurements (see the module docstring)."""
+    fed = _feed_mask(run, feed, run.has_estimate).tolist()
+    sc = _scenario(scenario)
+    T = cfg.loop.sample_period_s
+    N = len(run)
+    est = Estimator(sc.model_params(cfg.plant), cfg, sc.initial_force_N)
+    out = np.full((N, len(OBSERVER_FIELDS)), np.nan)
+    computed = np.zeros(N, dtype=bool)
+    m = Measurement()
+    for k, (valid, sample, time_s, values) in enumerate(_measurement_rows(run, T)):
+        if valid and fed[k]:
+            e = est.update(_fill(m, sample, time_s, values))
+            out[k] = (e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
+                      e.residual_force_accel_N_s2)
+            computed[k] = True
+        if progress is not None and (k + 1) % 1000 == 0:
+            progress(1000)
+    if progress is not None and N % 1000:
+        progress(N % 1000)
+    fields = {name: out[:, j] for j, name in enumerate(OBSERVER_FIELDS)}
+    t = run.t_s
+    diff, stats = {}, {}
+    for name in OBSERVER_FIELDS:
+        rec = run.fields[name]
+        diff[name] = np.where(computed & run.has_estimate, fields[name] - rec, np.nan)
+        stats[name] = diff_stats(t, np.where(run.has_estimate, fields[name], np.nan), rec)
+    res = RerunResult("observer", run, fields, computed, diff)
+
+    ev = _eval_start(run, cfg.loop.eval_start_s if eval_start_s is None else eval_start_s)
+
+    def own(fh, xh) -> dict:
+        out: dict = {}
+        force_meas = run.force_meas_N
+        ok = np.isfinite(fh) & np.isfinite(force_meas) & (t >= ev)
+        r = fh[ok] - force_meas[ok]
+        out["estimate_minus_measured_rms_N"] = float(np.sqrt(np.mean(r * r))) if r.size else None
+        out["estimate_minus_measured_max_abs_N"] = float(np.max(np.abs(r))) if r.size else None
+        if run.has_truth:
+            ft, xt = run.force_true_N, run.spool_true_A
+            okt = np.isfinite(fh) & np.isfinite(xh) & np.isfinite(ft) & np.isfinite(xt)
+            if okt.any() and (t[okt] >= ev).any():
+                out.update(observer_metrics(t[okt], ft[okt], fh[okt], xt[okt], xh[okt], eval_start_s=ev))
+        else:
+            out.update(observer_rms_error_FL_N=None, observer_rms_error_xv_A=None,
+                       observer_max_abs_error_FL_N=None)
+        return out
+
+    res.summary = {
+        "rerun": "observer",
+        "scenario": sc.name,
+        "feed": feed,
+        "n_samples": N,
+        "n_rerun": int(computed.sum()),
+        "n_not_fed": int(N - sum(fed)),
+        "n_rejected_measurements": int(sum(fed) - computed.sum()),
+        "n_compared": stats["force_hat_N"]["n"],
+        "max_abs_diff_force_N": stats["force_hat_N"]["max_abs"],
+        "rms_diff_force_N": stats["force_hat_N"]["rms"],
+        "max_abs_diff_spool_A": stats["spool_hat_A"]["max_abs"],
+        "rms_diff_spool_A": stats["spool_hat_A"]["rms"],
+        "reproduced": bool(stats["force_hat_N"]["reproduced"] and stats["spool_hat_A"]["reproduced"]),
+        "difference": stats,
+        "eval_start_s": ev,
+        "rerun_metrics": own(fields["force_hat_N"], fields["spool_hat_A"]),
+        "recorded_metrics": own(run.force_hat_N, run.spool_hat_A),
+        "notes": _notes(run, T, "/lepex/estimate", run.has_estimate),
+    }
+    return res
+
+
+# --------------------------------------------------------------------------- controller
+
+def rerun_controller(run: RunData, cfg: Config, scenario: str | Scenario = "paper", kind: str = "adaptive", *,
+                     feed: str = "answered", eval_start_s: float | None = None,
+                     progress: Progress | None = None) -> RerunResult:
+    """Run the controller core on the recorded measurement + estimate + reference (open loop)."""
+    fed_mask = _feed_mask(run, feed, run.has_command)
+    sc = _scenario(scenario)
+    T = cfg.loop.sample_period_s
+    N = len(run)
+    loop = ForceLoop(kind, sc.model_params(cfg.plant), cfg)
+    f = run.fields
+    est_ok = (run.has_estimate & np.isfinite(f["force_hat_N"]) & np.isfinite(f["spool_hat_A"])
+              & np.isfinite(f["residual_force_N_s"]) & np.isfinite(f["residual_spool_A_s"]))
+    ref_ok = run.has_reference & np.isfinite(f["ref_N"]) & np.isfinite(f["ref_rate_N_s"]) & np.isfinite(f["ref_accel_N_s2"])
+    est_cols = [f[n].tolist() for n in ("force_hat_N", "spool_hat_A", "residual_force_N_s", "residual_spool_A_s",
+                                        "innovation_N", "residual_force_accel_N_s2")]
+    ref_cols = [f[n].tolist() for n in ("ref_N", "ref_rate_N_s", "ref_accel_N_s2")]
+    usable = (est_ok & ref_ok & fed_mask).tolist()
+    u = np.full(N, np.nan)
+    computed = np.zeros(N, dtype=bool)
+    m, e = Measurement(), Estimate()
+    for k, (valid, sample, time_s, values) in enumerate(_measurement_rows(run, T)):
+        if valid and usable[k]:
+            e.sample, e.time_s = sample, time_s
+            (e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
+             accel) = (c[k] for c in est_cols)
+            e.residual_force_accel_N_s2 = accel if math.isfinite(accel) else 0.0
+            u[k] = loop.compute(_fill(m, sample, time_s, values), e, tuple(c[k] for c in ref_cols))
+            computed[k] = True
+        if progress is not None and (k + 1) % 1000 == 0:
+            progress(1000)
+    if progress is not None and N % 1000:
+        progress(N % 1000)
+    t = run.t_s
+    rec = f["u_cmd_V"]
+    stats = {"u_cmd_V": diff_stats(t, np.where(run.has_command, u, np.nan), rec)}
+    res = RerunResult("controller", run, {"u_cmd_V": u}, computed,
+                      {"u_cmd_V": np.where(computed & run.has_command, u - rec, np.nan)})
+    limit = cfg.plant.valve_voltage_limit_V
+    ev = _eval_start(run, cfg.loop.eval_start_s if eval_start_s is None else eval_start_s)
+
+    def effort(values: np.ndarray) -> dict:
+        ok = np.isfinite(values)
+        if not ok.any():
+            return {"peak_abs_u_V": None, "rms_u_V": None, "peak_abs_u_eval_V": None, "saturation_fraction": None,
+                    "saturation_time_s": None, "n": 0}
+        v = values[ok]
+        sat = np.abs(v) >= limit * (1.0 - 1e-9)
+        w = values[ok & (t >= ev)]
+        return {"peak_abs_u_V": float(np.max(np.abs(v))), "rms_u_V": float(np.sqrt(np.mean(v * v))),
+                "peak_abs_u_eval_V": float(np.max(np.abs(w))) if w.size else None,
+                "saturation_fraction": float(np.mean(sat)), "saturation_time_s": float(sat.sum() * T),
+                "n": int(v.size)}
+
+    st = stats["u_cmd_V"]
+    res.summary = {
+        "rerun": "controller",
+        "scenario": sc.name,
+        "controller": kind,
+        "feed": feed,
+        "n_samples": N,
+        "n_rerun": int(computed.sum()),
+        "n_not_fed": int(N - fed_mask.sum()),
+        "n_fed_without_inputs": int((fed_mask & ~(est_ok & ref_ok)).sum()),
+        "n_compared": st["n"],
+        "max_abs_diff_u_V": st["max_abs"],
+        "rms_diff_u_V": st["rms"],
+        "reproduced": bool(st["reproduced"]),
+        "difference": stats,
+        "eval_start_s": ev,
+        "u_limit_V": float(limit),
+        "rerun_metrics": effort(u),
+        "recorded_metrics": effort(np.where(run.has_command, rec, np.nan)),
+        "notes": _notes(run, T, "/lepex/valve_command", run.has_command) + [
+            "open-loop re-run: the recorded plant never received the re-run's commands; after the first "
+            "differing command the controller sees measurements it would not have seen in closed loop, so "
+            "tracking cannot be re-measured, only the command effort"],
+    }
+    return res
+
+
+def _notes(run: RunData, T: float, topic: str, answered: np.ndarray) -> list[str]:
+    notes = []
+    extra = int(run.topic_counts.get(topic, 0) - answered.sum())
+    if extra > 0:
+        notes.append(f"{extra} recorded {topic} message(s) answer no recorded measurement or repeat a stamp: "
+                     "the node saw samples the recorder did not record, which the re-run cannot feed")
+    if len(run) >= 2:
+        gaps = int(np.sum(np.diff(run.samples) > 1.5 * T * 1e9))
+        if gaps:
+            notes.append(f"{gaps} gap(s) longer than 1.5 T between recorded samples: if the nodes saw samples "
+                         "the recorder missed, the re-run cannot reproduce them")
+    if not run.complete:
+        notes.append("the bag was cut: the re-run covers the recorded part only")
+    if run.stamp_clock == "sim" and run.samples[0] != 0:
+        notes.append("the recording does not start at sample 0: the re-run starts from there, the nodes "
+                     "started earlier")
+    return notes
+
+
+def rerun(run: RunData, component: str, cfg: Config, scenario: str | Scenario = "paper", *,
+          kind: str = "adaptive", feed: str = "answered", eval_start_s: float | None = None,
+          progress: Progress | None = None) -> RerunResult:
+    """:func:`rerun_observer` or :func:`rerun_controller` by name (``"observer"`` / ``"controller"``)."""
+    if component == "observer":
+        return rerun_observer(run, cfg, scenario, feed=feed, eval_start_s=eval_start_s, progress=progress)
+    if component == "controller":
+        return rerun_controller(run, cfg, scenario, kind, feed=feed, eval_start_s=eval_start_s, progress=progress)
+    raise ValueError(f"unknown component {component!r}; allowed: {', '.join(COMPONENTS)}")
+
+
+def plot_rerun(result: RerunResult, out_dir, *, title: str = "") -> list:
+    """``rerun_observer.png`` (F_L_hat and x_v_hat, recorded vs re-run, and their differences) or
+    ``rerun_controller.png`` (u recorded vs re-run, and the difference)."""
+    from pathlib import Path
+
+    from ..plots import _pyplot
+
+    plt = _pyplot()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    run, t = result.run, result.run.t_s
+    prefix = f"{title}: " if title else ""
+    if result.component == "observer":
+        rows = [("force_hat_N", r"$\hat F_L$ [N]"), ("spool_hat_A", r"$\hat x_v$ [A]")]
+    else:
+        rows = [("u_cmd_V", "command $u$ [V]")]
+    fig, axes = plt.subplots(2 * len(rows), 1, figsize=(8, 2.6 * 2 * len(rows)), sharex=True, squeeze=False)
+    for i, (name, label) in enumerate(rows):
+        ax = axes[2 * i, 0]
+        ax.plot(t, run.fields[name], color="tab:blue", lw=1.0, label="recorded")
+        ax.plot(t, result.fields[name], "--", color="tab:orange", lw=1.0, label="re-run")
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.4)
+        ax.legend(fontsize=8, loc="upper right")
+        ax = axes[2 * i + 1, 0]
+        ax.plot(t, result.diff[name], color="tab:red", lw=1.0)
+        ax.set_ylabel(f"difference {label.split(' [')[0]}\n[{label.split('[')[-1]}")
+        ax.grid(True, alpha=0.4)
+    axes[0, 0].set_title(f"{prefix}{result.component} re-run vs recorded")
+    axes[-1, 0].set_xlabel("time $t$ [s]")
+    fig.tight_layout()
+    path = out / f"rerun_{result.component}.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return [path]
