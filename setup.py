@@ -15,6 +15,7 @@ CONSOLE_SCRIPTS = [
     'force_controller = lepex_ros.nodes.force_controller:main',
     'force_reference = lepex_ros.nodes.force_reference:main',
     'bag_recorder = lepex_ros.nodes.bag_recorder:main',
+    'lepex_stack = lepex_ros.nodes.composed:main',
 ]
 
 setup(

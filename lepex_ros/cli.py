@@ -88,7 +88,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     logs = record.parent / f"{record.name}_logs"
     logs.mkdir(parents=True, exist_ok=True)
     spec = stack_spec(cfg, scenario=scenario.name, controller=args.controller, mode=args.mode, duration_s=duration,
-                      record_dir=record, reference=reference, backend=args.backend)
+                      record_dir=record, reference=reference, backend=args.backend, composed=args.composed)
     params = spec.write_params_file(logs / "params.yaml")
     env = ros_env(args.domain_id, localhost_only=not args.network_discovery)
     timeout = args.timeout or (60.0 + duration * (40.0 if args.mode == "lockstep" else 2.0))
@@ -96,10 +96,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"lepex run: {len(spec.nodes)} nodes, ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, mode={args.mode}, "
           f"{duration:g} s, bag {record}, logs {logs}")
     wall0 = time.monotonic()
-    others = [n.name for n in spec.nodes if n.name != "hydraulic_driver"]
+    loop_proc = "lepex_stack" if args.composed else "hydraulic_driver"
+    others = [n.name for n in spec.nodes if n.name != loop_proc]
     try:
         with Monitor(env) as monitor:
             # everything but the driver first, and all of it connected, so no sample goes unrecorded
+            # (composed: the recorder; the driver then waits for its measurement readers itself)
             procs.start(params, others)
             monitor.wait_for_graph(spec.expected_graph(), procs, timeout_s=60.0)
             procs.start(params)
@@ -110,7 +112,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     run = load_run(record)
     m = run_metrics(run, eval_start_s=cfg.loop.eval_start_s if duration > cfg.loop.eval_start_s else 0.0,
                     u_limit_V=cfg.plant.valve_voltage_limit_V, sample_period_s=cfg.loop.sample_period_s)
-    m.update({"mode": args.mode, "controller": args.controller, "scenario": scenario.name, "duration_s": float(duration),
+    m.update({"mode": args.mode, "composed": bool(args.composed), "controller": args.controller, "scenario": scenario.name, "duration_s": float(duration),
               "wall_s": float(wall), "bag": str(record), "config": str(args.config), "exit_codes": procs.exit_codes,
               "driver_diagnostics": driver_status, "warnings": list(run.warnings)})
     print(_summary_rows("lepex run", m, RUN_SUMMARY_KEYS))
@@ -195,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--reference", help="override the reference: KIND:key=value,...")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter")
     run.add_argument("--backend", default="sim", choices=("sim", "daq"), help="driver backend")
+    run.add_argument("--composed", action="store_true",
+                     help="run driver, observer, reference and controller in one process (lepex_stack)")
     run.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random)")
     run.add_argument("--network-discovery", action="store_true", help="allow discovery beyond localhost")
     run.add_argument("--timeout", type=float, default=None, help="give up after this many wall seconds")

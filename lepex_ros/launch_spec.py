@@ -27,8 +27,9 @@ class NodeSpec:
 
 @dataclass(frozen=True)
 class StackSpec:
-    nodes: tuple[NodeSpec, ...]
-    schema: dict          # nested schema parameters shared by every node
+    nodes: tuple[NodeSpec, ...]   # processes, in start order
+    schema: dict                  # nested schema parameters shared by every node
+    composed: tuple[NodeSpec, ...] = ()   # ROS nodes inside the lepex_stack process, if any
 
     def node(self, name: str) -> NodeSpec:
         return next(n for n in self.nodes if n.name == name)
@@ -36,6 +37,9 @@ class StackSpec:
     def expected_graph(self) -> dict[str, tuple[int, int]]:
         """(publishers, subscribers) each loop topic has once every node but the driver is up."""
         recorder = 1 if any(n.executable == "bag_recorder" for n in self.nodes) else 0
+        if self.composed:   # only the recorder is up before the lepex_stack process starts
+            return {t: (0, recorder) for t in ("/lepex/measurement", "/lepex/estimate", "/lepex/reference",
+                                               "/lepex/valve_command")}
         return {
             "/lepex/measurement": (0, 3 + recorder),       # observer, reference, controller
             "/lepex/estimate": (1, 1 + recorder),
@@ -46,7 +50,7 @@ class StackSpec:
     def params_document(self) -> dict:
         """The ROS parameter file as a dict (``/**`` plus one section per node)."""
         doc = {"/**": {"ros__parameters": self.schema}}
-        for n in self.nodes:
+        for n in (*self.nodes, *self.composed):
             if n.parameters:
                 doc[n.name] = {"ros__parameters": dict(n.parameters)}
         return doc
@@ -60,8 +64,12 @@ class StackSpec:
 def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode: str = "lockstep",
                duration_s: float = 10.0, record_dir: str | Path | None = None,
                reference: Reference | None = None, backend: str = "sim",
-               command_timeout_s: float = 0.005) -> StackSpec:
-    """Nodes and parameters of one run. Start order is the tuple order (the recorder first)."""
+               command_timeout_s: float = 0.005, composed: bool = False) -> StackSpec:
+    """Nodes and parameters of one run. Start order is the tuple order (the recorder first).
+
+    ``composed``: the four loop nodes run in one process (executable ``lepex_stack``, same node
+    names and parameter sections); the recorder stays a process of its own.
+    """
     nodes = []
     if record_dir is not None:
         nodes.append(NodeSpec("bag_recorder", "bag_recorder", {
@@ -76,6 +84,12 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
         NodeSpec("force_controller", "force_controller", {"scenario": scenario, "controller_kind": controller}),
         NodeSpec("hydraulic_driver", "hydraulic_driver", {
             "backend": backend, "scenario": scenario, "mode": mode, "duration_s": float(duration_s),
-            "command_timeout_s": float(command_timeout_s), "autostart": True}),
+            "command_timeout_s": float(command_timeout_s), "autostart": True,
+            "min_measurement_readers": 3 + (record_dir is not None)}),
     ]
+    if composed:
+        loop = [n for n in nodes if n.executable != "bag_recorder"]
+        merged = NodeSpec("lepex_stack", "lepex_stack", {})
+        nodes = [n for n in nodes if n.executable == "bag_recorder"] + [merged]
+        return StackSpec(tuple(nodes), dump_config(cfg), tuple(loop))
     return StackSpec(tuple(nodes), dump_config(cfg))

@@ -62,8 +62,7 @@ class StackProcesses:
             if node.name in self.procs or (names is not None and node.name not in names):
                 continue
             log = open(self.log_dir / f"{node.name}.log", "wb")
-            cmd = [str(executable_path(node.executable)), "--ros-args", "-r", f"__node:={node.name}",
-                   "--params-file", str(params_file)]
+            cmd = [str(executable_path(node.executable)), "--ros-args", "--params-file", str(params_file)]
             self.procs[node.name] = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
                                                      stdin=subprocess.DEVNULL)
             log.close()

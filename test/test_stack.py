@@ -113,3 +113,18 @@ def test_killing_the_controller_sends_the_valve_safe(tmp_path, repo_root):
     after = run.samples > limit_ns
     assert after.sum() > 100, "too few samples recorded after the kill to judge"
     assert np.all(d["u_applied_V"][after] == 0.0)
+
+
+def test_composed_lockstep_run_equals_lepex_sim(tmp_path, repo_root):
+    """`lepex run --composed`: the four loop nodes in one process compute the same run."""
+    argv = ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper",
+            "--duration", "1.0", "--mode", "lockstep", "--composed", "--record", str(tmp_path / "bag"),
+            "--json", str(tmp_path / "m.json"), "--domain-id", str(_domain(13))]
+    assert main(argv) == 0
+    run = json.loads((tmp_path / "m.json").read_text())
+    sim = run_closed_loop(load_config(repo_root / "config" / "paper_rig.yaml"), get_scenario("paper"),
+                          "adaptive", duration_s=1.0).metrics
+    for key in ("max_abs_error_N", "rms_error_N", "max_abs_error_all_N", "observer_rms_error_FL_N"):
+        assert abs(run[key] - sim[key]) <= 1e-6, key
+    assert run["composed"] is True and set(run["exit_codes"]) == {"bag_recorder", "lepex_stack"}
+    assert all(code == 0 for code in run["exit_codes"].values()), run["exit_codes"]

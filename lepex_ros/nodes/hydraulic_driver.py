@@ -240,6 +240,9 @@ class HydraulicDriver(LifecycleNode):
         self._declare("autostart", False, "configure and activate at start")
         self._declare("lockstep_resend_s", 1.0,
                       "lockstep: re-publish an unanswered sample after this long; 0: never [unit: s]")
+        self._declare("min_measurement_readers", 1,
+                      "lockstep: the first sample waits for this many matched measurement readers "
+                      "(lepex run: observer, reference, controller and recorder, so none misses sample 0)")
         self._declare("sampling_priority", 0,
                       "realtime: SCHED_FIFO priority of the sampling thread (1..99); 0: normal scheduling")
 
@@ -672,7 +675,8 @@ class HydraulicDriver(LifecycleNode):
 
     def _peers(self) -> bool:
         """A measurement reader and a command writer matched (DDS matches, not the graph cache)."""
-        return (self._pubs["measurement"].get_subscription_count() > 0
+        readers = max(1, int(self.get_parameter("min_measurement_readers").value))
+        return (self._pubs["measurement"].get_subscription_count() >= readers
                 and self._cmd_sub.get_publisher_count() > 0)
 
     def _lockstep_poll(self) -> None:
