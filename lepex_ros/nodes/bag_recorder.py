@@ -38,7 +38,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from ..ros.bag import BagError, BagSummary, BagWriter
 from ..interfaces import RECORDED_TOPICS
-from ..ros.node_utils import OK, WARN, DiagnosticsPublisher
+from ..ros.node_utils import OK, WARN, DiagnosticsPublisher, make_executor
 
 NODE_NAME = "bag_recorder"
 DEFAULT_TOPICS = list(RECORDED_TOPICS)
@@ -316,7 +316,7 @@ def main(args: list[str] | None = None) -> int:
         except (RecorderError, BagError) as exc:
             print(f"{NODE_NAME}: error: {exc}", file=sys.stderr)
             return 2
-        executor = SingleThreadedExecutor()
+        executor = make_executor()
         executor.add_node(node)
         try:
             while not stop and rclpy.ok():

@@ -7,16 +7,15 @@ The recorder stays its own process so a crash of the loop cannot take the bag wi
 """
 from __future__ import annotations
 
-import os
 import signal
 import sys
 import threading
 
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from ..core.params import ParameterError
+from ..ros.node_utils import make_executor
 from .force_controller import ForceControllerNode
 from .force_reference import ForceReferenceNode
 from .hydraulic_driver import GIL_SWITCH_INTERVAL_S, HydraulicDriver
@@ -37,14 +36,7 @@ def main(args=None) -> int:
             n.destroy_node()
         rclpy.try_shutdown()
         return 2
-    # EventsExecutor by default: measured 3.5x lower lockstep latency than SingleThreadedExecutor here
-    # (p50 0.51 vs 1.78 ms); it does not stop on signals by itself, hence the explicit loop below.
-    # LEPEX_EXECUTOR=single selects the SingleThreadedExecutor.
-    if os.environ.get("LEPEX_EXECUTOR", "events") == "events":
-        from rclpy.experimental import EventsExecutor
-        executor = EventsExecutor()
-    else:
-        executor = SingleThreadedExecutor()
+    executor = make_executor()
     for n in (*nodes, driver):
         executor.add_node(n)
     stop = threading.Event()

@@ -117,6 +117,7 @@ from std_srvs.srv import Trigger
 from lepex_ros.core.loop import SimDriver
 from lepex_ros.core.scenarios import SCENARIOS, get_scenario
 from lepex_ros.ros import conversions as conv
+from lepex_ros.ros.node_utils import make_executor
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "hydraulic_driver"
@@ -805,7 +806,7 @@ def main(args=None) -> int:
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = HydraulicDriver()
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     executor.add_node(node)
     stop = threading.Event()
 

@@ -13,7 +13,10 @@
 """
 from __future__ import annotations
 
+import os
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -25,6 +28,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from lepex_ros.core.params import ParameterError
 from lepex_ros.core.scenarios import SCENARIOS, Scenario, get_scenario
@@ -75,26 +79,42 @@ def stamp_sample(stamp: Time, period_s: float) -> tuple[int, int, float]:
 
 
 # ------------------------------------------------------------------ main loop
+def make_executor(context=None):
+    """The executor every lepex process spins: rclpy's EventsExecutor unless ``LEPEX_EXECUTOR=single``.
+
+    Measured here (docs/BENCHMARKS.md): lockstep sample-to-command latency p50 0.51 ms with it,
+    1.78 ms with the SingleThreadedExecutor. It does not stop on signals by itself, so every main
+    loop spins with a timeout and watches its own stop flag.
+    """
+    kw = {} if context is None else {"context": context}
+    if os.environ.get("LEPEX_EXECUTOR", "events") == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(**kw)
+    return SingleThreadedExecutor(**kw)
+
+
 def run_node(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """Run one node until SIGINT/SIGTERM; the body of every node's ``main()``.
 
-    ``rclpy.init(args)`` (``None``: ``sys.argv``, so ``--ros-args`` work), ``node_factory()``,
-    then spin on a :class:`SingleThreadedExecutor`. rclpy's own signal handlers (installed by
-    ``rclpy.init`` for SIGINT and SIGTERM) shut the context down, which ends the spin; the node
-    is destroyed and rclpy shut down in every case.
+    ``rclpy.init(args)`` (``None``: ``sys.argv``, so ``--ros-args`` work) without rclpy's signal
+    handlers, ``node_factory()``, then spin (:func:`make_executor`) with a 0.1 s timeout until a
+    signal sets the stop flag; the node is destroyed and rclpy shut down in every case.
 
     Returns the process exit code: 0 after a signal, 2 when the node refused its start-up
     parameters (the :class:`ParameterError` message is logged, no traceback).
     """
-    rclpy.init(args=args)
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda signum, frame: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     name = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "lepex_node"
     node = executor = None
     code = 0
     try:
         node = node_factory()
-        executor = SingleThreadedExecutor()
+        executor = make_executor()
         executor.add_node(node)
-        executor.spin()
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except ParameterError as exc:
         rclpy.logging.get_logger(name).fatal(f"refusing to start: {exc}")
         code = 2
@@ -106,6 +126,8 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None) ->
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for s, h in previous.items():
+            signal.signal(s, h)
     return code
 
 
