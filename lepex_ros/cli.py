@@ -11,6 +11,7 @@ import signal
 
 import yaml
 
+from .core.metrics import format_metric_rows
 from .core.params import ParameterError, SCHEMA, load_config, validate_value, yaml_load
 from .core.references import ReferenceSpecError, parse_reference_spec
 from .core.scenarios import SCENARIOS, get_scenario
@@ -141,16 +142,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _summary_rows(title: str, m: dict, keys) -> str:
-    rows = []
-    for k in keys:
-        v = m.get(k)
-        if isinstance(v, dict):
-            v = ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
-        elif isinstance(v, float):
-            v = f"{v:.6g}"
-        rows.append(f"  {k:<30} {v}")
     return "\n".join([f"{title}: scenario={m['scenario']} controller={m['controller']} duration={m['duration_s']:g} s"]
-                     + rows)
+                     + format_metric_rows(m, keys))
 
 
 def schema_markdown() -> str:

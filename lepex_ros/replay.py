@@ -48,7 +48,6 @@ Discovery
 from __future__ import annotations
 
 import argparse
-import importlib
 import itertools
 import math
 import signal
@@ -60,7 +59,9 @@ from pathlib import Path
 
 import yaml
 
-__all__ = ["BagSource", "ReplayError", "register", "cmd_replay", "message_class"]
+from .analysis.bagdata import has_footer
+
+__all__ = ["BagSource", "ReplayError", "register", "cmd_replay"]
 
 CLOCK_TOPIC = "/clock"
 QOS_DEPTH = 100
@@ -98,7 +99,7 @@ class BagSource:
             raise ReplayError(f"bag {bag} does not exist")
         meta = _metadata(bag) if bag.is_dir() else None
         files = _mcap_files(bag, meta)
-        if meta is not None and all(_has_footer(p) for p in files):
+        if meta is not None and all(has_footer(p) for p in files):
             try:
                 return cls._open_rosbags(bag, meta)
             except Exception as exc:   # noqa: BLE001 - fall back to the tolerant stream reader
@@ -207,22 +208,6 @@ def _mcap_files(bag: Path, meta: dict | None) -> list[Path]:
     return files
 
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-
-def _has_footer(path: Path) -> bool:
-    """The file ends with the MCAP magic (a complete file: summary and footer written)."""
-    try:
-        with open(path, "rb") as fh:
-            fh.seek(0, 2)
-            if fh.tell() < 2 * len(MCAP_MAGIC) + 37:
-                return False
-            fh.seek(-len(MCAP_MAGIC), 2)
-            return fh.read() == MCAP_MAGIC
-    except OSError:
-        return False
-
-
 def _qos_profiles(meta: dict) -> dict[str, list[dict]]:
     out: dict[str, list[dict]] = {}
     for entry in meta.get("topics_with_message_count") or []:
@@ -238,25 +223,6 @@ def _qos_profiles(meta: dict) -> dict[str, list[dict]]:
 
 
 # --------------------------------------------------------------------------- message classes
-
-def message_class(type_name: str):
-    """The installed Python class of ``pkg/msg/Type`` (``pkg/Type`` also accepted); raises
-    ImportError saying why when it is not installed."""
-    parts = type_name.split("/")
-    if len(parts) == 2:
-        parts = [parts[0], "msg", parts[1]]
-    if len(parts) != 3 or not all(parts):
-        raise ImportError(f"{type_name!r} is not a ROS message type name (pkg/msg/Type)")
-    pkg, ns, name = parts
-    try:
-        module = importlib.import_module(f"{pkg}.{ns}")
-    except Exception as exc:   # noqa: BLE001 - ImportError, or a broken package's own error
-        raise ImportError(f"cannot import {pkg}.{ns} ({type(exc).__name__}: {exc})") from None
-    cls = getattr(module, name, None)
-    if cls is None or not hasattr(cls, "_TYPE_SUPPORT"):
-        raise ImportError(f"{pkg}.{ns} has no message class {name}")
-    return cls
-
 
 # --------------------------------------------------------------------------- the command
 
@@ -322,9 +288,10 @@ def _select(src: BagSource, wanted: list[str] | None, clock: bool) -> tuple[list
             _warn(f"the bag's own {CLOCK_TOPIC} is not replayed (--clock publishes it)")
             continue
         try:
+            from .ros.node_utils import message_class   # rclpy: only when replaying
             classes[topic] = message_class(src.types[topic])
         except ImportError as exc:
-            _warn(f"skipping topic {topic}: message type {src.types[topic]} is not installed ({exc})")
+            _warn(f"skipping topic {topic}: {exc}")
     return [t for t in order if t in classes], classes
 
 

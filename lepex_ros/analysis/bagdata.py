@@ -344,7 +344,8 @@ def _opcode_name(opcode: int) -> str:
         return f"opcode 0x{opcode:02x}"
 
 
-def _has_footer(path: Path) -> bool:
+def has_footer(path: Path) -> bool:
+    """The MCAP file ends with its magic: summary and footer were written (a complete file)."""
     try:
         with open(path, "rb") as fh:
             fh.seek(0, 2)
@@ -422,7 +423,7 @@ def _read_bag(bag: Path, wanted: set[str]) -> _RawBag:
 
     messages: dict[str, tuple[list[int], list[bytes]]] = {t: ([], []) for t in wanted}
 
-    if meta is not None and bag.is_dir() and all(_has_footer(p) for p in files):
+    if meta is not None and bag.is_dir() and all(has_footer(p) for p in files):
         try:
             from rosbags.rosbag2 import Reader
             logs: dict[str, list[int]] = {t: [] for t in wanted}

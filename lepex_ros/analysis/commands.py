@@ -55,6 +55,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..core.metrics import format_metric_rows
 from ..core.params import Config, ParameterError, load_config
 from .bagdata import FIELD_DOC, BagDataError, RunData, load_run
 from .run_metrics import run_metrics
@@ -252,15 +253,7 @@ def format_table_csv(entries: list[dict]) -> str:
 def _summary(label: str, m: dict) -> str:
     head = (f"{PROG}: {label}: mode={m.get('mode')} scenario={m.get('scenario')} controller={m.get('controller')} "
             f"duration={m.get('duration_s', float('nan')):g} s, error from {m.get('error_source')}")
-    rows = [head]
-    for k in SUMMARY_KEYS:
-        v = m.get(k)
-        if isinstance(v, dict):
-            v = ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
-        elif isinstance(v, float):
-            v = f"{v:.6g}"
-        rows.append(f"  {k:<30} {v}")
-    return "\n".join(rows)
+    return "\n".join([head] + format_metric_rows(m, SUMMARY_KEYS))
 
 
 # --------------------------------------------------------------------------- figures

@@ -225,3 +225,16 @@ def period_stats(t_s, nominal_period_s, deadline_factor=1.5):
         "nominal_period_ms": nominal_ms,
         "n_periods": int(period_ms.size),
     }
+
+
+def format_metric_rows(m: dict, keys) -> list[str]:
+    """One aligned text row per key of a metrics dict (dicts inline, floats to 6 digits)."""
+    rows = []
+    for k in keys:
+        v = m.get(k)
+        if isinstance(v, dict):
+            v = ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
+        elif isinstance(v, float):
+            v = f"{v:.6g}"
+        rows.append(f"  {k:<30} {v}")
+    return rows

@@ -22,7 +22,6 @@ per-topic counts are printed at exit. Crash robustness (kill -9) is described in
 """
 from __future__ import annotations
 
-import importlib
 import signal
 import sys
 import time
@@ -39,6 +38,7 @@ from rclpy.signals import SignalHandlerOptions
 from ..ros.bag import BagError, BagSummary, BagWriter
 from ..interfaces import RECORDED_TOPICS
 from ..ros.node_utils import OK, WARN, DiagnosticsPublisher, make_executor
+from ..ros.node_utils import message_class as _message_class
 
 NODE_NAME = "bag_recorder"
 DEFAULT_TOPICS = list(RECORDED_TOPICS)
@@ -55,17 +55,11 @@ class RecorderError(RuntimeError):
 
 
 def message_class(type_name: str):
-    """'pkg/msg/Type' -> the generated Python class (only its type support is used)."""
-    parts = type_name.split("/")
-    if len(parts) == 2:
-        parts = [parts[0], "msg", parts[1]]
-    if len(parts) != 3 or not all(parts):
-        raise RecorderError(f"not a message type name: {type_name!r} (expected pkg/msg/Type)")
-    pkg, ns, name = parts
+    """'pkg/msg/Type' -> the generated Python class; RecorderError when it is not installed."""
     try:
-        return getattr(importlib.import_module(f"{pkg}.{ns}"), name)
-    except (ImportError, AttributeError) as exc:
-        raise RecorderError(f"message type {type_name} is not installed: {exc}") from exc
+        return _message_class(type_name)
+    except ImportError as exc:
+        raise RecorderError(str(exc)) from exc
 
 
 def qos_to_rosbag2(profile) -> dict:

@@ -799,43 +799,54 @@ class HydraulicDriver(LifecycleNode):
 
 
 # ----------------------------------------------------------------------------- entry point
-def main(args=None) -> int:
-    """Run the node until SIGINT/SIGTERM; the valve goes safe before anything is torn down."""
-    # The sampling thread shares the GIL with the executor: with CPython's default 5 ms switch
-    # interval a busy executor delays a tick by up to 5 ms; 0.1 ms bounds that wait.
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = HydraulicDriver()
+def spin_with_driver(driver: "HydraulicDriver", others=()) -> int:
+    """Spin ``driver`` (and ``others``, the composed loop) until SIGINT/SIGTERM; return the exit code.
+
+    The valve goes safe before anything is torn down: the signal handler only asks the driver to
+    stop (no lock taken in the handler), the loop ends within one 0.1 s spin, then make_safe,
+    the lifecycle shutdown transition, and the nodes are destroyed. Autostart failure exits 1.
+    """
     executor = make_executor()
-    executor.add_node(node)
+    for n in (*others, driver):
+        executor.add_node(n)
     stop = threading.Event()
 
     def on_signal(signum, frame):
-        node.request_stop()            # valve safe first, no lock taken in the handler
+        driver.request_stop()
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     rc = 0
     try:
-        if node.get_parameter("autostart").value and not node.autostart():
+        if driver.get_parameter("autostart").value and not driver.autostart():
             rc = 1
             stop.set()
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)   # returns at least every 0.1 s so a signal is seen
     finally:
-        node.make_safe()
-        node.get_logger().info("shutting down: valve 0 V")
-        if node.lifecycle_state in ("unconfigured", "inactive", "active"):
+        driver.make_safe()
+        driver.get_logger().info("shutting down: valve 0 V")
+        if driver.lifecycle_state in ("unconfigured", "inactive", "active"):
             try:
-                node.trigger_shutdown()
+                driver.trigger_shutdown()
             except Exception as exc:  # noqa: BLE001 - best effort; the valve is already safe
-                node.get_logger().warning(f"lifecycle shutdown transition failed: {exc!r}")
+                driver.get_logger().warning(f"lifecycle shutdown transition failed: {exc!r}")
         executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
+        for n in (*others, driver):
+            n.destroy_node()
         rclpy.try_shutdown()
         for s, h in previous.items():
             signal.signal(s, h)
     return rc
+
+
+def main(args=None) -> int:
+    """Run the node until SIGINT/SIGTERM (see :func:`spin_with_driver`)."""
+    # The sampling thread shares the GIL with the executor: with CPython's default 5 ms switch
+    # interval a busy executor delays a tick by up to 5 ms; 0.1 ms bounds that wait.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    return spin_with_driver(HydraulicDriver())
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@
 """
 from __future__ import annotations
 
+import importlib
 import os
 import signal
 import sys
@@ -79,6 +80,28 @@ def stamp_sample(stamp: Time, period_s: float) -> tuple[int, int, float]:
 
 
 # ------------------------------------------------------------------ main loop
+def message_class(type_name: str):
+    """The installed Python class of ``pkg/msg/Type`` (``pkg/Type`` also accepted).
+
+    Raises ImportError saying why when the name is malformed or the type is not installed.
+    """
+    parts = type_name.split("/")
+    if len(parts) == 2:
+        parts = [parts[0], "msg", parts[1]]
+    if len(parts) != 3 or not all(parts):
+        raise ImportError(f"{type_name!r} is not a ROS message type name (pkg/msg/Type)")
+    pkg, ns, name = parts
+    try:
+        module = importlib.import_module(f"{pkg}.{ns}")
+    except Exception as exc:   # noqa: BLE001 - ImportError, or a broken package's own error
+        raise ImportError(f"message type {type_name} is not installed: cannot import {pkg}.{ns} "
+                          f"({type(exc).__name__}: {exc})") from None
+    cls = getattr(module, name, None)
+    if cls is None or not hasattr(cls, "_TYPE_SUPPORT"):
+        raise ImportError(f"message type {type_name} is not installed: {pkg}.{ns} has no message class {name}")
+    return cls
+
+
 def make_executor(context=None):
     """The executor every lepex process spins: rclpy's EventsExecutor unless ``LEPEX_EXECUTOR=single``.
 
