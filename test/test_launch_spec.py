@@ -37,10 +37,10 @@ def test_launch_description_needs_launch(launch_module):
     assert launch_module.generate_launch_description() is not None
 
 
-def test_params_file_is_valid_for_rcl(tmp_path):
+def test_params_file_is_valid_for_rcl(tmp_path, repo_root):
     """Every value has the type the nodes declare (rcl refuses an int for a double)."""
     from lepex_ros.core.params import SCHEMA
-    spec = stack_spec(load_config("config/paper_rig.yaml"), scenario="paper")
+    spec = stack_spec(load_config(repo_root / "config" / "paper_rig.yaml"), scenario="paper")
     doc = yaml.safe_load(spec.write_params_file(tmp_path / "p.yaml").read_text())
     for group, body in doc["/**"]["ros__parameters"].items():
         for key, value in body.items():
