@@ -112,7 +112,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     wall = time.monotonic() - wall0
     run = load_run(record)
     m = run_metrics(run, eval_start_s=cfg.loop.eval_start_s if duration > cfg.loop.eval_start_s else 0.0,
-                    u_limit_V=cfg.plant.valve_voltage_limit_V, sample_period_s=cfg.loop.sample_period_s)
+                    u_limit_V=cfg.plant.valve_voltage_limit_V, sample_period_s=cfg.loop.sample_period_s,
+                    delay_samples=cfg.loop.delay_samples)
     m.update({"mode": args.mode, "composed": bool(args.composed), "controller": args.controller, "scenario": scenario.name, "duration_s": float(duration),
               "wall_s": float(wall), "bag": str(record), "config": str(args.config), "exit_codes": procs.exit_codes,
               "driver_diagnostics": driver_status, "warnings": list(run.warnings)})

@@ -167,7 +167,13 @@ def analysis_metrics(run: RunData, cfg: Config | None = None, *, eval_start_s: f
     T = cfg.loop.sample_period_s
     limit = cfg.plant.valve_voltage_limit_V
     ev = cfg.loop.eval_start_s if eval_start_s is None else float(eval_start_s)
-    m = run_metrics(run, eval_start_s=ev, u_limit_V=limit, sample_period_s=T)
+    delay = cfg.loop.delay_samples
+    if recorded is not None:   # the loop's computation delay decides when a command is late
+        try:
+            delay = recorded.config().loop.delay_samples
+        except (ParameterError, OSError):
+            pass
+    m = run_metrics(run, eval_start_s=ev, u_limit_V=limit, sample_period_s=T, delay_samples=delay)
 
     force = run.force_true_N if run.has_truth else run.force_meas_N
     u = run.u_applied_V

@@ -60,7 +60,7 @@ SIM_KEYS_NOT_FROM_BAG = (
 
 
 def run_metrics(run: RunData, *, eval_start_s: float = 1.0, u_limit_V: float = 10.0,
-                sample_period_s: float = 1e-3, deadline_factor: float = 1.5) -> dict:
+                sample_period_s: float = 1e-3, deadline_factor: float = 1.5, delay_samples: int = 1) -> dict:
     """Metrics of a recorded run (JSON-ready: floats, ints, None, str, lists, dicts).
 
     ``eval_start_s``, ``u_limit_V`` and ``sample_period_s`` play the roles of
@@ -125,17 +125,19 @@ def run_metrics(run: RunData, *, eval_start_s: float = 1.0, u_limit_V: float = 1
     n_missing = int((~has_cmd).sum())
     out["n_missing_commands"] = n_missing
     out["missing_command_ratio"] = float(n_missing / N)
-    if N >= 2:
-        answered = has_cmd[:-1]
-        late_log = ~answered | (cmd_log[:-1] > meas_log[1:])
-        late_stamp = ~answered | (cmd_log[:-1] > run.samples[1:])
+    d = max(1, int(delay_samples))   # the command answering sample k is due at sample k+d
+    if N > d:
+        answered = has_cmd[:-d]
+        late_log = ~answered | (cmd_log[:-d] > meas_log[d:])
+        late_stamp = ~answered | (cmd_log[:-d] > run.samples[d:])
         late = late_stamp if run.mode == "realtime" else ~answered
         out["late_command_ratio"] = float(np.mean(late))
         out["n_late_commands"] = int(late.sum())
         out["late_command_ratio_log"] = float(np.mean(late_log))
     else:
         out.update(late_command_ratio=None, n_late_commands=0, late_command_ratio_log=None)
-    out["late_command_basis"] = ("command log time > next sample's stamp" if run.mode == "realtime"
+    due = "next sample's stamp" if d == 1 else f"the stamp of sample k+{d} (loop.delay_samples)"
+    out["late_command_basis"] = (f"command log time > {due}" if run.mode == "realtime"
                                  else "missing command (lockstep: sample k+1 waits for command k)")
 
     lat = run.latency_s

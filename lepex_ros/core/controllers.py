@@ -11,6 +11,7 @@ extrapolated by their Taylor series over the 1-2 samples ahead (error < 1e-4 N f
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -124,10 +125,13 @@ class AdaptiveBackstepping:
 
     name = "adaptive"
 
-    def __init__(self, model: PlantParams, cp: ControllerParams, period_s: float):
+    def __init__(self, model: PlantParams, cp: ControllerParams, period_s: float, delay_samples: int = 1):
         self.c = coefficients(model)
         self.cp = cp
         self.T = period_s
+        self.delay = int(delay_samples)
+        if self.delay > 1 and cp.feedforward == "exact":
+            raise ValueError("controller.feedforward 'exact' supports loop.delay_samples = 1 only; use 'flat'")
         self.u_limit_V = model.valve_voltage_limit_V
         self.lin = linear_step(self.c, period_s)
         if cp.feedback_pole_fast_rad_s > 0.0:
@@ -149,6 +153,7 @@ class AdaptiveBackstepping:
         self.nn.reset()
         self.z1_N = self.z2_N_s = 0.0
         self._xi = None      # reference spool at t_k, A
+        self._sent = deque(maxlen=max(self.delay - 1, 0) or None)  # voltages sent for [t_k+1, t_k+d)
         self._nf = None      # filtered residual of dF_L/dt, N/s
         self._u_ff = 0.0     # feedforward over [t_k, t_k+1), V
 
@@ -180,8 +185,26 @@ class AdaptiveBackstepping:
         if self._xi is None:  # start on the continuous (flat-output) reference state
             self._xi = (inp.ref_rate_N_s + c.n3 * r0 - d0_k) / c.n1
             self._u_ff = inp.u_applied_V
+            self._sent.extend([inp.u_applied_V] * (self.delay - 1))
         # 1. predicted state at t_k+1 under the committed voltage
         f1, x1 = lin.propagate(inp.force_hat_N, inp.spool_hat_A, inp.u_applied_V, d0_k, d1, nx)
+        if self.delay > 1:
+            # a longer computation delay: also run the voltages already sent for [t_k+1, t_k+d) through
+            # the model (x_c'' held at its predicted value) and design for t_k+d instead of t_k+1
+            for u_j in self._sent:
+                f1, x1 = lin.propagate(f1, x1, u_j, d0_1, d1_next, nx)
+                d0_1 -= c.n2 * T * acc1
+            h = self.delay * T
+            r1, dr1 = _ref_ahead(inp, h)
+            rm, drm = _ref_ahead(inp, h + 0.5 * T)
+            xi1 = (dr1 + c.n3 * r1 - d0_1) / c.n1
+            d0_m = d0_1 - c.n2 * 0.5 * T * acc1
+            xim = (drm + c.n3 * rm - d0_m) / c.n1
+            dxim = (inp.ref_accel_N_s2 + c.n3 * drm + c.n2 * acc1 - inp.nn_force_accel_N_s2) / c.n1
+            u_ff = (c.tau * (dxim - nx) + xim) / c.ks
+            self._xi, self._u_ff = xi1, u_ff
+            u = u_ff - self._kf * (f1 - r1) - self._kx * (x1 - xi1)
+            return u
         if self.cp.feedforward == "exact":
             # 2. reference state at t_k+1 and the feedforward that holds F = x_r at t_k+2
             _, w1 = lin.propagate(0.0, 0.0, 0.0, d0_k, d1, nx)
@@ -213,6 +236,8 @@ class AdaptiveBackstepping:
         zh2 = dfl0 - alpha0
         u = u_nom + self.nn.output(inp.spool_hat_A, alpha0)
         self.nn.adapt(zh1 * c.n3 / (c.n1 * c.ks))
+        if self.delay > 1:
+            self._sent.append(saturate(u, self.u_limit_V))
         self.z1_N, self.z2_N_s = zh1, zh2
         return saturate(u, self.u_limit_V)
 
@@ -297,10 +322,15 @@ class PidFeedforward:
         return sat
 
 
-def make_controller(kind: str, model: PlantParams, cp: ControllerParams, pp: PidParams, period_s: float):
-    """Controller by mode name: ``adaptive`` (default), ``literal`` or ``pid``."""
+def make_controller(kind: str, model: PlantParams, cp: ControllerParams, pp: PidParams, period_s: float,
+                    delay_samples: int = 1):
+    """Controller by mode name: ``adaptive`` (default), ``literal`` or ``pid``.
+
+    ``delay_samples``: the loop's computation delay; ``adaptive`` predicts over it (``literal`` and
+    ``pid`` ignore it, as printed / as tuned).
+    """
     if kind == "adaptive":
-        return AdaptiveBackstepping(model, cp, period_s)
+        return AdaptiveBackstepping(model, cp, period_s, delay_samples)
     if kind == "literal":
         return LiteralBackstepping(model, cp, period_s)
     if kind == "pid":

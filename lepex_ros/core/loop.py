@@ -167,7 +167,8 @@ class ForceLoop:
     """The controller node's core: one voltage per (measurement, estimate, reference) triple."""
 
     def __init__(self, kind: str, model: PlantParams, cfg: Config):
-        self.ctrl = make_controller(kind, model, cfg.controller, cfg.pid, cfg.loop.sample_period_s)
+        self.ctrl = make_controller(kind, model, cfg.controller, cfg.pid, cfg.loop.sample_period_s,
+                                    cfg.loop.delay_samples)
         self.accel = _ModelAccel(model)
         self.inp = ControlInput()
 

@@ -291,6 +291,8 @@ def check_constraints(cfg: Config) -> list[tuple[str, Any, str]]:
         bad.append(("plant.area_B_m2", p.area_B_m2, f"<= plant.area_A_m2 = {p.area_A_m2:g} (rod side is the annulus)"))
     if not c.K2 > 1.0:  # Theorem 2
         bad.append(("controller.K2", c.K2, "> 1 (Theorem 2)"))
+    if c.feedforward == "exact" and cfg.loop.delay_samples > 1:
+        bad.append(("controller.feedforward", c.feedforward, "'flat' when loop.delay_samples > 1"))
     if (c.feedback_pole_fast_rad_s == 0.0) != (c.feedback_pole_slow_rad_s == 0.0):
         bad.append(("controller.feedback_pole_slow_rad_s", c.feedback_pole_slow_rad_s,
                     "0 together with controller.feedback_pole_fast_rad_s (paper poles), or both > 0"))

@@ -93,6 +93,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import math
+from collections import deque
 import os
 import signal
 import sys
@@ -299,7 +300,9 @@ class HydraulicDriver(LifecycleNode):
     def _reset_counters(self) -> None:
         self._k_published: Optional[int] = None  # sim.k of the sample last published (for re-activation)
         self._prev_stamp_ns: Optional[int] = None  # stamp of the last published sample in this activation
-        self._cmd = None                 # newest valid command: (stamp_ns, u_V, arrival monotonic ns)
+        self._cmds: dict = {}            # realtime: valid commands by answered stamp: (u_V, arrival monotonic ns)
+        self._stamps = deque(maxlen=1)   # realtime: stamps of the last d published samples
+        self._delay = 1
         self._u_committed = 0.0
         self._cmd_fresh_ns = 0
         self._ahead = False              # realtime: the plant is integrated over the interval of the last sample
@@ -374,7 +377,11 @@ class HydraulicDriver(LifecycleNode):
         self._period_ns = int(round(T * 1e9))
         self._n_samples = int(round(p["duration_s"] / T)) + 1 if p["duration_s"] > 0 else 0
         with self._lock:
-            self._sim = SimDriver(cfg, get_scenario(self._scenario))
+            # realtime picks the command answering sample k-d itself (so it may arrive up to d samples
+            # late); lockstep commits through SimDriver's own d-sample queue, exactly as lepex sim
+            self._delay = cfg.loop.delay_samples
+            sim_cfg = cfg if self._mode == "lockstep" else cfg.replace(**{"loop.delay_samples": 1})
+            self._sim = SimDriver(sim_cfg, get_scenario(self._scenario))
             self._reset_counters()
             self._u_committed = self._sim.u_now_V
             self._fault = ""
@@ -416,7 +423,8 @@ class HydraulicDriver(LifecycleNode):
                     return _FAILURE
                 self._stats.restart()
                 self._prev_stamp_ns = None
-                self._cmd = None
+                self._cmds.clear()
+                self._stamps = deque(maxlen=self._delay)
                 self._cmd_fresh_ns = time.monotonic_ns()
                 self._wd_tripped = False
                 self._sampling = True
@@ -519,6 +527,8 @@ class HydraulicDriver(LifecycleNode):
         self._pubs["measurement"].publish(conv.fill_measurement(self._meas_msg, m, stamp_ns))
         self._pubs["truth"].publish(conv.fill_truth(self._truth_msg, m, stamp_ns))
         self._k_published = sim.k
+        if stamp_ns != self._prev_stamp_ns:
+            self._stamps.append(stamp_ns)
         self._prev_stamp_ns = stamp_ns
         self._last_publish_ns = now_ns
         self._stats.add(now_ns, count_misses=self._mode == "realtime")
@@ -578,11 +588,11 @@ class HydraulicDriver(LifecycleNode):
 
     def _realtime_voltage(self, now_ns: int) -> float:
         """The voltage to commit at this tick (caller holds the lock)."""
-        cmd = self._cmd
-        fresh = cmd is not None and cmd[0] == self._prev_stamp_ns
+        # the command for [t_k, t_k+1) answers sample k-d (d = loop.delay_samples)
+        cmd = self._cmds.pop(self._stamps[0], None) if len(self._stamps) == self._stamps.maxlen else None
+        fresh = cmd is not None
         if fresh:
-            self._cmd = None
-            self._cmd_fresh_ns = cmd[2]
+            self._cmd_fresh_ns = cmd[1]
             self._applied += 1
         else:
             self._late += 1
@@ -601,7 +611,7 @@ class HydraulicDriver(LifecycleNode):
                                    throttle_duration_sec=LOG_THROTTLE_S)
         if self._estop or self._wd_tripped or self._reject_streak > REJECT_LIMIT:
             return 0.0
-        return self._saturate(cmd[1]) if fresh else self._u_committed
+        return self._saturate(cmd[0]) if fresh else self._u_committed
 
     def _saturate(self, u: float) -> float:
         if abs(u) > self._limit_V:
@@ -641,7 +651,11 @@ class HydraulicDriver(LifecycleNode):
                     continue
                 stamp = conv.stamp_to_ns(msg.header.stamp)
                 received = info.get("received_timestamp", 0) or wall      # DDS arrival, system clock
-                self._cmd = (stamp, u, now_ns - max(0, wall - received))  # arrival on the monotonic clock
+                if self._stamps and stamp >= self._stamps[0]:   # older answers can never be applied
+                    self._cmds[stamp] = (u, now_ns - max(0, wall - received))  # arrival, monotonic clock
+                    if len(self._cmds) > 4 * self._delay + 4:
+                        for old in [k for k in self._cmds if k < self._stamps[0]]:
+                            del self._cmds[old]
                 latency = received - stamp                                # sample stamp -> command arrival
                 if 0 <= latency < 1_000_000_000:
                     self._cmd_lat_n += 1
