@@ -15,3 +15,17 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 def repo_root() -> Path:
     """Absolute path of the repository root (the directory holding package.xml)."""
     return REPO_ROOT
+
+
+@pytest.fixture(scope='session')
+def cfg(repo_root):
+    """The paper rig configuration (config/paper_rig.yaml), validated."""
+    from lepex_ros.core.params import load_config
+    return load_config(repo_root / 'config' / 'paper_rig.yaml')
+
+
+@pytest.fixture(scope='session')
+def c(cfg):
+    """Eq. (1) coefficients of the paper rig."""
+    from lepex_ros.core.model import coefficients
+    return coefficients(cfg.plant)

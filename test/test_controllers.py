@@ -17,19 +17,8 @@ from lepex_ros.core.controllers import (AdaptiveBackstepping, ControlInput, Lite
                                         state_feedback_gain)
 from lepex_ros.core.discrete import linear_step
 from lepex_ros.core.model import coefficients, holding_spool_A
-from lepex_ros.core.params import load_config
 
 T = 1e-3
-
-
-@pytest.fixture(scope="module")
-def cfg(repo_root):
-    return load_config(repo_root / "config" / "paper_rig.yaml")
-
-
-@pytest.fixture(scope="module")
-def c(cfg):
-    return coefficients(cfg.plant)
 
 
 def _controllers(cf):

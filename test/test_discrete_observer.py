@@ -16,20 +16,9 @@ from scipy.integrate import solve_ivp
 from lepex_ros.core.discrete import linear_step
 from lepex_ros.core.model import Geometry, coefficients, cylinder_acceleration, holding_spool_A
 from lepex_ros.core.observer import RbfObserver, continuous_gain, discrete_gain
-from lepex_ros.core.params import load_config
 from lepex_ros.core.plants import Eq1Plant
 
 T = 1e-3
-
-
-@pytest.fixture(scope="module")
-def cfg(repo_root):
-    return load_config(repo_root / "config" / "paper_rig.yaml")
-
-
-@pytest.fixture(scope="module")
-def c(cfg):
-    return coefficients(cfg.plant)
 
 
 # ----------------------------------------------------------------- exact discretisation

@@ -15,15 +15,9 @@ from scipy.optimize import brentq
 
 from lepex_ros.core.model import (Geometry, coefficients, cylinder_acceleration,
                                   holding_spool_A, joint_acceleration)
-from lepex_ros.core.params import load_config
 from lepex_ros.core.plants import Eq1Plant, TwoChamberPlant, make_plant
 
 T = 1e-3  # sample period of the paper, s
-
-
-@pytest.fixture(scope="module")
-def cfg(repo_root):
-    return load_config(repo_root / "config" / "paper_rig.yaml")
 
 
 @pytest.fixture(scope="module")
