@@ -16,7 +16,7 @@ from lepex_ros.core.controllers import (AdaptiveBackstepping, ControlInput, Lite
                                         PidFeedforward, _NnCompensator, make_controller,
                                         state_feedback_gain)
 from lepex_ros.core.discrete import linear_step
-from lepex_ros.core.model import coefficients, holding_spool_A
+from lepex_ros.core.model import holding_spool_A
 
 T = 1e-3
 
