@@ -103,3 +103,4 @@ hydraulic_driver:
     duration_s: 3.0
     command_timeout_s: 0.005
     autostart: true
+    min_measurement_readers: 4

@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 9166647436
+    nanoseconds: 7048752765
   starting_time:
-    nanoseconds_since_epoch: 1797125549223465447
-  message_count: 13694
+    nanoseconds_since_epoch: 1797129338266685272
+  message_count: 14855
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -28,7 +28,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-    message_count: 3001
+    message_count: 2965
   - topic_metadata:
       name: /lepex/sim_truth
       type: sensor_msgs/msg/JointState
@@ -50,7 +50,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-    message_count: 3001
+    message_count: 2965
   - topic_metadata:
       name: /lepex/estimate
       type: sensor_msgs/msg/JointState
@@ -72,7 +72,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-    message_count: 2834
+    message_count: 2968
   - topic_metadata:
       name: /lepex/reference
       type: trajectory_msgs/msg/JointTrajectory
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 2941
+    message_count: 2966
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -116,7 +116,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-    message_count: 1874
+    message_count: 2955
   - topic_metadata:
       name: /diagnostics
       type: diagnostic_msgs/msg/DiagnosticArray
@@ -168,7 +168,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 43
+    message_count: 36
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -176,9 +176,9 @@ rosbag2_bagfile_information:
   files:
   - path: paper_realtime_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797125549223465447
+      nanoseconds_since_epoch: 1797129338266685272
     duration:
-      nanoseconds: 9166647436
-    message_count: 13694
+      nanoseconds: 7048752765
+    message_count: 14855
   custom_data: {}
   ros_distro: jazzy

@@ -12,7 +12,7 @@ Parameters:
   ``a:b`` in a flow list): ``-p 'topic_types:=["/lepex/measurement:sensor_msgs/msg/JointState"]'``.
 
 Each subscription is ``raw=True`` (the CDR bytes from the middleware go straight into the bag, no
-deserialisation in the 1 kHz path), reliable, keep-last 100. A message is stored with its receive
+deserialisation in the 1 kHz path), reliable, keep-last 1000. A message is stored with its receive
 time on the node clock (rosbag2 semantics: log time = publish time = receive time; the node clock
 follows /clock when ``use_sim_time`` is set).
 
@@ -37,13 +37,13 @@ from rclpy.signals import SignalHandlerOptions
 
 from ..ros.bag import BagError, BagSummary, BagWriter
 from ..interfaces import RECORDED_TOPICS
-from ..ros.node_utils import OK, WARN, DiagnosticsPublisher, make_executor
+from ..ros.node_utils import OK, WARN, DiagnosticsPublisher
 from ..ros.node_utils import message_class as _message_class
 
 NODE_NAME = "bag_recorder"
 DEFAULT_TOPICS = list(RECORDED_TOPICS)
 SUBSCRIPTION_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=100,
+    history=HistoryPolicy.KEEP_LAST, depth=1000,   # why: bursts (lockstep, a busy executor) must not overflow
     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 DISCOVERY_PERIOD_S = 0.2     # graph polling for topics whose type or publishers are not known yet
 TICK_PERIOD_S = 0.25         # completes chunks older than 1 s when messages stop arriving
@@ -310,7 +310,10 @@ def main(args: list[str] | None = None) -> int:
         except (RecorderError, BagError) as exc:
             print(f"{NODE_NAME}: error: {exc}", file=sys.stderr)
             return 2
-        executor = make_executor()
+        # why not make_executor(): measured with rclpy 7.1.6's EventsExecutor, the recorder took only
+        # 182 of 3000 realtime measurements (the topic published back to back with sim_truth from the
+        # driver's sampling thread); a recording must not lose messages, so it keeps the SingleThreadedExecutor
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
             while not stop and rclpy.ok():

@@ -33,7 +33,7 @@ def main(args=None) -> int:
             n.destroy_node()
         rclpy.try_shutdown()
         return 2
-    return spin_with_driver(driver, nodes)
+    return spin_with_driver(driver, nodes, executor_kind="events")
 
 
 if __name__ == "__main__":

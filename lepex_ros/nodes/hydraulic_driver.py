@@ -813,14 +813,17 @@ class HydraulicDriver(LifecycleNode):
 
 
 # ----------------------------------------------------------------------------- entry point
-def spin_with_driver(driver: "HydraulicDriver", others=()) -> int:
+def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = "single") -> int:
     """Spin ``driver`` (and ``others``, the composed loop) until SIGINT/SIGTERM; return the exit code.
 
+    ``executor_kind``: the driver alone spins a SingleThreadedExecutor (its hot path is the sampling
+    thread; measured: with the EventsExecutor in the driver's process a separate recorder received
+    only ~200 of 3000 realtime measurements); the composed stack asks for ``"events"``.
     The valve goes safe before anything is torn down: the signal handler only asks the driver to
     stop (no lock taken in the handler), the loop ends within one 0.1 s spin, then make_safe,
     the lifecycle shutdown transition, and the nodes are destroyed. Autostart failure exits 1.
     """
-    executor = make_executor()
+    executor = make_executor(prefer=executor_kind)
     for n in (*others, driver):
         executor.add_node(n)
     stop = threading.Event()

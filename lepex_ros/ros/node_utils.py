@@ -102,7 +102,7 @@ def message_class(type_name: str):
     return cls
 
 
-def make_executor(context=None):
+def make_executor(context=None, prefer: str = "events"):
     """The executor every lepex process spins: rclpy's EventsExecutor unless ``LEPEX_EXECUTOR=single``.
 
     Measured here (docs/BENCHMARKS.md): lockstep sample-to-command latency p50 0.51 ms with it,
@@ -110,7 +110,7 @@ def make_executor(context=None):
     loop spins with a timeout and watches its own stop flag.
     """
     kw = {} if context is None else {"context": context}
-    if os.environ.get("LEPEX_EXECUTOR", "events") == "events":
+    if os.environ.get("LEPEX_EXECUTOR", prefer) == "events":
         from rclpy.experimental import EventsExecutor
         return EventsExecutor(**kw)
     return SingleThreadedExecutor(**kw)
