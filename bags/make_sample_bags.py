@@ -12,9 +12,8 @@ Run from anywhere; paths are relative to the repository root. For every bag NAME
 replacing earlier outputs of the same NAME (the other node logs are deleted once the run succeeded).
 
 ``paper_lockstep``, ``paper_realtime`` and ``step_lockstep`` are plain ``lepex run`` invocations (the exact
-command is printed). ``fault_estop`` cannot be one: it starts the stack the way ``lepex run`` does
-(``StackProcesses`` + ``launch_spec.stack_spec``, everything but the driver first, ``Monitor.wait_for_graph``,
-then the driver), calls ``/hydraulic_driver/estop`` (std_srvs/Trigger) from an rclpy client once the
+command is printed). ``fault_estop`` cannot be one: it runs the stack with ``lepex run``'s own sequence
+(``lepex_ros.run.run_stack``) and, through its ``during`` hook, calls ``/hydraulic_driver/estop`` (std_srvs/Trigger) from an rclpy client once the
 driver's ``/clock`` reaches 1.0 s of sim time, lets the run end at 2.5 s and computes the metrics from the
 bag exactly as ``lepex run`` does.
 
@@ -87,14 +86,14 @@ def make_fault(name: str, domain_id: int) -> None:
     from std_srvs.srv import Trigger
 
     from lepex_ros.analysis.bagdata import load_run
-    from lepex_ros.analysis.run_metrics import run_metrics
+    from lepex_ros.analysis.run_metrics import metrics_for_config
     from lepex_ros.cli import RUN_SUMMARY_KEYS, _summary_rows
     from lepex_ros.core.params import load_config
     from lepex_ros.core.scenarios import get_scenario
     from lepex_ros.launch_spec import stack_spec
     from lepex_ros.ros.conversions import stamp_to_ns
     from lepex_ros.ros.node_utils import CLOCK_QOS
-    from lepex_ros.run import Monitor, StackProcesses, ros_env
+    from lepex_ros.run import ros_env, run_stack
 
     cfg = load_config(REPO / CONFIG)
     scenario = get_scenario("paper")
@@ -106,52 +105,43 @@ def make_fault(name: str, domain_id: int) -> None:
     params = spec.write_params_file(logs / "params.yaml")
     env = ros_env(domain_id)
     timeout = 60.0 + FAULT_DURATION_S * 40.0
-    procs = StackProcesses(spec, env, logs)
     log(f"{name}: stack of {len(spec.nodes)} nodes (lepex run's start order), ROS_DOMAIN_ID={domain_id}, lockstep, "
         f"{FAULT_DURATION_S:g} s; e-stop (/hydraulic_driver/estop) called at sim time {FAULT_ESTOP_AT_S:g} s")
     fault: dict = {"service": "/hydraulic_driver/estop", "service_type": "std_srvs/srv/Trigger",
                    "requested_at_sim_s": FAULT_ESTOP_AT_S}
-    others = [n.name for n in spec.nodes if n.name != "hydraulic_driver"]
-    wall0 = time.monotonic()
-    try:
-        with Monitor(env) as monitor:
-            sim_ns = [-1]
+    sim_ns = [-1]
 
-            def on_clock(msg) -> None:
-                sim_ns[0] = stamp_to_ns(msg.clock)
+    def estop_at_sim_time(monitor, procs) -> None:
+        """Once sim time reaches FAULT_ESTOP_AT_S, call the driver's e-stop (from lepex run's monitor node)."""
+        def on_clock(msg) -> None:
+            sim_ns[0] = stamp_to_ns(msg.clock)
 
-            monitor.node.create_subscription(Clock, "/clock", on_clock, CLOCK_QOS)
-            client = monitor.node.create_client(Trigger, "/hydraulic_driver/estop")
+        monitor.node.create_subscription(Clock, "/clock", on_clock, CLOCK_QOS)
+        client = monitor.node.create_client(Trigger, "/hydraulic_driver/estop")
 
-            def spin_until(done, what: str) -> None:
-                deadline = time.monotonic() + timeout
-                while not done():
-                    if time.monotonic() > deadline:
-                        raise RuntimeError(f"{what} within {timeout:.0f} s")
-                    if dead := procs.dead():
-                        raise RuntimeError(f"node(s) exited early: {dead}")
-                    monitor.executor.spin_once(timeout_sec=0.01)
+        def spin_until(done, what: str) -> None:
+            deadline = time.monotonic() + timeout
+            while not done():
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"{what} within {timeout:.0f} s")
+                if dead := procs.dead():
+                    raise RuntimeError(f"node(s) exited early: {dead}")
+                monitor.executor.spin_once(timeout_sec=0.01)
 
-            procs.start(params, others)
-            monitor.wait_for_graph(spec.expected_graph(), procs, timeout_s=60.0)
-            procs.start(params)
-            spin_until(lambda: client.service_is_ready() and sim_ns[0] >= FAULT_ESTOP_AT_S * 1e9,
-                       "the driver's e-stop service and sim time 1 s")
-            fault["called_at_sim_s"] = sim_ns[0] / 1e9
-            future = client.call_async(Trigger.Request())
-            spin_until(future.done, "the e-stop service did not answer")
-            resp = future.result()
-            fault["answered_at_sim_s"] = sim_ns[0] / 1e9
-            fault["response"] = {"success": bool(resp.success), "message": resp.message}
-            log(f"{name}: e-stop called at sim {fault['called_at_sim_s']:.3f} s, answered at sim "
-                f"{fault['answered_at_sim_s']:.3f} s: success={resp.success} {resp.message!r}")
-            driver_status = monitor.wait_until_finished(procs, timeout)
-    finally:
-        procs.stop()
-    wall = time.monotonic() - wall0
+        spin_until(lambda: client.service_is_ready() and sim_ns[0] >= FAULT_ESTOP_AT_S * 1e9,
+                   "the driver's e-stop service and sim time 1 s")
+        fault["called_at_sim_s"] = sim_ns[0] / 1e9
+        future = client.call_async(Trigger.Request())
+        spin_until(future.done, "the e-stop service did not answer")
+        resp = future.result()
+        fault["answered_at_sim_s"] = sim_ns[0] / 1e9
+        fault["response"] = {"success": bool(resp.success), "message": resp.message}
+        log(f"{name}: e-stop called at sim {fault['called_at_sim_s']:.3f} s, answered at sim "
+            f"{fault['answered_at_sim_s']:.3f} s: success={resp.success} {resp.message!r}")
+
+    driver_status, wall, exit_codes = run_stack(spec, params, env, logs, timeout, during=estop_at_sim_time)
     run = load_run(record)
-    m = run_metrics(run, eval_start_s=cfg.loop.eval_start_s if FAULT_DURATION_S > cfg.loop.eval_start_s else 0.0,
-                    u_limit_V=cfg.plant.valve_voltage_limit_V, sample_period_s=cfg.loop.sample_period_s)
+    m = metrics_for_config(run, cfg, FAULT_DURATION_S)
     u = run.u_applied_V
     nonzero = np.flatnonzero(u != 0.0)
     safe_from = int(nonzero[-1]) + 1 if nonzero.size else 0     # u == 0 V on every sample from here on
@@ -160,12 +150,12 @@ def make_fault(name: str, domain_id: int) -> None:
     fault["samples_at_0V_after_estop"] = int(run.n - safe_from)
     m.update({"mode": "lockstep", "controller": "adaptive", "scenario": scenario.name,
               "duration_s": float(FAULT_DURATION_S), "wall_s": float(wall), "bag": str(record),
-              "config": CONFIG, "exit_codes": procs.exit_codes, "driver_diagnostics": driver_status,
+              "config": CONFIG, "exit_codes": exit_codes, "driver_diagnostics": driver_status,
               "warnings": list(run.warnings), "fault": fault})
     print(_summary_rows("fault run", m, RUN_SUMMARY_KEYS))
     log(f"{name}: valve at 0 V from sample {safe_from} (t = {fault['valve_0V_from_t_s']} s) to the end")
     (BAGS / f"{name}.metrics.json").write_text(json.dumps(m, indent=2, sort_keys=True, default=str) + "\n")
-    bad = {n: c for n, c in procs.exit_codes.items() if c not in (0, -2)}
+    bad = {n: c for n, c in exit_codes.items() if c not in (0, -2)}
     if bad:
         raise RuntimeError(f"nodes exited with {bad} (logs in {logs})")
     finish(name)

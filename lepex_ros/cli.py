@@ -72,12 +72,10 @@ RUN_SUMMARY_KEYS = SUMMARY_KEYS[:6] + ("deadline_miss_ratio", "late_command_rati
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Start every node as its own process, run, stop them cleanly, and measure from the bag."""
-    import time
-
     from .analysis.bagdata import load_run
-    from .analysis.run_metrics import run_metrics
+    from .analysis.run_metrics import metrics_for_config
     from .launch_spec import stack_spec
-    from .run import Monitor, StackProcesses, ros_env
+    from .run import ros_env, run_stack
 
     cfg = load_config(args.config, overrides=_parse_set(args.set))
     scenario = get_scenario(args.scenario)
@@ -93,29 +91,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     params = spec.write_params_file(logs / "params.yaml")
     env = ros_env(args.domain_id, localhost_only=not args.network_discovery)
     timeout = args.timeout or (60.0 + duration * (40.0 if args.mode == "lockstep" else 2.0))
-    procs = StackProcesses(spec, env, logs)
     print(f"lepex run: {len(spec.nodes)} nodes, ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, mode={args.mode}, "
           f"{duration:g} s, bag {record}, logs {logs}")
-    wall0 = time.monotonic()
-    loop_proc = "lepex_stack" if args.composed else "hydraulic_driver"
-    others = [n.name for n in spec.nodes if n.name != loop_proc]
-    try:
-        with Monitor(env) as monitor:
-            # everything but the driver first, and all of it connected, so no sample goes unrecorded
-            # (composed: the recorder; the driver then waits for its measurement readers itself)
-            procs.start(params, others)
-            monitor.wait_for_graph(spec.expected_graph(), procs, timeout_s=60.0)
-            procs.start(params)
-            driver_status = monitor.wait_until_finished(procs, timeout)
-    finally:
-        procs.stop()
-    wall = time.monotonic() - wall0
+    driver_status, wall, exit_codes = run_stack(spec, params, env, logs, timeout)
     run = load_run(record)
-    m = run_metrics(run, eval_start_s=cfg.loop.eval_start_s if duration > cfg.loop.eval_start_s else 0.0,
-                    u_limit_V=cfg.plant.valve_voltage_limit_V, sample_period_s=cfg.loop.sample_period_s,
-                    delay_samples=cfg.loop.delay_samples)
+    m = metrics_for_config(run, cfg, duration)
     m.update({"mode": args.mode, "composed": bool(args.composed), "controller": args.controller, "scenario": scenario.name, "duration_s": float(duration),
-              "wall_s": float(wall), "bag": str(record), "config": str(args.config), "exit_codes": procs.exit_codes,
+              "wall_s": float(wall), "bag": str(record), "config": str(args.config), "exit_codes": exit_codes,
               "driver_diagnostics": driver_status, "warnings": list(run.warnings)})
     print(_summary_rows("lepex run", m, RUN_SUMMARY_KEYS))
     if args.json:
@@ -136,7 +118,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         paths += plot_histograms(args.plot, latency_ms=1e3 * lat[np.isfinite(lat)], period_ms=1e3 * d["period_s"],
                                  nominal_period_ms=1e3 * cfg.loop.sample_period_s)
         print(f"  figures: {', '.join(str(p) for p in paths)}")
-    bad = {n: c for n, c in procs.exit_codes.items() if c not in (0, -signal.SIGINT)}
+    bad = {n: c for n, c in exit_codes.items() if c not in (0, -signal.SIGINT)}
     if bad:
         print(f"lepex run: warning: nodes exited with {bad} (logs in {logs})", file=sys.stderr)
     return 0
@@ -164,32 +146,32 @@ def cmd_params(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_run_options(p: argparse.ArgumentParser, *, duration_help: str, plot_help: str) -> None:
+    """The options `lepex sim` and `lepex run` share (same names, same meaning)."""
+    p.add_argument("--config", required=True, type=Path, help="rig YAML, e.g. config/paper_rig.yaml")
+    p.add_argument("--scenario", required=True, choices=sorted(SCENARIOS), help="scenario name")
+    p.add_argument("--controller", default="adaptive", choices=CONTROLLERS,
+                   help="adaptive (sampled-data design, default), pid (baseline) or literal (paper's law as printed)")
+    p.add_argument("--duration", type=float, default=None, help=duration_help)
+    p.add_argument("--json", type=Path, help="write the metrics JSON here")
+    p.add_argument("--plot", type=Path, help=plot_help)
+    p.add_argument("--reference", help="override the reference: KIND:key=value,... e.g. sine:amplitude_N=200,frequency_hz=1.5")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lepex", description="lepex_ros: hydraulic ankle force control (Song et al.)")
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("sim", help="run the closed loop offline (no ROS)")
-    sim.add_argument("--config", required=True, type=Path, help="rig YAML, e.g. config/paper_rig.yaml")
-    sim.add_argument("--scenario", required=True, choices=sorted(SCENARIOS), help="scenario name")
-    sim.add_argument("--controller", default="adaptive", choices=CONTROLLERS,
-                     help="adaptive (sampled-data design, default), pid (baseline) or literal (paper's law as printed)")
-    sim.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's)")
-    sim.add_argument("--json", type=Path, help="write the metrics JSON here")
-    sim.add_argument("--plot", type=Path, help="write figures like the paper's Figs. 4-7 into this folder")
-    sim.add_argument("--reference", help="override the reference: KIND:key=value,... e.g. sine:amplitude_N=200,frequency_hz=1.5")
-    sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter (repeatable)")
+    _add_run_options(sim, duration_help="seconds (default: the scenario's)",
+                     plot_help="write figures like the paper's Figs. 4-7 into this folder")
     sim.set_defaults(func=cmd_sim)
     run = sub.add_parser("run", help="run the ROS 2 node stack (each node its own process) and record it")
-    run.add_argument("--config", required=True, type=Path, help="rig YAML, e.g. config/paper_rig.yaml")
-    run.add_argument("--scenario", required=True, choices=sorted(SCENARIOS))
-    run.add_argument("--controller", default="adaptive", choices=CONTROLLERS)
-    run.add_argument("--duration", type=float, default=None, help="seconds of (sim or wall) time")
+    _add_run_options(run, duration_help="seconds of (sim or wall) time (default: the scenario's)",
+                     plot_help="write figures (Figs. 4-7, latency and period histograms)")
     run.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
                      help="lockstep: sim time, one sample per command (deterministic); realtime: wall-clock 1 kHz")
     run.add_argument("--record", required=True, type=Path, help="new rosbag2 directory (MCAP) to record into")
-    run.add_argument("--json", type=Path, help="write the metrics JSON here")
-    run.add_argument("--plot", type=Path, help="write figures (Figs. 4-7, latency and period histograms)")
-    run.add_argument("--reference", help="override the reference: KIND:key=value,...")
-    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter")
     run.add_argument("--backend", default="sim", choices=("sim", "daq"), help="driver backend")
     run.add_argument("--composed", action="store_true",
                      help="run driver, observer, reference and controller in one process (lepex_stack)")

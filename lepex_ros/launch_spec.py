@@ -34,6 +34,11 @@ class StackSpec:
     def node(self, name: str) -> NodeSpec:
         return next(n for n in self.nodes if n.name == name)
 
+    @property
+    def loop_process(self) -> str:
+        """The process started last, once everything else is connected: the driver (or lepex_stack)."""
+        return "lepex_stack" if self.composed else "hydraulic_driver"
+
     def expected_graph(self) -> dict[str, tuple[int, int]]:
         """(publishers, subscribers) each loop topic has once every node but the driver is up."""
         recorder = 1 if any(n.executable == "bag_recorder" for n in self.nodes) else 0

@@ -164,3 +164,29 @@ class Monitor:
             raise RuntimeError(f"{exc} (last driver status: {st.get('_message', 'none')}, "
                                f"sample {st.get('sample', '?')})") from None
         return dict(self.driver_status)
+
+
+def run_stack(spec: StackSpec, params_file: Path, env: dict, log_dir: Path, timeout_s: float,
+              during=None) -> tuple[dict, float, dict[str, int]]:
+    """One run: every process but the loop process, the graph connected, the loop process, until the
+    driver reports ``finished``; then every process stopped by PID (whatever happened).
+
+    ``during(monitor, procs)``, if given, runs once the loop process is started (e.g. a fault to
+    inject); the wait for ``finished`` follows it. Returns (driver diagnostics, wall s, exit codes).
+    """
+    procs = StackProcesses(spec, env, log_dir)
+    others = [n.name for n in spec.nodes if n.name != spec.loop_process]
+    wall0 = time.monotonic()
+    try:
+        with Monitor(env) as monitor:
+            # everything but the driver first, and all of it connected, so no sample goes unrecorded
+            # (composed: the recorder; the driver then waits for its measurement readers itself)
+            procs.start(params_file, others)
+            monitor.wait_for_graph(spec.expected_graph(), procs, timeout_s=60.0)
+            procs.start(params_file)
+            if during is not None:
+                during(monitor, procs)
+            status = monitor.wait_until_finished(procs, timeout_s)
+    finally:
+        procs.stop()
+    return status, time.monotonic() - wall0, procs.exit_codes

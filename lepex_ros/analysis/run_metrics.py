@@ -145,3 +145,12 @@ def run_metrics(run: RunData, *, eval_start_s: float = 1.0, u_limit_V: float = 1
     out["latency_source"] = run.latency_source
     out["warnings"] = list(run.warnings)
     return out
+
+
+def metrics_for_config(run: RunData, cfg, duration_s: float) -> dict:
+    """:func:`run_metrics` with a run's own configuration (``core.params.Config``): its u limit,
+    period and computation delay; a run not longer than ``loop.eval_start_s`` is evaluated whole,
+    as ``lepex sim`` does."""
+    return run_metrics(run, eval_start_s=cfg.loop.eval_start_s if duration_s > cfg.loop.eval_start_s else 0.0,
+                       u_limit_V=cfg.plant.valve_voltage_limit_V, sample_period_s=cfg.loop.sample_period_s,
+                       delay_samples=cfg.loop.delay_samples)
