@@ -71,6 +71,7 @@ class _NnCompensator:
         self.cp = cp
         self.basis = RbfLayer(cp.neurons, (spool_range_A, cp.alpha_range_N_s))
         self.W = np.zeros(cp.neurons)
+        self._dW = np.zeros(cp.neurons)   # preallocated: no per-sample arrays in the update
         self.period_s = period_s
         self.output_V = 0.0
 
@@ -89,7 +90,7 @@ class _NnCompensator:
         if not self.cp.nn_enabled:
             return
         g, s, T = self.cp.adaptation_gain, self.cp.sigma, self.period_s
-        self.W -= (g * T * error_V) * self.basis.out
+        self.W -= np.multiply(self.basis.out, g * T * error_V, out=self._dW)
         self.W *= math.exp(-g * s * T)
 
     def weight_norm(self) -> float:

@@ -75,6 +75,8 @@ class RbfObserver:
         self._dir = np.linalg.solve(acn.T, np.array([1.0, 0.0])) * op.nn_output_scale
         self.basis = RbfLayer(op.neurons, (op.force_range_N, c.ks * u_max, u_max))
         self.W = np.zeros((2, op.neurons))
+        self._dW = np.zeros_like(self.W)   # preallocated: no per-sample arrays in the update
+        self._g = np.zeros(2)
         self.reset()
 
     def reset(self, force_N: float = 0.0, spool_A: float = 0.0) -> None:
@@ -89,7 +91,7 @@ class RbfObserver:
     def nn_term(self, force_N: float, spool_A: float, u_V: float) -> tuple[float, float]:
         """W_hat S_1(H z_bar_hat) of eq. (7)-(8) in physical units (N/s, A/s)."""
         s = self.basis(force_N, spool_A, u_V)
-        g = self.W @ s
+        g = np.dot(self.W, s, out=self._g)
         return float(g[0] * self._out[0]), float(g[1] * self._out[1])
 
     def update(self, y_force_N: float, u_applied_V: float, dxc_m_s: float, ddxc_m_s2: float) -> tuple[float, float]:
@@ -116,7 +118,9 @@ class RbfObserver:
         yn = innov / self.op.force_range_N
         s = self.basis.out  # activations at the prediction's start, as used in the prediction
         T = self.period_s
-        self.W -= (T * self.op.learning_rate * yn) * np.outer(self._dir, s)
+        dw = np.multiply.outer(self._dir, s, out=self._dW)
+        dw *= T * self.op.learning_rate * yn
+        self.W -= dw
         self.W *= 1.0 - T * self.op.damping * abs(yn)
         self.innovation_N, self.nn_rate = innov, (nf + self.disturbance_N_s, nx)
         return self.force_N, self.spool_A
