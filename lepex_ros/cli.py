@@ -106,7 +106,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ValueError("--device, --daq-config, --fault: only with --backend daq")
     spec = stack_spec(cfg, scenario=scenario.name, controller=args.controller, mode=args.mode, duration_s=duration,
                       record_dir=record, reference=reference, backend=args.backend, composed=args.composed,
-                      daq=daq_params, in_process=args.in_process)
+                      daq=daq_params, in_process=args.in_process, scheduling=parse_sched(args.sched))
     drv = spec.node("hydraulic_driver") if any(n.name == "hydraulic_driver" for n in spec.nodes) else \
         next(n for n in spec.composed if n.name == "hydraulic_driver")
     drv.parameters.update({"sampling_priority": args.sampling_priority, "sampling_cpu": args.sampling_cpu,
@@ -136,16 +136,17 @@ def cmd_run(args: argparse.Namespace) -> int:
             d = run.as_dict()
             m.update(truth_metrics(log, d["t_s"], d["ref_N"], cfg.loop.eval_start_s if duration > cfg.loop.eval_start_s else 0.0,
                                    cfg.plant.valve_voltage_limit_V))
-    if args.in_process:
-        # the bag's command times are the recorder's receive times, not when the driver had the command:
-        # for the in-process loop the driver's own accounting is the measure
+    if args.mode == "realtime":
+        # the bag's command times are the recorder's receive times (it runs at nice 19 and lags, by
+        # design), not when the driver had the command: the driver's own accounting is the measure
         st = driver_status
         late, applied = int(st.get("late_commands", 0)), int(st.get("applied_commands", 0))
         m["recorder_view"] = {k: m.get(k) for k in ("late_command_ratio", "sample_to_command_latency_ms")}
         m["late_command_ratio"] = late / (late + applied) if late + applied else None
         m["sample_to_command_latency_ms"] = {q: 1e3 * float(st.get(f"command_latency_run_{q}_s", "nan"))
                                              for q in ("p50", "p99", "max")}
-        m["latency_source"] = "driver: sample stamp -> command computed in its sampling thread"
+        m["latency_source"] = ("driver: sample stamp -> command computed in its sampling thread" if args.in_process
+                               else "driver: sample stamp -> DDS arrival of the command at the driver")
     m.update({"mode": args.mode, "composed": bool(args.composed), "in_process": bool(args.in_process), "controller": args.controller, "scenario": scenario.name, "duration_s": float(duration),
               "wall_s": float(wall), "bag": str(record), "config": str(args.config), "exit_codes": exit_codes,
               "driver_diagnostics": driver_status, "warnings": list(run.warnings)})
@@ -240,6 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--sampling-cpu", type=int, default=-1, metavar="CPU",
                      help="realtime: pin the sampling thread to this CPU (-1: no pinning)")
     run.add_argument("--lock-memory", action="store_true", help="realtime: mlockall in the driver")
+    run.add_argument("--sched", action="append", default=[], metavar="NODE.KEY=VALUE",
+                     help="a node's scheduling (KEY rt_priority, cpu_affinity or nice), e.g. "
+                          "hydraulic_driver.cpu_affinity=1, bag_recorder.nice=10 (repeatable); defaults: SCHED_FIFO "
+                          "driver 80 > observer 79 > controller 78 > reference 70, recorder nice 19 (realtime; "
+                          "lockstep: all normal)")
     run.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random)")
     run.add_argument("--network-discovery", action="store_true", help="allow discovery beyond localhost")
     run.add_argument("--timeout", type=float, default=None, help="give up after this many wall seconds")
@@ -252,6 +258,37 @@ def build_parser() -> argparse.ArgumentParser:
     __import__("lepex_ros.bench.run", fromlist=["register"]).register(sub)
     __import__("lepex_ros.sweep", fromlist=["register"]).register(sub)   # lepex sweep
     return parser
+
+
+SCHED_KEYS = ("rt_priority", "cpu_affinity", "nice")
+
+
+def parse_sched(entries: list[str]) -> dict:
+    """``["hydraulic_driver.rt_priority=70", ...]`` -> ``{"hydraulic_driver": {"rt_priority": 70}}``."""
+    from .ros.scheduling import parse_cpus
+
+    out: dict = {}
+    for entry in entries:
+        key, sep, value = entry.partition("=")
+        node, dot, field = key.strip().rpartition(".")
+        if not sep or not dot or field not in SCHED_KEYS:
+            raise ValueError(f"--sched {entry!r}: expected NODE.KEY=VALUE with KEY one of {', '.join(SCHED_KEYS)}")
+        if field == "cpu_affinity":
+            try:
+                parse_cpus(value)
+            except ValueError as exc:
+                raise ValueError(f"--sched {entry!r}: {exc}") from None
+            out.setdefault(node, {})[field] = value.strip()
+            continue
+        try:
+            number = int(value)
+        except ValueError:
+            raise ValueError(f"--sched {entry!r}: {field} must be an integer") from None
+        lo, hi = (0, 99) if field == "rt_priority" else (-20, 19)
+        if not lo <= number <= hi:
+            raise ValueError(f"--sched {entry!r}: {field} {number} outside [{lo}, {hi}]")
+        out.setdefault(node, {})[field] = number
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

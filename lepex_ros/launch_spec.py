@@ -11,6 +11,7 @@ from pathlib import Path
 import yaml
 
 from .core.params import Config, dump_config
+from .core.watchdog import DEFAULT_HOLD_S
 from .core.references import Reference, format_reference_spec
 from .interfaces import RECORDED_TOPICS
 
@@ -70,8 +71,8 @@ class StackSpec:
 def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode: str = "lockstep",
                duration_s: float = 10.0, record_dir: str | Path | None = None,
                reference: Reference | None = None, backend: str = "sim",
-               command_timeout_s: float = 0.005, composed: bool = False, daq: dict | None = None,
-               in_process: bool = False) -> StackSpec:
+               command_timeout_s: float = DEFAULT_HOLD_S, composed: bool = False, daq: dict | None = None,
+               in_process: bool = False, scheduling: dict | None = None) -> StackSpec:
     """Nodes and parameters of one run. Start order is the tuple order (the recorder first).
 
     ``composed``: the four loop nodes run in one process (executable ``lepex_stack``, same node
@@ -79,6 +80,11 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
     ``daq``: the driver's daq parameters (``device``, ``daq_config``, ``emulator_socket``) with ``backend='daq'``.
     ``in_process``: realtime only; the driver steps observer, reference and controller in its sampling
     thread (``in_process_loop``) and the three nodes are not started; the recorder stays.
+    ``scheduling``: ``{node name: {rt_priority, cpu_affinity, nice}}`` over the nodes' defaults
+    (``ros.scheduling``: SCHED_FIFO driver 80 > observer 79 > controller 78 > reference 70, recorder
+    nice 19). Lockstep runs every node at ``rt_priority`` 0 unless given here: sim time waits for the
+    loop, so priorities buy nothing there, and a FIFO chain stepping as fast as it can would only
+    crowd out the recorder.
     """
     nodes = []
     if record_dir is not None:
@@ -97,6 +103,10 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
             "command_timeout_s": float(command_timeout_s), "autostart": True,
             "min_measurement_readers": 3 + (record_dir is not None), **(daq or {})}),
     ]
+    for n in nodes:
+        if mode == "lockstep":
+            n.parameters["rt_priority"] = 0
+        n.parameters.update((scheduling or {}).get(n.name, {}))
     if in_process:
         if composed or mode != "realtime":
             raise ValueError("in_process: realtime only, and not together with composed")

@@ -228,6 +228,9 @@ class EmulatorProcess:
             self.cmd += ["--daq-config", str(daq_config)]
         for f in faults:
             self.cmd += ["--fault", f]
+        if clock == "wall":       # the stand-in for hardware must not be starved by the SCHED_FIFO loop
+            from .daq.emulator import EMULATOR_RT_PRIORITY
+            self.cmd += ["--rt-priority", str(EMULATOR_RT_PRIORITY)]
         self.log_dir, self.env = Path(log_dir), env
         self.proc: subprocess.Popen | None = None
 

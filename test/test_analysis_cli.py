@@ -186,6 +186,28 @@ def test_analyze_reproduces_the_run_json_and_writes_figures(stack, tmp_path):
         assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
 
 
+def test_stack_bag_records_previews_and_gives_lepex_sims_reference(stack, repo_root):
+    """The stack records the reference as previews (~50 Hz, 101 points); derived per sample by the
+    controller's rule it is lepex sim's reference, for every sample."""
+    from lepex_ros.core.params import load_config
+    from lepex_ros.core.references import parse_reference_spec
+    from lepex_ros.core.scenarios import get_scenario
+    from lepex_ros.core.sim import run_closed_loop
+    from lepex_ros.interfaces import decode_preview
+
+    run = analysis.load(stack / "bag")
+    assert run.has_reference.all() and len(run) == 1501
+    assert 5 <= run.topic_counts[REF] < len(run) / 5          # previews, not one message per sample
+    from rosbags.rosbag2 import Reader
+    with Reader(stack / "bag") as reader:
+        conns = [c for c in reader.connections if c.topic == REF]
+        first = decode_preview(next(data for _, _, data in reader.messages(connections=conns)))
+    assert first.start_ns == 0 and first.n == 101
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    sim = run_closed_loop(cfg, get_scenario("paper"), "adaptive", duration_s=1.5, reference=parse_reference_spec("sine"))
+    np.testing.assert_allclose(run.ref_N, sim.trace["ref_N"], rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("component", ["observer", "controller"])
 def test_rerun_with_the_recorded_parameters_reproduces_the_recording(stack, repo_root, tmp_path, component):
     out = tmp_path / "r.json"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -181,6 +182,37 @@ def test_bagwriter_roundtrip_rosbags_mcap_and_metadata(tmp_path):
     assert meta["files"][0]["path"] == "run1_0.mcap" and meta["files"][0]["message_count"] == 8
 
 
+def test_bagwriter_fast_path_and_packed_indexes_give_mcaps_own_file(tmp_path, monkeypatch):
+    """The writer appends messages itself (no mcap Message object per message) and keeps its chunk
+    indexes serialised (a flat RSS over a long recording); the MCAP file is byte for byte the one
+    mcap's own ``add_message`` and list of ChunkIndex objects give (log times out of order
+    included), and the seeking reader finds every chunk through its summary."""
+    from lepex_ros.ros import bag as bagmod
+
+    msgs = [cdr(joint_state(i), JS) for i in range(3000)]
+    stamps = [1_000_000 + i * 1000 + (-1) ** i * 700 * (i % 5) for i in range(len(msgs))]  # not monotonic
+
+    def write(parent: str) -> bytes:     # same bag name: metadata.yaml, also in the MCAP, names the file
+        writer = BagWriter(tmp_path / parent / "bag", {"/a": JS, "/b": JS}, chunk_size=8 * 1024,
+                           flush_interval_s=None)
+        assert (writer._fast is not None) == (parent == "fast")
+        for i, data in enumerate(msgs):
+            writer.write("/a" if i % 3 else "/b", stamps[i], data)
+        writer.close()
+        return (tmp_path / parent / "bag" / "bag_0.mcap").read_bytes()
+
+    fast = write("fast")
+    monkeypatch.setattr(bagmod, "_pack_chunk_indexes", lambda writer: None)
+    monkeypatch.setattr(bagmod._FastMessages, "create", classmethod(lambda cls, writer: None))
+    assert write("plain") == fast
+    summary, by_topic = read_mcap(tmp_path / "fast" / "bag" / "bag_0.mcap")
+    assert len(summary.chunk_indexes) > 20 and summary.statistics.chunk_count == len(summary.chunk_indexes)
+    assert summary.statistics.message_start_time == min(stamps)
+    assert summary.statistics.message_end_time == max(stamps)
+    assert {t: len(v) for t, v in by_topic.items()} == {"/a": 2000, "/b": 1000}
+    assert sorted(m.log_time for _, _, m in by_topic["/b"]) == sorted(stamps[::3])
+
+
 def test_bagwriter_refuses_non_empty_dir_and_accepts_empty_one(tmp_path):
     full = tmp_path / "full"
     full.mkdir()
@@ -288,6 +320,8 @@ def test_recorder_records_published_messages(tmp_path, ros_env, sig, use_topic_t
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "recorder never subscribed"
             time.sleep(0.05)
+        with open(f"/proc/{proc.pid}/stat") as fh:      # its default scheduling: normal, nice 19
+            assert int(fh.read().rsplit(")", 1)[1].split()[16]) == 19
         for i in range(N):
             pub.publish(joint_state(i))
             time.sleep(0.001)
@@ -345,3 +379,185 @@ def test_recorder_refuses_non_empty_output_dir(tmp_path, ros_env):
     assert str(bag) in err and "not empty" in err, err
     assert (bag / "metadata.yaml").read_text() == "precious\n"
     assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml"]
+
+
+# --------------------------------------------------------------------------- a stalled recorder
+
+STALL_TOPICS = {"/lepex/measurement": JS, "/lepex/sim_truth": JS, "/lepex/estimate": JS,
+                "/lepex/reference": JT, "/lepex/valve_command": JS}
+STALL_SAMPLES = 250     # 250 ms at 1 kHz, 5 topics: 1250 messages while stopped (see the test)
+STALL_DOMAINS = [220 + (os.getpid() + i) % 10 for i in range(10)]   # the first free one is used
+
+
+def _stamped_templates() -> dict[str, bytes]:
+    """One CDR message per loop topic, in the stack's layout; the header stamp (the first field of
+    both types) sits at bytes 4..12, after the 4-byte encapsulation header."""
+    def js(names, n_velocity=0, n_effort=0):
+        msg = JointState()
+        msg.name = list(names)
+        msg.position = [0.5] * len(names)
+        msg.velocity = [0.25] * n_velocity
+        msg.effort = [0.125] * n_effort
+        return cdr(msg, JS)
+
+    from lepex_ros.interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES, TRUTH_NAMES
+    return {"/lepex/measurement": js(MEASUREMENT_NAMES, 6), "/lepex/sim_truth": js(TRUTH_NAMES),
+            "/lepex/estimate": js(ESTIMATE_NAMES, 2, 2), "/lepex/reference": cdr(trajectory(0), JT),
+            "/lepex/valve_command": js(COMMAND_NAMES)}
+
+
+def _with_stamp(template: bytes, ns: int) -> bytes:
+    out = bytearray(template)
+    struct.pack_into("<iI", out, 4, *divmod(ns, 1_000_000_000))
+    return bytes(out)
+
+
+def _process_state(pid: int) -> str:
+    with open(f"/proc/{pid}/stat") as fh:
+        return fh.read().rsplit(")", 1)[1].split()[0]
+
+
+def record_while_stopped(bag: Path, env: dict, writer_qos, stopped: int, before: int = 300,
+                         after: int = 300, interrupt_while_stopped: bool = False
+                         ) -> tuple[dict[str, list[int]], list[int], str]:
+    """Record the loop topics with a real recorder process while a publisher in this process sends
+    every topic at 1 kHz: ``before`` samples, then ``stopped`` samples while the recorder is
+    SIGSTOPped (sent only once /proc shows it stopped), SIGCONT, ``after`` samples; then wait until
+    every sample is acknowledged, stop the recorder (SIGINT) and read the bag back.
+    ``interrupt_while_stopped``: SIGINT while it is stopped, then SIGCONT (no ``after`` samples):
+    what it has not taken yet at the stop request is what :func:`drain` must take.
+
+    ``writer_qos(topic)`` gives each publisher's profile. Returns (topic -> header stamps in the
+    bag, in bag order; the stamps sent; the recorder's stdout)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.context import Context
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+
+    from lepex_ros.ros.node_utils import DIAGNOSTICS_QOS
+
+    topics = list(STALL_TOPICS)
+    # nice 0, not the recorder's default 19: the stall here is the SIGSTOP, in samples; at nice 19
+    # unrelated load on the test machine would add stalls of its own (what lepex bench measures)
+    proc = start_recorder(env, f"output_dir:={bag}", f"topics:=[{', '.join(topics)}]", "nice:=0",
+                          "topic_types:=[" + ", ".join(f'"{t}:{ty}"' for t, ty in STALL_TOPICS.items()) + "]")
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
+    executor = SingleThreadedExecutor(context=ctx)
+    t0 = 1_700_000_000 * 1_000_000_000
+    after = 0 if interrupt_while_stopped else after
+    stamps = [t0 + k * 1_000_000 for k in range(before + stopped + after)]
+    try:
+        node = rclpy.create_node("stall_test_pub", context=ctx)
+        executor.add_node(node)
+        status: dict[str, str] = {}
+
+        def on_diag(msg) -> None:
+            for st in msg.status:
+                if st.name == "bag_recorder":
+                    status.update({kv.key: kv.value for kv in st.values})
+
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, DIAGNOSTICS_QOS)
+        pubs = {t: node.create_publisher(JointTrajectory if ty == JT else JointState, t, writer_qos(t))
+                for t, ty in STALL_TOPICS.items()}
+        templates = _stamped_templates()
+
+        def matched() -> bool:     # both sides: our writers see the reader, its readers our writers
+            return (all(p.get_subscription_count() >= 1 for p in pubs.values())
+                    and all(int(status.get(f"matched_{t}", "0")) >= 1 for t in topics))
+
+        deadline = time.monotonic() + 30
+        while not matched():
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, f"recorder never matched every publisher: {status}"
+            executor.spin_once(timeout_sec=0.05)
+        assert status.get("scheduling", "").startswith("normal"), status
+
+        next_t = time.monotonic()
+
+        def send(ks) -> None:
+            nonlocal next_t
+            for k in ks:
+                next_t += 1e-3
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                for t, pub in pubs.items():
+                    pub.publish(_with_stamp(templates[t], stamps[k]))
+
+        send(range(before))
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            for _ in range(1000):
+                if _process_state(proc.pid) == "T":
+                    break
+                time.sleep(0.001)
+            assert _process_state(proc.pid) == "T"
+            next_t = time.monotonic()
+            send(range(before, before + stopped))
+            if interrupt_while_stopped:
+                os.kill(proc.pid, signal.SIGINT)      # pending until it runs again
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        if interrupt_while_stopped:
+            out, err = proc.communicate(timeout=20)
+            code = proc.returncode
+        else:
+            send(range(before + stopped, len(stamps)))
+            for t, pub in pubs.items():
+                assert pub.wait_for_all_acked(Duration(seconds=20)), f"{t}: not every sample acknowledged"
+            code, out, err = stop(proc, signal.SIGINT, timeout=20)
+        assert code == 0, err
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGCONT)
+            proc.kill()
+            proc.wait(5)
+        executor.shutdown()
+        rclpy.shutdown(context=ctx)
+    got: dict[str, list[int]] = {t: [] for t in topics}
+    for topic, _, data in read_mcap_messages_tolerant(bag / f"{bag.name}_0.mcap"):
+        sec, nsec = struct.unpack_from("<iI", data, 4)
+        got[topic].append(sec * 1_000_000_000 + nsec)
+    return got, stamps, out
+
+
+@pytest.mark.timeout(120)
+def test_recorder_stopped_mid_burst_loses_no_sample(tmp_path, monkeypatch):
+    """The recorder is SIGSTOPped while every loop topic goes on at 1 kHz, then continued: every
+    sample of every topic is in the bag, in order. What makes it work
+    is the writers' history (node_utils.writer_qos, keep-last 1000): a stopped reader cannot take
+    what reaches it, DDS repairs the rest from the writer's history. With the old writer depth (10)
+    this loses samples (the report of issue 11 has the figures)."""
+    from ros_test_utils import free_domain
+
+    from lepex_ros.ros.node_utils import writer_qos
+
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("RCUTILS_LOGGING_BUFFERED_STREAM", "0")
+    monkeypatch.setenv("ROS_DOMAIN_ID", free_domain(STALL_DOMAINS))
+    got, sent, out = record_while_stopped(tmp_path / "stall", dict(os.environ), writer_qos, stopped=STALL_SAMPLES)
+    missing = {t: len(set(sent) - set(s)) for t, s in got.items()}
+    assert missing == dict.fromkeys(STALL_TOPICS, 0), (missing, out)
+    assert {t: s for t, s in got.items()} == dict.fromkeys(STALL_TOPICS, sent), "duplicates or out of order"
+    assert f"{len(sent) * len(STALL_TOPICS)} messages" in out, out
+
+
+@pytest.mark.timeout(120)
+def test_recorder_stop_request_with_a_backlog_drains_it(tmp_path, monkeypatch):
+    """A stop request that finds the recorder behind (SIGINT sent while it is SIGSTOPped with 80
+    samples of each loop topic waiting for it, then SIGCONT): it stops spinning at once, and
+    drain() takes what DDS holds for it; every sample is in the bag."""
+    from ros_test_utils import free_domain
+
+    from lepex_ros.ros.node_utils import writer_qos
+
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("RCUTILS_LOGGING_BUFFERED_STREAM", "0")
+    monkeypatch.setenv("ROS_DOMAIN_ID", free_domain(STALL_DOMAINS))
+    got, sent, out = record_while_stopped(tmp_path / "backlog", dict(os.environ), writer_qos, stopped=80,
+                                          before=100, interrupt_while_stopped=True)
+    assert {t: s for t, s in got.items()} == dict.fromkeys(STALL_TOPICS, sent), (
+        {t: len(set(sent) - set(s)) for t, s in got.items()}, out)
+    assert f"{len(sent) * len(STALL_TOPICS)} messages" in out, out

@@ -510,3 +510,125 @@ def test_lockstep_bag_metrics_equal_lepex_sim(tmp_path):
             assert m[key] == sim[key], key
     assert m["error_source"] == "sim_truth" and m["mode"] == "lockstep"
     assert m["sample_to_command_latency_ms"]["max"] == pytest.approx(0.3)
+
+
+# --------------------------------------------------------------------------- reference previews
+
+def preview_cdr(start_ns, r, rd, rdd, period_ns=T_NS) -> bytes:
+    """A preview serialized by rosbags (its own CDR writer, not ours)."""
+    points = [JointTrajectoryPoint(positions=np.array([a]), velocities=np.array([b]), accelerations=np.array([c]),
+                                   effort=np.array([], dtype=np.float64),
+                                   time_from_start=Duration(sec=(i * period_ns) // 10**9, nanosec=(i * period_ns) % 10**9))
+              for i, (a, b, c) in enumerate(zip(r, rd, rdd))]
+    return TS.serialize_cdr(JointTrajectory(header=_header(start_ns), joint_names=["load_force"], points=points), JT)
+
+
+def _preview_run(lockstep: bool, n=700, stop_at=450, switch_at=200):
+    """Samples with measurement, estimate, command; a preview every 20 samples from the newest stamp
+    (101 points of 100 sin(2 pi 2 t) on the grid), a switch to another profile starting 2 samples after
+    sample ``switch_at``, no preview after ``stop_at`` (the reference node died)."""
+    from lepex_ros.interfaces import PreviewEncoder
+
+    rng = np.random.default_rng(11)
+    k = np.arange(n)
+    jitter = np.zeros(n, dtype=np.int64) if lockstep else rng.integers(-150_000, 150_001, n)
+    jitter[0] = 0
+    stamps = (k * T_NS if lockstep else WALL0 + k * T_NS + jitter).astype(np.int64)
+    t0 = int(stamps[0])
+    w = 2 * np.pi * 2
+
+    def profile(ns, switched):
+        t = (np.asarray(ns) - t0) / 1e9
+        amp, off = (60.0, 20.0) if switched else (100.0, 0.0)
+        return off + amp * np.sin(w * t), amp * w * np.cos(w * t), -amp * w * w * np.sin(w * t)
+
+    enc = PreviewEncoder(101, T_NS)
+    names = ["ankle", "cylinder", "load_force", "pressure_A", "pressure_B", "valve"]
+    msgs, previews = [], []            # previews: (start, r, rd, rdd) in publication (log) order
+    for i in range(n):
+        ns, log = int(stamps[i]), WALL0 + i * T_NS + 50_000
+        msgs.append((log, MEAS, joint_state(ns, names, [0, 0, 1.0, 0, 0, 0.5], [0, 0, NAN, NAN, NAN, NAN])))
+        msgs.append((log + 100_000, EST, joint_state(ns, ["load_force", "spool"], [1.0, 0.0], [0, 0], [0, 0])))
+        msgs.append((log + 300_000, CMD, joint_state(ns, ["valve"], [0.1])))
+        starts = []
+        if i % 20 == 0 and i < stop_at:
+            starts.append((ns, i > switch_at))
+        if i == switch_at:
+            starts.append((ns + 2 * T_NS, True))
+        for j, (start, switched) in enumerate(starts):
+            r, rd, rdd = profile(start + np.arange(101) * T_NS, switched)
+            data = enc.encode(start, r, rd, rdd) if len(previews) % 2 else preview_cdr(start, r, rd, rdd)
+            msgs.append((log + 200_000 + j, REF, data))
+            previews.append((start, r, rd, rdd))
+    msgs.sort(key=lambda m: m[0])
+    return stamps, previews, msgs
+
+
+@pytest.mark.parametrize("lockstep", [False, True], ids=["realtime", "lockstep"])
+def test_preview_bag_gives_the_controller_rule(tmp_path, lockstep):
+    """A bag of previews: the reference of every sample is what the controller computes from them
+    (PreviewRing.sample, bit for bit), NaN past the last preview; a switch applies from its start."""
+    from lepex_ros.interfaces import Preview, PreviewRing
+
+    stamps, previews, msgs = _preview_run(lockstep)
+    path = write_bag(tmp_path / "previews", msgs, NO_TRUTH)
+    run = load_run(path)
+    assert len(run) == stamps.size and run.topic_counts[REF] == len(previews)
+    ring = PreviewRing(size=len(previews))
+    for start, r, rd, rdd in previews:
+        ring.spare().set_points(start, T_NS, r, rd, rdd)
+        ring.commit()
+    covered = 0
+    for i, ns in enumerate(stamps.tolist()):
+        status, want = ring.sample(ns)
+        got = (run.ref_N[i], run.ref_rate_N_s[i], run.ref_accel_N_s2[i])
+        if status == ring.COVERED:
+            covered += 1
+            assert got == want and run.has_reference[i], i           # the controller's floats exactly
+        else:
+            assert np.isnan(got).all() and not run.has_reference[i], i
+    # the last preview starts at sample 440 and covers 100 more: samples 541.. have none
+    assert covered == 541 and not run.has_reference[541:].any()
+    assert f"{REF}: {stamps.size - 541} of {stamps.size} samples are covered by no preview (NaN there)" in run.warnings
+    if lockstep:     # on the grid: exactly the profile's points
+        t = stamps / 1e9
+        np.testing.assert_array_equal(run.ref_N[:200], 100.0 * np.sin(2 * np.pi * 2 * t[:200]))
+    # before the switch's start (sample 202) the old profile, from there on the new one
+    assert abs(run.ref_N[201] - 100 * np.sin(2 * np.pi * 2 * (stamps[201] - stamps[0]) / 1e9)) < 1e-5
+    assert abs(run.ref_N[202] - (20 + 60 * np.sin(2 * np.pi * 2 * (stamps[202] - stamps[0]) / 1e9))) < 1e-5
+    # the log time of the preview each sample used
+    assert run.reference_log_ns[5] == run.reference_log_ns[0] and run.reference_log_ns[25] > run.reference_log_ns[5]
+    m = run_metrics(run)
+    assert m["n_samples"] == 541 and m["n_samples_total"] == stamps.size
+
+
+def test_bad_previews_in_a_bag_are_skipped_as_the_controller_rejects_them(tmp_path):
+    stamps, previews, msgs = _preview_run(True, n=100, stop_at=100, switch_at=1000)
+    msgs = [m for m in msgs if m[1] != REF]
+    for j, (start, r, rd, rdd) in enumerate(previews):
+        if j == 1:
+            r = r.copy()
+            r[3] = NAN                                       # non-finite: the controller rejects it
+        data = preview_cdr(start, r, rd, rdd, period_ns=2 * T_NS if j == 2 else T_NS)   # j 2: wrong spacing
+        msgs.append((WALL0 + j * 20 * T_NS + 250_000, REF, data))
+    msgs.sort(key=lambda m: m[0])
+    run = load_run(write_bag(tmp_path / "bad", msgs, NO_TRUTH))
+    text = "\n".join(run.warnings)
+    assert f"{REF}: 2 of 5 message(s) could not be decoded or break the preview contract" in text
+    # samples 20..59 fall back on the preview of sample 0 (covers 0..100): same profile, same values
+    t = stamps / 1e9
+    np.testing.assert_array_equal(run.ref_N, 100.0 * np.sin(2 * np.pi * 2 * t))
+    assert run.reference_log_ns[45] == run.reference_log_ns[0]
+
+
+def test_one_point_references_of_older_bags_load_by_the_same_rule(ls):
+    """The one-message-per-sample bags (before previews; the in-process loop still): each sample's own
+    message, a sample without one has none (not the previous sample's, extrapolated)."""
+    s, path = ls
+    run = load_run(path)
+    np.testing.assert_array_equal(run.ref_N, s.v["ref_N"])
+    drop = set(s.log(REF)[[10, 11, 500]].tolist())
+    msgs = [m for m in run_messages(s, NO_TRUTH) if not (m[1] == REF and m[0] in drop)]
+    run = load_run(write_bag(path.parent / "gaps", msgs, NO_TRUTH))
+    assert not run.has_reference[[10, 11, 500]].any() and run.has_reference.sum() == N - 3
+    assert f"{REF}: 3 of {N} samples are covered by no preview (NaN there)" in run.warnings

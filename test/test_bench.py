@@ -153,8 +153,8 @@ def test_json_writer_has_required_keys(tmp_path, composed):
     data = json.loads(path.read_text())
     for key in bench.REQUIRED_KEYS:
         assert isinstance(data[key], float) and math.isfinite(data[key]), key
-    assert data["latency_ratio_p99"] == pytest.approx(2.0 / 0.8)
-    assert data["stack_latency_p99_ms"] == 2.0 and data["floor_latency_p99_ms"] == 0.8
+    assert data["latency_ratio_p99"] == pytest.approx(2.0 / 0.6)
+    assert data["stack_latency_p99_ms"] == 2.0 and data["floor_latency_p99_ms"] == 0.6
     assert {t["target"].split(" (")[0] for t in data["targets"]} >= {"late commands", "latency p99 stack / floor"}
     assert all(isinstance(t["pass"], bool) for t in data["targets"])
     assert ("composed" in data) is composed
@@ -167,12 +167,12 @@ def test_in_process_column_json_and_markdown(tmp_path):
     data = json.loads(bench.write_json(_fake_result(composed=True, in_process=True), tmp_path / "b.json").read_text())
     # the top-level keys stay the separate-process stack's
     assert data["late_command_ratio"] == 0.0005 and data["stack_latency_p99_ms"] == 2.0
-    assert data["latency_ratio_p99"] == pytest.approx(2.0 / 0.8)
+    assert data["latency_ratio_p99"] == pytest.approx(2.0 / 0.6)
     ip = data["in_process"]
     assert ip["late_command_ratio"] == 0.0 and ip["stack_latency_p99_ms"] == 0.2
-    assert ip["latency_ratio_p99"] == pytest.approx(0.2 / 0.8)            # the driver's p99 over the floor's
+    assert ip["latency_ratio_p99"] == pytest.approx(0.2 / 0.6)            # the driver's p99 over the floor's
     assert ip["latency_source"].startswith("driver") and ip["recorder_view"]["stack_latency_p99_ms"] == 1.2
-    assert ip["recorder_view"]["latency_ratio_p99"] == pytest.approx(1.2 / 0.8)
+    assert ip["recorder_view"]["latency_ratio_p99"] == pytest.approx(1.2 / 0.6)
     by_label = {}
     for t in data["targets"]:
         if "(" in t["target"]:
@@ -242,7 +242,7 @@ def test_failed_stage_is_reported_not_raised(tmp_path):
     for key in bench.REQUIRED_KEYS:
         assert key in data, key
     assert data["late_command_ratio"] is None and data["latency_ratio_p99"] is None
-    assert data["composed"]["latency_ratio_p99"] == pytest.approx(2.0 / 0.8)
+    assert data["composed"]["latency_ratio_p99"] == pytest.approx(2.0 / 0.6)
     failed = [t for t in data["targets"] if "(5 processes)" in t["target"]]
     assert failed and not any(t["pass"] for t in failed) and all("stack stage failed" in t["note"] for t in failed)
     md = bench.markdown_section(data)

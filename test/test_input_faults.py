@@ -4,13 +4,15 @@ The three node executables run as subprocesses (``--ros-args --params-file``, co
 ``max_consecutive_rejects: 3``) in a ROS domain of their own (the first of 200..209 where no other
 node shows up), discovery restricted to localhost; every process is stopped by PID. The
 controller's estimate and reference topics are remapped to ``/fault_test/*`` so that this process
-feeds it all three inputs (valid or broken, message by message), while the observer and the
-reference node answer this process's measurements on the normal topics.
+feeds it its inputs (valid or broken, message by message; the reference as one long preview
+covering every stamp used here, docs/ros_interfaces.md), while the observer answers this
+process's measurements and the reference node previews from their stamps on the normal topics.
 
 Checked: every kind of bad input (layout, NaN/inf, implausible values, stamps from the past /
 the future / malformed) is rejected (no output for it), counted per reason and per topic on
 /diagnostics, and the valid message of the same stamp sent afterwards is answered; a lockstep
-re-send is answered again; more than ``max_consecutive_rejects`` consecutive rejects make the
+re-send is answered again; a bad reference preview is rejected and counted, the stored preview
+kept (its samples are answered from it); more than ``max_consecutive_rejects`` consecutive rejects make the
 controller answer with 0 V (ERROR) until a valid sample, which is answered normally; the
 observer's fault flag gives 0 V at once; the parameters are validated; the reference's force and
 rate limits refuse profiles at set time and clip / rate-limit at run time.
@@ -25,6 +27,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import rclpy
 import yaml
@@ -43,6 +46,7 @@ from ros_test_utils import free_domain
 from lepex_ros.core.loop import Estimator, SimDriver
 from lepex_ros.core.params import dump_config, load_config
 from lepex_ros.core.scenarios import get_scenario
+from lepex_ros.interfaces import Preview, PreviewRing
 from lepex_ros.ros import conversions as conv
 from lepex_ros.ros.node_utils import (COMMAND_QOS, COMMAND_TOPIC, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, ESTIMATE_TOPIC,
                                       LOOP_QOS, MEASUREMENT_TOPIC, REFERENCE_TOPIC)
@@ -59,6 +63,7 @@ SILENCE_S = 0.15         # how long "no answer" is watched (the counters check i
 TIMEOUT_S = 3.0
 PS, A1 = CFG.plant.supply_pressure_Pa, CFG.plant.area_A_m2
 ERROR_LEVEL, WARN_LEVEL = 2, 1
+LONG_PREVIEW = 4000      # points of the preview this process gives the controller: 4 s of stamps
 
 
 class Rig:
@@ -81,8 +86,7 @@ class Rig:
         self.commands: dict[int, float] = {}
         self.command_log: list[tuple[int, float]] = []
         self.estimates: dict[int, tuple] = {}
-        self.references: dict[int, tuple] = {}
-        self.reference_log: list[int] = []
+        self.previews: list[Preview] = []     # the reference node's, in arrival order
         self.diagnostics: list = []
         self.meas_pub = node.create_publisher(JointState, MEASUREMENT_TOPIC, LOOP_QOS)
         self.est_pub = node.create_publisher(JointState, CTRL_ESTIMATE, LOOP_QOS)
@@ -90,7 +94,7 @@ class Rig:
         self.subs = [
             node.create_subscription(JointState, COMMAND_TOPIC, self._on_command, COMMAND_QOS),
             node.create_subscription(JointState, ESTIMATE_TOPIC, self._on_estimate, LOOP_QOS),
-            node.create_subscription(JointTrajectory, REFERENCE_TOPIC, self._on_reference, LOOP_QOS),
+            node.create_subscription(JointTrajectory, REFERENCE_TOPIC, self._on_reference, LOOP_QOS, raw=True),
             node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self.diagnostics.append, DIAGNOSTICS_QOS),
         ]
         self.set_clients = {n: node.create_client(SetParameters, f"/{n}/set_parameters") for n in NODES}
@@ -101,6 +105,7 @@ class Rig:
         self.est = Estimator(sc.model_params(CFG.plant), CFG, sc.initial_force_N).update(self.meas)
         self.ref = (10.0, 0.0, 0.0)
         self.k = 0
+        self.long_preview = conv.new_preview_encoder(LONG_PREVIEW, T_NS)
 
     def _on_command(self, msg):
         ns = conv.stamp_to_ns(msg.header.stamp)
@@ -110,11 +115,21 @@ class Rig:
     def _on_estimate(self, msg):
         self.estimates[conv.stamp_to_ns(msg.header.stamp)] = tuple(msg.position)
 
-    def _on_reference(self, msg):
-        ns = conv.stamp_to_ns(msg.header.stamp)
-        p = msg.points[0]
-        self.references[ns] = (p.positions[0], p.velocities[0], p.accelerations[0])
-        self.reference_log.append(ns)
+    def _on_reference(self, data):
+        self.previews.append(conv.parse_preview(data, Preview(), T_NS))
+
+    def covered(self, ns: int) -> bool:
+        """A preview of the reference node covers stamp ``ns``."""
+        return any(p.start_ns <= ns <= p.end_ns for p in self.previews)
+
+    def reference(self, ns: int):
+        """The reference node's reference at ``ns`` by the controller's rule (None: not covered)."""
+        ring = PreviewRing(size=max(len(self.previews), 1))
+        for p in self.previews:
+            ring.spare().copy_from(p)
+            ring.commit()
+        status, ref = ring.sample(ns)
+        return ref if status == ring.COVERED else None
 
     def log_tails(self) -> str:
         return "\n".join(f"--- {n} (rc={p.poll()}) ---\n" + "\n".join(self.logs[n].read_text(errors="replace")
@@ -147,16 +162,22 @@ class Rig:
     def est_msg(self, ns: int) -> JointState:
         return conv.fill_estimate(conv.new_estimate_msg(), self.est, ns)
 
-    def ref_msg(self, ns: int) -> JointTrajectory:
-        return conv.fill_reference(conv.new_reference_msg(), self.ref, ns)
+    def ref_msg(self, ns: int, points: int = 20) -> JointTrajectory:
+        """A valid preview starting at ``ns`` (a message object, to be broken by the mutations)."""
+        return conv.fill_preview(JointTrajectory(), ns, T_NS, *([v] * points for v in self.ref))
+
+    def ref_bytes(self, ns: int) -> bytes:
+        """The long valid preview starting at ``ns``: covers every stamp this module uses after it."""
+        return self.long_preview.encode(ns, *([v] * LONG_PREVIEW for v in self.ref))
 
     def next_stamp(self) -> int:
         self.k += 1
         return self.k * T_NS
 
-    def send(self, ns: int, meas=True, est=True, ref=True) -> None:
-        """Publish the valid message of each input given True, the given message otherwise, none for None."""
-        for value, make, pub in ((est, self.est_msg, self.est_pub), (ref, self.ref_msg, self.ref_pub),
+    def send(self, ns: int, meas=True, est=True, ref=None) -> None:
+        """Publish the valid message of each input given True, the given message otherwise, none for None.
+        The reference: the long preview sent at start covers every stamp; ``ref`` a message to send too."""
+        for value, make, pub in ((est, self.est_msg, self.est_pub), (ref, self.ref_bytes, self.ref_pub),
                                  (meas, self.meas_msg, self.meas_pub)):
             if value is None:
                 continue
@@ -243,6 +264,8 @@ def rig(tmp_path_factory):
         if not r.spin_until(lambda: r.ready() or any(p.poll() is not None for p in r.procs.values()), 40.0) \
                 or not r.ready():
             pytest.fail(f"nodes not up\n{r.log_tails()}")
+        r.spin(0.5)
+        r.ref_pub.publish(r.ref_bytes(T_NS))      # the controller's reference for stamps T .. 4000 T
         r.spin(0.5)
         yield r
     finally:
@@ -339,7 +362,7 @@ def test_valid_samples_are_answered(rig):
         rig.send(ns)
         u = rig.answered(ns)
         assert u != 0.0 and math.isfinite(u)
-        assert rig.spin_until(lambda: ns in rig.estimates and ns in rig.references, TIMEOUT_S)
+        assert rig.spin_until(lambda: ns in rig.estimates and rig.covered(ns), TIMEOUT_S)
 
 
 @pytest.mark.parametrize("topic,mutate,reason", BAD_INPUTS,
@@ -348,16 +371,24 @@ def test_bad_input_rejected_then_valid_one_answered(rig, topic, mutate, reason):
     ns = rig.next_stamp()
     make = {"measurement": rig.meas_msg, "estimate": rig.est_msg, "reference": rig.ref_msg}[topic]
     arg = {"measurement": "meas", "estimate": "est", "reference": "ref"}[topic]
+    _expect("controller", reason)
+    _expect("controller_topic", topic)
+    if topic == "reference":
+        # a bad preview (starting at this stamp): rejected, the stored one kept, the sample answered from it
+        rig.ref_pub.publish(mutate(make(ns)))
+        rig.spin(0.05)
+        rig.send(ns)
+        u = rig.answered(ns)
+        assert u != 0.0 and math.isfinite(u)
+        return
     rig.send(ns, **{arg: mutate(make(ns))})
     assert rig.silent(ns), "a command answered a sample with a bad input"
     if topic == "measurement":
         assert ns not in rig.estimates, "the observer answered a bad measurement"
-        assert rig.spin_until(lambda: ns in rig.references, TIMEOUT_S)   # the reference judges the stamp only
+        assert rig.spin_until(lambda: rig.covered(ns), TIMEOUT_S)   # the reference previews from the stamp only
         _expect("observer", reason)
-    _expect("controller", reason)
-    _expect("controller_topic", topic)
-    # the valid message of that input, same stamp (the other two are pending): answered normally
-    rig.send(ns, **{k: True if k == arg else None for k in ("meas", "est", "ref")})
+    # the valid message of that input, same stamp (the other is pending): answered normally
+    rig.send(ns, **{k: True if k == arg else None for k in ("meas", "est")})
     u = rig.answered(ns)
     assert u != 0.0 and math.isfinite(u)
 
@@ -367,30 +398,39 @@ def _stamp(ns: int) -> Time:
 
 
 def test_bad_stamps_rejected_by_all_three(rig):
+    """Measurement and estimate stamps: past, jump, clock lead. A preview is not a sample: its stamp is
+    held only to the clock lead (it starts at the newest sample its publisher knew, which may be
+    answered already; one far ahead only covers samples from there). The reference node judges the
+    measurement stamps it polls (the newest at each poll: every bad one is left alone for a poll)."""
     ns = rig.next_stamp()
     rig.send(ns)
     rig.answered(ns)
+    rig.spin(SILENCE_S)                                   # the reference node has polled ns
     cases = [("stamp_past", ns - T_NS // 2),                   # older than the last answered sample
-             ("stamp_future", ns + 1000 * T_NS),               # a jump of 1000 periods (bound: 100)
+             ("stamp_future", ns + 5000 * T_NS),               # a jump of 5000 periods (bound: 100; the reference: + 2x its poll gap)
              ("stamp_future", time.time_ns() + 100 * 10**9)]   # 100 s ahead of the wall clock (bound: 1 s)
     for reason, bad in cases:
-        for msg in (rig.meas_msg(0), rig.est_msg(0), rig.ref_msg(0)):
+        for msg in (rig.meas_msg(0), rig.est_msg(0)):
             msg.header.stamp = _stamp(bad)
-            (rig.meas_pub if isinstance(msg, JointState) and len(msg.name) == 6 else
-             rig.est_pub if isinstance(msg, JointState) else rig.ref_pub).publish(msg)
-        _expect("controller", reason, 3)
+            (rig.meas_pub if len(msg.name) == 6 else rig.est_pub).publish(msg)
+        rig.ref_pub.publish(rig.ref_bytes(bad))           # a valid preview with that stamp
+        clock_lead = bad > time.time_ns()
+        _expect("controller", reason, 3 if clock_lead else 2)
         _expect("controller_topic", "measurement")
         _expect("controller_topic", "estimate")
-        _expect("controller_topic", "reference")
+        if clock_lead:
+            _expect("controller_topic", "reference")
         _expect("observer", reason)
         rig.spin(SILENCE_S)
-        assert bad not in rig.commands and bad not in rig.estimates and bad not in rig.references
+        assert bad not in rig.commands and bad not in rig.estimates
+        assert not any(p.start_ns == bad for p in rig.previews)
     malformed = rig.meas_msg(0)
     malformed.header.stamp = Time(sec=1, nanosec=1_500_000_000)
     rig.meas_pub.publish(malformed)
     _expect("controller", "layout")
     _expect("controller_topic", "measurement")
     _expect("observer", "layout")
+    rig.spin(SILENCE_S)
     # the stream goes on: the next sample (one period after the last good one) is answered
     ns = rig.next_stamp()
     rig.send(ns)
@@ -401,11 +441,10 @@ def test_resent_sample_answered_again_with_the_same_command(rig):
     ns = rig.next_stamp()
     rig.send(ns)
     u = rig.answered(ns)
-    assert rig.spin_until(lambda: ns in rig.estimates and ns in rig.references, TIMEOUT_S)
-    n_cmd, n_ref, est = len(rig.command_log), rig.reference_log.count(ns), rig.estimates.pop(ns)
+    assert rig.spin_until(lambda: ns in rig.estimates, TIMEOUT_S)
+    n_cmd, est = len(rig.command_log), rig.estimates.pop(ns)
     rig.meas_pub.publish(rig.meas_msg(ns))          # the lockstep driver's re-send
-    assert rig.spin_until(lambda: len(rig.command_log) > n_cmd and ns in rig.estimates
-                          and rig.reference_log.count(ns) > n_ref, TIMEOUT_S)
+    assert rig.spin_until(lambda: len(rig.command_log) > n_cmd and ns in rig.estimates, TIMEOUT_S)
     assert rig.command_log[-1] == (ns, u) and rig.estimates[ns] == est
 
 
@@ -481,6 +520,9 @@ def test_counters_on_diagnostics(rig):
         assert obs[f"rejected_{reason}"] == str(n), (reason, obs)
     assert obs["rejected"] == str(sum(EXPECTED["observer"].values()))
     assert int(obs["repeated_stamps"]) >= 1
+    # the bad previews were rejected, the stored ones kept: no sample ran out or waited
+    assert ctl["preview_runouts"] == "0" and ctl["waited_for_preview"] == "0"
+    assert int(ctl["previews_received"]) == 3        # the long one, then the past and the jumped stamps
     _, _, ref = rig.status("force_reference")
     assert ref["rejected_stamp_past"] == "1" and ref["rejected_stamp_future"] == "2" and ref["rejected_layout"] == "1"
 
@@ -512,6 +554,13 @@ def test_fault_parameters_validated(rig):
     assert rig.answered(ns) != 0.0
 
 
+def _poll_stamp(rig, ns: int) -> None:
+    """Publish measurement ``ns`` alone and wait until the reference node has polled it."""
+    rig.send(ns, est=None)
+    assert rig.spin_until(lambda: rig.covered(ns), TIMEOUT_S)
+    rig.spin(0.06)                         # three poll periods: it is the newest stamp the node knows
+
+
 def test_reference_limits_refuse_profiles_and_clip_at_run_time(rig):
     for spec, words in (("sine:amplitude_N=2000", ("2000", "force_limit_N = 1608.75")),
                         ("step:amplitude_N=150,rise_s=0", ("rate_limit_N_s", "rise_s")),
@@ -520,34 +569,48 @@ def test_reference_limits_refuse_profiles_and_clip_at_run_time(rig):
         assert not result.successful and all(w in result.reason for w in words), result.reason
     assert rig.get_string("force_reference", "reference") == "sine"
     for name, value, word in (("force_limit_N", 100.0, "200"), ("rate_limit_N_s", 1000.0, "1884.9"),
-                              ("force_limit_N", -5.0, "force_limit_N")):
+                              ("force_limit_N", -5.0, "force_limit_N"),
+                              ("preview_period_s", 0.2, "below preview_horizon_s"),
+                              ("preview_horizon_s", 20.0, "preview_horizon_s")):
         result = rig.set_param("force_reference", name, value)
         assert not result.successful and word in result.reason, result.reason
-    # rate limit 1e4 N/s (10 N per sample), then a profile switch that jumps by 100 N
+    # rate limit 1e4 N/s (10 N per sample), then a profile switch that jumps by 100 N: published at
+    # once from the newest stamp + 2 samples, starting 10 N from the point before it
     assert rig.set_param("force_reference", "rate_limit_N_s", 1e4).successful
     ns = rig.next_stamp()
-    rig.send(ns, est=None, ref=None)
-    assert rig.spin_until(lambda: ns in rig.references, TIMEOUT_S)
-    before = rig.references[ns][0]
+    _poll_stamp(rig, ns)
+    n_before = len(rig.previews)
     assert rig.set_param("force_reference", "reference", "sine:amplitude_N=200,offset_N=100").successful
-    ns = rig.next_stamp()
-    rig.send(ns, est=None, ref=None)
-    assert rig.spin_until(lambda: ns in rig.references, TIMEOUT_S)
-    r, dr, ddr = rig.references[ns]
-    assert r == pytest.approx(before + 10.0, abs=1e-9) and (dr, ddr) == (1e4, 0.0)
-    # a plant change lowers the derived force limit below the running profile: clipped at run time
+    assert rig.spin_until(lambda: len(rig.previews) > n_before, TIMEOUT_S)
+    switch = rig.previews[n_before]
+    assert switch.start_ns == ns + 2 * T_NS and switch.n == 101
+    rig.previews = rig.previews[:n_before]
+    before = rig.reference(switch.start_ns - T_NS)[0]   # what the controller has one sample earlier
+    rig.previews.append(switch)
+    assert switch.r[0] == pytest.approx(before + 10.0, abs=1e-9) and (switch.dr[0], switch.ddr[0]) == (1e4, 0.0)
+    assert np.all(np.abs(np.diff(switch.r[:switch.n])) <= 10.0 + 1e-9)
+    # a plant change lowers the derived force limit below the running profile: clipped at run time,
+    # never beyond it (the force limit wins over the rate limit)
+    n_before = len(rig.previews)
     assert rig.set_param("force_reference", "plant.supply_pressure_Pa", 5e5).successful
+    assert rig.spin_until(lambda: len(rig.previews) > n_before, TIMEOUT_S)
+    change = rig.previews[n_before]
+    assert change.start_ns == switch.start_ns            # no newer stamp known: from the same sample on
     limit = 0.9 * A1 * 5e5
     published = []
     for _ in range(40):
         ns = rig.next_stamp()
-        rig.send(ns, est=None, ref=None)
-        assert rig.spin_until(lambda: ns in rig.references, TIMEOUT_S)
-        published.append(rig.references[ns][0])
+        rig.send(ns, est=None)
+        assert rig.spin_until(lambda: rig.covered(ns), TIMEOUT_S)
+        rig.spin(0.005)
+        if ns >= change.start_ns:
+            published.append(rig.reference(ns)[0])
     assert max(abs(r) for r in published) <= limit + 1e-9 and limit in published
+    assert all(np.max(np.abs(p.r[:p.n])) <= limit + 1e-9 for p in rig.previews[n_before:])
     level, message, values = rig.status("force_reference")
     assert int(values["rate_limited"]) >= 1 and int(values["clipped_force"]) >= 1
     assert values["force_limit_N"] == f"{limit:.6g}" and level == WARN_LEVEL
+    assert int(values["change_previews"]) >= 3       # rate limit, profile, plant
 
 
 def test_nodes_stop_cleanly(rig):

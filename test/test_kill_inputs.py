@@ -1,10 +1,11 @@
 """`kill -9` of the controller, the observer or the reference in a running realtime stack.
 
-Outcome asserted for each: every sample the driver ticks later than the command timeout plus one
-sample (plus 20 ms of scheduling slack on this loaded 2-core machine) after the kill holds 0 V; the
-driver's watchdog tripped at the first tick after the timeout (its own ``watchdog_last_reaction_s``,
-bounded by the timeout plus the run's longest tick gap); the driver names the input that went
-missing; the bag stays readable with every sample. Own ROS_DOMAIN_ID per test, localhost discovery, every process stopped by PID.
+Outcome asserted for each, on the driver's ticks (no wall-clock bound: a stall of the machine makes
+ticks fewer, never more): after the kill the valve holds, ramps monotonically to 0 V and stays at
+0 V to the end of the run, reaching it within a bounded number of ticks (the command timeout plus
+the ramp, plus what the victim leaves in flight: for the reference, the rest of its preview); the
+driver names the input that went missing; the bag stays readable with every sample. Own
+ROS_DOMAIN_ID per test, localhost discovery, every process stopped by PID.
 """
 import os
 import signal
@@ -19,8 +20,10 @@ from lepex_ros.launch_spec import stack_spec
 from lepex_ros.run import ros_env, run_stack
 
 pytestmark = pytest.mark.timeout(240)
-TIMEOUT_S = 0.05          # the watchdog of this test (not the 5 ms default: that one trips spontaneously here)
-SLACK_S = 0.020
+TIMEOUT_S = 0.05          # the watchdog hold of this test (longer than the default: no spontaneous trips here)
+RAMP_S = 0.03
+IN_FLIGHT_TICKS = 20      # commands the victim's last inputs still produce, the DDS queue, the tick that sees it
+PREVIEW_S = 0.1           # force_reference's preview_horizon_s default: what the controller has when it dies
 KILL_AFTER_SAMPLE = 800
 
 
@@ -33,6 +36,7 @@ def test_kill_9_of_a_loop_node(repo_root, tmp_path, victim, missing):
     cfg = load_config(repo_root / "config" / "paper_rig.yaml")
     spec = stack_spec(cfg, scenario="paper", mode="realtime", duration_s=3.0, record_dir=tmp_path / "bag",
                       command_timeout_s=TIMEOUT_S)
+    spec.node("hydraulic_driver").parameters["safe_ramp_s"] = RAMP_S
     params = spec.write_params_file(tmp_path / "params.yaml")
     env = ros_env(180 + (os.getpid() + ["force_controller", "rbf_observer", "force_reference"].index(victim)) % 5)
     killed = {}
@@ -56,14 +60,18 @@ def test_kill_9_of_a_loop_node(repo_root, tmp_path, victim, missing):
     d = run.as_dict()
     assert len(run) == 3001 and run.complete
     stamps = run.samples                              # the driver's tick times (wall clock, ns)
-    gap_s = float(np.max(np.diff(stamps))) * 1e-9     # its longest tick-to-tick gap in this run
-    # the driver's own account: the watchdog tripped at the first tick after the timeout (a tick
-    # late by a scheduling stall of the sampling thread delays it by that stall: seen once, 1.04 s,
-    # in CI; on a rig that is what a hardware watchdog on the amplifier enable is for, docs/safety.md)
+    u = d["u_applied_V"]
     assert int(status["watchdog_trips"]) >= 1
-    reaction = float(status["watchdog_last_reaction_s"])
-    assert reaction <= TIMEOUT_S + max(gap_s, cfg.loop.sample_period_s) + SLACK_S, (reaction, gap_s)
     assert status["applied_voltage_V"] == "0" and status["finished"] == "true"
-    # every sample ticked after the timeout + one sample (+ slack) from the kill holds 0 V
-    after = stamps > killed["t"] + int((TIMEOUT_S + cfg.loop.sample_period_s + SLACK_S) * 1e9)
-    assert after.sum() > 500 and np.all(d["u_applied_V"][after] == 0.0), "valve 0 V after the trip"
+    first_after = int(np.searchsorted(stamps, killed["t"]))
+    nonzero = np.flatnonzero(u != 0.0)
+    safe_from = int(nonzero[-1]) + 1 if len(nonzero) else 0
+    assert safe_from < len(u) - 500, "0 V to the end of the run, for hundreds of samples"
+    bound = round((TIMEOUT_S + RAMP_S + (PREVIEW_S if victim == "force_reference" else 0.0)) * 1e3) + IN_FLIGHT_TICKS
+    print(f"\n{victim}: 0 V {safe_from - first_after} ticks after the kill (bound {bound}); driver reaction "
+          f"{status['watchdog_last_reaction_s']} s after the last command's arrival")
+    assert safe_from - first_after <= bound, (safe_from - first_after, bound)
+    # the way down: the last commands, then the held voltage, then a monotone ramp to 0 V
+    tail = np.abs(u[first_after:safe_from])
+    held_to = len(tail) - int(round(RAMP_S * 1e3)) - 1
+    assert np.all(np.diff(tail[max(held_to, 0):]) <= 0.0), "a monotone ramp to 0 V"

@@ -6,6 +6,8 @@ in a ROS domain of this test run, discovery restricted to localhost. This proces
 stepped in lockstep (publish the measurement of sample k stamped k T, wait for the valve command
 with that stamp, advance the plant with it), and the commands are compared with the same cores
 wired in one process by :func:`lepex_ros.core.sim.run_closed_loop` (the ``lepex sim`` loop).
+The reference arrives as previews (~50 Hz, 100 ms each, docs/ros_interfaces.md); the reference of
+a stamp is read from them with the controller's rule (:class:`lepex_ros.interfaces.PreviewRing`).
 
 Module-scoped: the nodes start once; :func:`lockstep` runs the whole exchange once (with a NaN
 measurement and a refused parameter change on the way) and the tests check its record in
@@ -37,11 +39,12 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from lepex_ros.core.loop import SimDriver
+from lepex_ros.interfaces import Preview, PreviewRing
 from lepex_ros.core.params import dump_config, load_config
 from lepex_ros.core.references import parse_reference_spec
 from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.core.sim import run_closed_loop
-from lepex_ros.ros.conversions import fill_measurement, new_measurement_msg, parse_command, stamp_to_ns
+from lepex_ros.ros.conversions import fill_measurement, new_measurement_msg, parse_command, parse_preview, stamp_to_ns
 from lepex_ros.ros.node_utils import (COMMAND_QOS, COMMAND_TOPIC, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC,
                                       ESTIMATE_TOPIC, LOOP_QOS, MEASUREMENT_TOPIC, REFERENCE_TOPIC)
 
@@ -58,6 +61,7 @@ FIRST_TIMEOUT_S = 10.0       # first command (discovery just settled)
 SAMPLE_TIMEOUT_S = 2.0
 SILENCE_S = 0.3              # how long "no command for the NaN measurement" is watched
 TOL = 1e-9
+PERIOD_NS = 1_000_000
 
 
 # ---------------------------------------------------------------- harness
@@ -71,8 +75,10 @@ class Rig:
         self.codes: dict[str, int] = {}
         self.commands: dict[int, float] = {}
         self.estimates: dict[int, tuple[float, float]] = {}
-        self.references: dict[int, tuple[float, float, float]] = {}
-        self.rx: dict[str, dict[int, float]] = {"command": {}, "estimate": {}, "reference": {}}  # perf_counter
+        self.previews: list[Preview] = []       # every preview received, in arrival order
+        self.preview_rx: list[float] = []       # perf_counter at each
+        self.ahead_at_command: dict[int, int] = {}   # newest preview's end - stamp, when its command arrived
+        self.rx: dict[str, dict[int, float]] = {"command": {}, "estimate": {}}  # perf_counter
         self.diagnostics: list = []
         self.sent = self.sent_invalid = 0       # measurements published (of them with a NaN)
 
@@ -117,7 +123,7 @@ class Rig:
         self.subs = [
             node.create_subscription(JointState, COMMAND_TOPIC, self._on_command, COMMAND_QOS),
             node.create_subscription(JointState, ESTIMATE_TOPIC, self._on_estimate, LOOP_QOS),
-            node.create_subscription(JointTrajectory, REFERENCE_TOPIC, self._on_reference, LOOP_QOS),
+            node.create_subscription(JointTrajectory, REFERENCE_TOPIC, self._on_reference, LOOP_QOS, raw=True),
             node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self.diagnostics.append, DIAGNOSTICS_QOS),
         ]
         self.set_clients = {n: node.create_client(SetParameters, f"/{n}/set_parameters") for n in NODES}
@@ -143,16 +149,29 @@ class Rig:
         ns = stamp_to_ns(msg.header.stamp)
         self.rx["command"][ns] = time.perf_counter()
         self.commands[ns] = parse_command(msg)
+        if self.previews:
+            self.ahead_at_command.setdefault(ns, self.previews[-1].end_ns - ns)
 
     def _on_estimate(self, msg: JointState) -> None:
         ns = stamp_to_ns(msg.header.stamp)
         self.rx["estimate"][ns] = time.perf_counter()
         self.estimates[ns] = (msg.position[0], msg.position[1])
 
-    def _on_reference(self, msg: JointTrajectory) -> None:
-        p, ns = msg.points[0], stamp_to_ns(msg.header.stamp)
-        self.rx["reference"][ns] = time.perf_counter()
-        self.references[ns] = (p.positions[0], p.velocities[0], p.accelerations[0])
+    def _on_reference(self, data: bytes) -> None:
+        self.preview_rx.append(time.perf_counter())
+        self.previews.append(parse_preview(data, Preview(), PERIOD_NS))
+
+    def reference(self, ns: int) -> tuple[float, float, float] | None:
+        """The reference at stamp ``ns`` by the controller's rule over every preview received."""
+        ring = PreviewRing(size=len(self.previews) or 1)
+        for p in self.previews:
+            ring.spare().copy_from(p)
+            ring.commit()
+        status, ref = ring.sample(ns)
+        return ref if status == ring.COVERED else None
+
+    def covered(self, ns: int) -> bool:
+        return any(p.start_ns <= ns <= p.end_ns for p in self.previews)
 
     def spin_until(self, done, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -238,7 +257,6 @@ class Record:
     bad_spec_value_after: str = ""
     nan_commanded: bool = True
     nan_estimated: bool = True
-    nan_referenced: bool = False
 
 
 @pytest.fixture(scope="module")
@@ -260,7 +278,6 @@ def lockstep(rig) -> Record:
             rig.publish(msg, valid=False)
             rec.nan_commanded = rig.spin_until(lambda: stamp in rig.commands, SILENCE_S)
             rec.nan_estimated = stamp in rig.estimates
-            rec.nan_referenced = stamp in rig.references
         fill_measurement(msg, m, stamp)
         sent = rig.publish(msg)
         if not rig.spin_until(lambda: stamp in rig.commands, FIRST_TIMEOUT_S if k == 0 else SAMPLE_TIMEOUT_S):
@@ -269,8 +286,9 @@ def lockstep(rig) -> Record:
         rec.stamps.append(stamp)
         driver.advance(rig.commands[stamp])
     rec.wall_s = time.perf_counter() - wall0
-    # the driver waits for commands only: let the estimates and references of the last samples in
-    rig.spin_until(lambda: all(s in rig.estimates and s in rig.references for s in rec.stamps), SAMPLE_TIMEOUT_S)
+    # the driver waits for commands only: let the estimates and previews of the last samples in
+    rig.spin_until(lambda: all(s in rig.estimates for s in rec.stamps) and rig.covered(rec.stamps[-1]),
+                   SAMPLE_TIMEOUT_S)
     return rec
 
 
@@ -296,7 +314,9 @@ def test_lockstep_commands_match_in_process_run(rig, lockstep, offline):
     # the rest of the exchange agrees too
     assert _max_diff([rig.estimates[s][0] for s in lockstep.stamps], offline["force_hat_N"]) <= TOL
     assert _max_diff([rig.estimates[s][1] for s in lockstep.stamps], offline["spool_hat_A"]) <= TOL
-    assert _max_diff([rig.references[s][0] for s in lockstep.stamps], offline["ref_N"]) <= TOL
+    refs = [rig.reference(s) for s in lockstep.stamps]
+    assert None not in refs
+    assert _max_diff([r[0] for r in refs], offline["ref_N"]) <= TOL
     # a real loop, not zeros: it follows 200 sin(3 pi t) N closely after the start
     assert max(abs(u) for u in ros_u) > 0.1
     assert _max_diff(offline["force_N"][50:], offline["ref_N"][50:]) < 5.0
@@ -307,14 +327,34 @@ def test_lockstep_commands_match_in_process_run(rig, lockstep, offline):
         dt = sorted(rx[s] - lockstep.sent_at[s] for s in lockstep.stamps)
         lines.append(f"  measurement -> {topic} received here: median {statistics.median(dt) * 1e3:.2f} ms, "
                      f"p99 {dt[int(0.99 * len(dt))] * 1e3:.2f} ms, max {dt[-1] * 1e3:.2f} ms")
+    gaps = sorted(b - a for a, b in zip(rig.preview_rx, rig.preview_rx[1:]))
+    ahead = sorted(rig.ahead_at_command[s] for s in lockstep.stamps if s in rig.ahead_at_command)
+    lines.append(f"  previews: {len(rig.previews)} received, {rig.previews[-1].n} points, period median "
+                 f"{statistics.median(gaps) * 1e3:.1f} ms, max {gaps[-1] * 1e3:.1f} ms; newest preview's end - stamp "
+                 f"at each command: min {ahead[0] / 1e6:.0f} ms, median {statistics.median(ahead) / 1e6:.0f} ms")
     print("\n" + "\n".join(lines))
+
+
+def test_lockstep_previews_stay_ahead_of_the_loop(rig, lockstep):
+    """Polled at 50 Hz wall, the 100 ms preview stays ahead of lockstep's few hundred samples/s: every
+    command was answered while a received preview still covered its sample. (How far ahead is timing:
+    printed by the first test; measured 90-99 ms at ~200 samples/s, 44 ms once when the loaded machine
+    stalled the reference process; the logic is that the loop never outran it.)"""
+    previews = rig.previews
+    assert all(p.n == 101 and p.period_ns == PERIOD_NS for p in previews)
+    assert previews[0].start_ns == 0                       # the first measurement: the time base
+    starts = [p.start_ns for p in previews]
+    assert starts == sorted(starts)
+    ahead = [rig.ahead_at_command[s] for s in lockstep.stamps if s in rig.ahead_at_command]
+    assert len(ahead) >= len(lockstep.stamps) - 1
+    assert min(ahead) >= 0, min(ahead)
 
 
 def test_nan_measurement_rejected_and_later_one_answered(rig, lockstep):
     stamp = NAN_AT * lockstep.period_ns
     assert not lockstep.nan_commanded, "a command was published for the NaN measurement"
     assert not lockstep.nan_estimated, "the observer answered the NaN measurement"
-    assert lockstep.nan_referenced       # force_reference answers on the stamp alone
+    assert rig.covered(stamp)            # force_reference previews from the stamps alone
     # the valid measurement with the same stamp, sent afterwards, was answered (and the loop
     # stayed on the in-process trajectory: test_lockstep_commands_match_in_process_run)
     assert stamp in rig.commands and stamp in rig.estimates
@@ -329,23 +369,33 @@ def test_bad_reference_spec_refused_old_profile_kept(rig, lockstep, offline):
         assert text in result.reason, (text, result.reason)
     assert lockstep.bad_spec_value_after == "sine"
     after = lockstep.stamps[BAD_SPEC_AT:]
-    assert _max_diff([rig.references[s][0] for s in after], offline["ref_N"][BAD_SPEC_AT:]) <= TOL
+    assert _max_diff([rig.reference(s)[0] for s in after], offline["ref_N"][BAD_SPEC_AT:]) <= TOL
 
 
 def test_valid_reference_spec_switches_profile(rig, lockstep):
+    """A switch is published at once, starting 2 samples after the newest stamp (N - 1): sample N
+    keeps the old profile, N + 1 on have the new one, on the same time base."""
     spec = "sine:amplitude_N=100,frequency_hz=2"
+    n_before = len(rig.previews)
     result = rig.set_string("force_reference", "reference", spec)
     assert result.successful, result.reason
     assert rig.get_string("force_reference", "reference") == spec
-    driver, k = lockstep.driver, N_SAMPLES
-    stamp = k * lockstep.period_ns
-    msg = fill_measurement(new_measurement_msg(), driver.sample(), stamp)
-    rig.publish(msg)
-    assert rig.spin_until(lambda: stamp in rig.references and stamp in rig.commands, SAMPLE_TIMEOUT_S)
-    driver.advance(rig.commands[stamp])
-    expected = parse_reference_spec(spec).sample(stamp / 1e9)        # first stamp was 0
-    assert max(abs(a - b) for a, b in zip(rig.references[stamp], expected)) <= TOL
-    assert abs(expected[0] - parse_reference_spec("sine").sample(stamp / 1e9)[0]) > 50.0  # really another profile
+    start = (N_SAMPLES + 1) * lockstep.period_ns
+    assert rig.spin_until(lambda: any(p.start_ns == start for p in rig.previews[n_before:]), SAMPLE_TIMEOUT_S), \
+        [p.start_ns for p in rig.previews[n_before:]]
+    assert all(p.start_ns <= start for p in rig.previews[n_before:])   # nothing newer before sample N
+    driver = lockstep.driver
+    for k in (N_SAMPLES, N_SAMPLES + 1, N_SAMPLES + 2):
+        stamp = k * lockstep.period_ns
+        rig.publish(fill_measurement(new_measurement_msg(), driver.sample(), stamp))
+        assert rig.spin_until(lambda: stamp in rig.commands, SAMPLE_TIMEOUT_S)
+        driver.advance(rig.commands[stamp])
+        profile = "sine" if k == N_SAMPLES else spec
+        expected = parse_reference_spec(profile).sample(stamp / 1e9)        # first stamp was 0
+        assert max(abs(a - b) for a, b in zip(rig.reference(stamp), expected)) <= TOL, (k, profile)
+    stamp = (N_SAMPLES + 1) * lockstep.period_ns
+    assert abs(parse_reference_spec(spec).sample(stamp / 1e9)[0]
+               - parse_reference_spec("sine").sample(stamp / 1e9)[0]) > 50.0  # really another profile
 
 
 def test_diagnostics_report_counts(rig, lockstep):
@@ -375,9 +425,14 @@ def test_diagnostics_report_counts(rig, lockstep):
     assert ctl["commands"] == str(valid)
     assert ctl["incomplete"] == "0" and ctl["controller_kind"] == "adaptive"
     assert float(ctl["compute_max_us"]) > 0.0 and math.isfinite(float(ctl["nn_weight_norm"]))
+    # the reference: only sample 0 can have waited for a preview (lockstep: none ran out)
+    assert ctl["preview_runouts"] == "0" and int(ctl["waited_for_preview"]) <= 1
+    assert int(ctl["previews_received"]) == len(rig.previews) and ctl["preview_points"] == "101"
+    assert ctl["preview_runout"] == "wait"
     _, _, ref = latest["force_reference"]
-    assert ref["answered"] == str(rig.sent)                # the NaN one too: only its stamp is used
-    assert ref["missing_samples"] == str(valid - rig.sent)  # -1: the NaN one's stamp came twice
+    assert ref["previews"] == str(len(rig.previews)) and int(ref["polls"]) >= int(ref["previews"])
+    assert ref["rejected"] == "0" and ref["preview_points"] == "101"
+    assert ref["newest_stamp_ns"] == str((N_SAMPLES + 2) * PERIOD_NS)
     assert ref["reference"].startswith(f"sine:amplitude_N={'100' if ref['switches'] == '1' else '200'}")
 
 
@@ -425,3 +480,4 @@ def test_parameter_changes_rebuild_cores_in_process(monkeypatch):
             node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
+

@@ -375,7 +375,10 @@ def test_recorder_node_enospc_stops_recording_reports_error_and_stays_alive(tmp_
     executor = SingleThreadedExecutor(context=ctx)
     recorder = None
     try:
+        # nice 0: the node applies its scheduling to the whole process, here pytest's (nice 19, the
+        # recorder's default, would stay with every later test and the processes it starts)
         recorder = BagRecorder(context=ctx, parameter_overrides=[
+            Parameter("nice", value=0),
             Parameter("output_dir", value=str(bag)), Parameter("topics", value=[MEAS, "/diagnostics"]),
             Parameter("topic_types", value=[f"{MEAS}:{JS}", "/diagnostics:diagnostic_msgs/msg/DiagnosticArray"])])
         fake = inject_enospc(recorder.bag)        # unlimited until a budget is set

@@ -5,6 +5,8 @@ started by PID (StackProcesses.stop: SIGINT, wait, SIGKILL). `kill -9` of loop n
 """
 import json
 import os
+import signal
+import time
 
 import numpy as np
 import pytest
@@ -39,8 +41,11 @@ def lockstep_run(tmp_path_factory, repo_root):
 
 def test_lockstep_run_equals_lepex_sim(lockstep_run, repo_root):
     run = json.loads((lockstep_run / "m.json").read_text())
-    sim = run_closed_loop(load_config(repo_root / "config" / "paper_rig.yaml"), get_scenario("paper"),
-                          "adaptive", duration_s=1.5).metrics
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    lost, differ = lockstep_record_problems(lockstep_run / "bag", cfg, 1.5)   # sample by sample first
+    assert not differ, f"the lockstep loop differs from lepex sim: {differ}"
+    assert not lost, f"the recorder lost samples of a lockstep run (the loop itself equals lepex sim): {lost}"
+    sim = run_closed_loop(cfg, get_scenario("paper"), "adaptive", duration_s=1.5).metrics
     assert run["error_source"] == "sim_truth"
     for key in ("max_abs_error_N", "rms_error_N", "max_abs_error_all_N", "observer_rms_error_FL_N"):
         assert abs(run[key] - sim[key]) <= 1e-6, key
@@ -61,8 +66,10 @@ def test_recorded_bag_opens_with_rosbags_and_mcap(lockstep_run):
         assert types[topic] == typ
     # one message per sample; a lockstep re-send of an unanswered sample (driver, after 1 s on a
     # loaded machine) repeats a stamp, so count distinct stamps
-    for topic in ("/lepex/measurement", "/lepex/sim_truth", "/lepex/estimate", "/lepex/reference", "/lepex/valve_command"):
+    for topic in ("/lepex/measurement", "/lepex/sim_truth", "/lepex/estimate", "/lepex/valve_command"):
         assert counts[topic] >= 1501, (topic, counts[topic])
+    # the reference is a 100 ms preview re-sent as the loop moves on: far fewer messages, every sample covered
+    assert 1 <= counts["/lepex/reference"] < 1501
     run = load_run(bag)
     assert len(run.samples) == 1501
     assert all(run.has_estimate) and all(run.has_reference) and all(run.has_command)
@@ -86,25 +93,131 @@ def test_bag_alone_reproduces_the_run(lockstep_run):
     assert np.all(np.isfinite(d["u_cmd_V"])) and np.all(np.abs(d["u_applied_V"]) <= 10.0)
 
 
+def lockstep_record_problems(bag, cfg, duration_s: float) -> tuple[list[str], list[str]]:
+    """(what the recorder missed, where the loop differs from lepex sim) for a lockstep bag.
+
+    The two are judged apart: a lockstep loop must be deterministic, and a sample the recorder lost
+    leaves the metrics of `lepex run` computed over the samples it has (losing sample 1 alone turns
+    lepex sim's 1.885 N into 1.610 N on `paper`, the CI failure of issue 11), so a recording gap must
+    be named as one, not passed off as a different run. Every recorded value is compared with lepex
+    sim's at its own stamp, so a loop difference is found even in a bag with gaps.
+    """
+    trace = run_closed_loop(cfg, get_scenario("paper"), "adaptive", duration_s=duration_s).trace
+    n = len(trace["t_s"])
+    run = load_run(bag)
+    period_ns = round(cfg.loop.sample_period_s * 1e9)
+    k = run.samples // period_ns
+    f = run.fields
+    lost = []
+    if len(run) != n or not np.array_equal(run.samples, np.arange(n, dtype=np.int64) * period_ns):
+        gaps = [(int(a), int(b - a - 1)) for a, b in zip(k[:-1], k[1:]) if b - a > 1]
+        lost.append(f"{n - len(run)} of {n} measurements not recorded (first recorded sample {k[0]}, last "
+                    f"{k[-1]}, gaps (after sample, length) {gaps[:8]}{' ...' if len(gaps) > 8 else ''})")
+    for key in ("truth", "estimate", "reference", "command"):
+        if not f[f"has_{key}"].all():
+            missing = np.flatnonzero(~f[f"has_{key}"])
+            lost.append(f"{key}: {missing.size} recorded samples without it (samples {k[missing][:8].tolist()}"
+                        f"{' ...' if missing.size > 8 else ''})")
+    if not run.complete:
+        lost.append("the MCAP file has no footer (recorder stopped before closing it)")
+    differ = []
+    pairs = {"force_true_N": ("force_N", 1e-9), "force_meas_N": ("force_meas_N", 1e-9), "ref_N": ("ref_N", 1e-9),
+             "force_hat_N": ("force_hat_N", 1e-9), "u_applied_V": ("u_V", 1e-12), "u_cmd_V": ("u_cmd_V", 1e-12)}
+    inside = k < n
+    for field, (column, tol) in pairs.items():
+        x = f[field][inside]
+        ok = np.isfinite(x)
+        dev = np.abs(x[ok] - trace[column][k[inside][ok]])
+        if dev.size and dev.max() > tol:
+            i = int(np.argmax(dev > tol))
+            differ.append(f"{field}: {int((dev > tol).sum())} samples differ from lepex sim by more than {tol:g} "
+                          f"(first at sample {k[inside][ok][i]}: {x[ok][i]!r} vs {trace[column][k[inside][ok][i]]!r})")
+    return lost, differ
+
+
+def composed_lockstep_argv(repo_root, out, duration_s, offset):
+    return ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper",
+            "--duration", str(duration_s), "--mode", "lockstep", "--composed", "--record", str(out / "bag"),
+            "--json", str(out / "m.json"), "--domain-id", str(_domain(offset))]
+
+
 def test_composed_lockstep_run_equals_lepex_sim(tmp_path, repo_root):
-    """`lepex run --composed`: the four loop nodes in one process compute the same run."""
-    argv = ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper",
-            "--duration", "1.0", "--mode", "lockstep", "--composed", "--record", str(tmp_path / "bag"),
-            "--json", str(tmp_path / "m.json"), "--domain-id", str(_domain(13))]
-    assert main(argv) == 0
+    """`lepex run --composed`: the four loop nodes in one process compute the same run, sample for
+    sample, and the recorder gets every sample of it."""
+    assert main(composed_lockstep_argv(repo_root, tmp_path, 1.0, 13)) == 0
     run = json.loads((tmp_path / "m.json").read_text())
-    sim = run_closed_loop(load_config(repo_root / "config" / "paper_rig.yaml"), get_scenario("paper"),
-                          "adaptive", duration_s=1.0).metrics
-    # (seen once in CI, not reproduced in 10 runs: 1.61 N against 1.88 N; the message keeps what
-    # the driver and the loop nodes said, to find the path that differed)
-    logs = (tmp_path / "bag_logs" / "lepex_stack.log").read_text(errors="replace")
-    why = (f"driver: resends {run['driver_diagnostics'].get('lockstep_resends')}, unmatched "
-           f"{run['driver_diagnostics'].get('unmatched_commands')}, rejected {run['driver_diagnostics'].get('rejected_commands')}; "
-           f"log warnings: {[ln for ln in logs.splitlines() if 'WARN' in ln or 'ERROR' in ln][:10]}")
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    lost, differ = lockstep_record_problems(tmp_path / "bag", cfg, 1.0)
+    d = run["driver_diagnostics"]
+    where = (f"driver: resends {d.get('lockstep_resends')}, unmatched {d.get('unmatched_commands')}, "
+             f"rejected {d.get('rejected_commands')}")
+    assert not differ, f"the lockstep loop differs from lepex sim: {differ}; {where}"
+    assert not lost, f"the recorder lost samples of a lockstep run (the loop itself equals lepex sim): {lost}; {where}"
+    sim = run_closed_loop(cfg, get_scenario("paper"), "adaptive", duration_s=1.0).metrics
     for key in ("max_abs_error_N", "rms_error_N", "max_abs_error_all_N", "observer_rms_error_FL_N"):
-        assert abs(run[key] - sim[key]) <= 1e-6, f"{key}: {run[key]} vs {sim[key]}; {why}"
+        assert abs(run[key] - sim[key]) <= 1e-6, f"{key}: {run[key]} vs {sim[key]}"
     assert run["composed"] is True and set(run["exit_codes"]) == {"bag_recorder", "lepex_stack"}
     assert all(code == 0 for code in run["exit_codes"].values()), run["exit_codes"]
+
+
+STALL_AFTER_SAMPLE = 3     # the recorder is stopped once the loop has published this many samples
+RESEND_S = 0.001           # the driver re-sends every sample not answered within this (polled every 10 ms)
+
+
+@pytest.mark.parametrize("duration, stall_s", [(1.0, 0.5)])
+def test_composed_lockstep_is_exact_through_resends_and_a_recorder_stall(tmp_path, repo_root, duration, stall_s):
+    """Two ways a lockstep run can go wrong, both forced here, in one run:
+
+    - re-sent samples: with ``lockstep_resend_s`` 1 ms, hundreds of samples are published again
+      with the same stamp while their answers are on the way (the path a sample published before a
+      loop link matched takes): the observer, the reference and the controller answer a repeated
+      stamp without integrating it twice, the driver drops the late second answers
+      (``unmatched_commands``); the run must still equal lepex sim sample for sample;
+    - a recorder that falls behind: it is frozen (SIGSTOP) for ``stall_s`` right after the first
+      samples, as a loaded machine or a recorder still matching new writers does. Lockstep has no
+      deadline, so the stall may cost time, never samples: the bag must hold every sample. (With
+      the writers' keep-last-10 history the loop ran on and the samples of the stall were lost for
+      good, and `lepex run`'s metrics were computed over the rest: the CI failure of issue 11, 1.61 N
+      for 1.88 N, was this at the start, a recorder that had not matched a writer yet.)"""
+    from rosgraph_msgs.msg import Clock as ClockMsg
+
+    from lepex_ros.run import ros_env, run_stack
+
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    spec = stack_spec(cfg, scenario="paper", mode="lockstep", duration_s=duration, record_dir=tmp_path / "bag",
+                      composed=True)
+    next(n for n in spec.composed if n.name == "hydraulic_driver").parameters["lockstep_resend_s"] = RESEND_S
+    params = spec.write_params_file(tmp_path / "params.yaml")
+    env = ros_env(_domain(17))
+    seen = {}
+
+    def stall_recorder(monitor, procs):
+        newest = []
+        sub = monitor.node.create_subscription(
+            ClockMsg, "/clock", lambda m: newest.append(m.clock.sec * 1_000_000_000 + m.clock.nanosec), 10)
+        try:
+            deadline = time.monotonic() + 60.0      # a guard against a stack that never starts, not a bound
+            while not newest or newest[-1] < STALL_AFTER_SAMPLE * 1_000_000:
+                assert time.monotonic() < deadline and not procs.dead(), ("the loop did not start", procs.dead())
+                monitor.executor.spin_once(timeout_sec=0.01)
+        finally:
+            monitor.node.destroy_subscription(sub)
+        recorder = procs.procs["bag_recorder"]
+        recorder.send_signal(signal.SIGSTOP)
+        try:
+            seen["stalled_at_sample"] = newest[-1] // 1_000_000
+            time.sleep(stall_s)
+        finally:
+            recorder.send_signal(signal.SIGCONT)
+
+    status, _, codes = run_stack(spec, params, env, tmp_path / "logs", timeout_s=120.0, during=stall_recorder)
+    assert all(c == 0 for c in codes.values()), codes
+    lost, differ = lockstep_record_problems(tmp_path / "bag", cfg, duration)
+    print(f"\nrecorder stopped at sample {seen['stalled_at_sample']}; driver: resends {status.get('lockstep_resends')}, "
+          f"unmatched commands {status.get('unmatched_commands')}")
+    assert int(status["lockstep_resends"]) > 0, "the run re-sent no sample: the repeated-stamp path went untested"
+    assert not differ, f"the lockstep loop differs from lepex sim: {differ}"
+    assert not lost, f"a {stall_s:g} s recorder stall from sample {seen['stalled_at_sample']} lost samples: {lost}"
 
 
 def test_in_process_realtime_loop_equals_lepex_sim(tmp_path, repo_root):

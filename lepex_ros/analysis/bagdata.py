@@ -30,10 +30,27 @@ exact stamp equality, NaN (and ``has_<topic>`` False) where a sample got no mess
 whose stamp is no recorded measurement's are dropped and counted in a warning.
 
 A repeated stamp (lockstep re-publishes an unanswered sample with the same stamp, and "a repeated
-stamp *replaces* the earlier message", see nodes/hydraulic_driver.py): for measurement, truth,
-estimate and reference the **last** message of a stamp (in log-time order) is kept; for the valve
-command the **first** one (the one the driver applied; the driver ignores later ones). Duplicates
-are counted in a warning.
+stamp *replaces* the earlier message", see nodes/hydraulic_driver.py): for measurement, truth and
+estimate the **last** message of a stamp (in log-time order) is kept; for the valve command the
+**first** one (the one the driver applied; the driver ignores later ones). Duplicates are counted
+in a warning.
+
+The reference is one value per sample too, derived from the recorded ``/lepex/reference``
+previews with the controller's rule (docs/ros_interfaces.md, :mod:`lepex_ros.interfaces`): for
+sample k the newest preview (in log-time order) whose first stamp is <= k, its point i =
+round((k - start) / T) and a second-order Taylor step dt = k - (start + i T) from it
+(:func:`~lepex_ros.interfaces.preview_taylor`, the controller's own expression, so the values are
+bit-identical to what it computed from the same preview). A sample past the end of that preview
+has no reference (NaN, ``has_reference`` False: the controller held 0 V there). T is the
+preview's spacing (time_from_start), or for one-point previews the median sample period. A bag
+of the one-point-per-sample design (each message at its sample's stamp, ``lepex run`` before
+previews, and the in-process loop still) gives, by the same rule, each sample its own message
+(dt = 0), the last one of a repeated stamp. Previews that break the layout (joint name, spacing,
+non-finite values) are skipped with a warning, as the controller rejects them. Caveat: the
+controller used the newest preview it had *received* when it answered k; right after a profile
+switch (published 2 samples ahead) a sample may have been answered before the switch's preview
+arrived, which the recording cannot tell (the derived reference then shows the new profile one
+or two samples early).
 
 Clocks and latency
 ------------------
@@ -88,13 +105,14 @@ from ..interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, JOINT_STATE, JOINT_TRAJ
                           MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES)
 from ..interfaces import LOOP_TOPIC_TYPES as CONTRACT_TYPES  # noqa: E402
 from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC  # noqa: E402
+from ..interfaces import (WALL_CLOCK_MIN_NS, Preview, PreviewError, check_preview, decode_preview,  # noqa: E402
+                          preview_from_msg, preview_index, preview_taylor)
 
 REQUIRED_TOPICS = (MEASUREMENT_TOPIC, ESTIMATE_TOPIC, REFERENCE_TOPIC, COMMAND_TOPIC)
 
 
 REFERENCE_JOINTS = [REFERENCE_JOINT]
 
-WALL_CLOCK_MIN_NS = 10**17           # stamps from here on are epoch (wall clock) ns, not sim time
 MISSING_NS = np.iinfo(np.int64).min  # the *_log_ns value of a sample without that message
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -117,21 +135,22 @@ FIELD_DOC = {
     "residual_spool_A_s": "/lepex/estimate velocity[1]: residual of dx_v/dt [A/s]",
     "innovation_N": "/lepex/estimate effort[0] [N]",
     "residual_force_accel_N_s2": "/lepex/estimate effort[1]: rate of the force residual [N/s^2]",
-    "ref_N": "/lepex/reference point positions[0] [N]",
-    "ref_rate_N_s": "/lepex/reference point velocities[0] [N/s]",
-    "ref_accel_N_s2": "/lepex/reference point accelerations[0] [N/s^2]",
+    "ref_N": "reference r at the stamp [N]: the newest /lepex/reference preview starting at or before it, "
+             "point round((k - start)/T), Taylor to k (the controller's rule)",
+    "ref_rate_N_s": "reference r' at the stamp [N/s] (same rule)",
+    "ref_accel_N_s2": "reference r'' at the stamp [N/s^2] (same rule)",
     "u_cmd_V": "/lepex/valve_command position[0]: the answer to this sample, for [t_k+1, t_k+2) [V]",
     "latency_stamp_s": "command log time - measurement stamp [s] (meaningful in realtime)",
     "latency_log_s": "command log time - measurement log time [s] (meaningful in lockstep)",
     "sample_to_command_latency_s": "latency_stamp_s in realtime, latency_log_s in lockstep [s]",
     "has_truth": "bool: a /lepex/sim_truth message answers this sample",
     "has_estimate": "bool: a /lepex/estimate message answers this sample",
-    "has_reference": "bool: a /lepex/reference message answers this sample",
+    "has_reference": "bool: a recorded /lepex/reference preview covers this sample",
     "has_command": "bool: a /lepex/valve_command message answers this sample",
     "measurement_log_ns": "int64 bag log time (recorder receive time) of the measurement [ns]",
     "truth_log_ns": "int64 log time of the truth message [ns]; MISSING_NS if none",
     "estimate_log_ns": "int64 log time of the estimate [ns]; MISSING_NS if none",
-    "reference_log_ns": "int64 log time of the reference [ns]; MISSING_NS if none",
+    "reference_log_ns": "int64 log time of the preview the reference comes from [ns]; MISSING_NS if none",
     "command_log_ns": "int64 log time of the valve command [ns]; MISSING_NS if none",
 }
 
@@ -191,12 +210,24 @@ def _decode_estimate(msg) -> list[float]:
             + _seq(msg.effort, 2, "estimate effort", pad=True))
 
 
-def _decode_reference(msg) -> list[float]:
-    if list(msg.joint_names) != REFERENCE_JOINTS or len(msg.points) != 1:
-        raise _Bad(f"reference: expected joint_names {REFERENCE_JOINTS} and one point")
-    p = msg.points[0]
-    return (_seq(p.positions, 1, "reference positions") + _seq(p.velocities, 1, "reference velocities")
-            + _seq(p.accelerations, 1, "reference accelerations"))
+def _decode_preview(data: bytes, out: Preview) -> Preview:
+    """A recorded preview (CDR bytes) into ``out``: numpy on the bytes, rosbags for other encodings."""
+    try:
+        return decode_preview(data, out)
+    except PreviewError:
+        if len(data) >= 4 and data[1] == 1:
+            raise
+    return preview_from_msg(_typestore().deserialize_cdr(data, CONTRACT_TYPES[REFERENCE_TOPIC]), out)
+
+
+def _check_recorded_preview(p: Preview, grid_period_ns: int) -> None:
+    """The controller's layout checks (names, spacing: the samples' period within 1 %, finite values;
+    no plausibility bounds)."""
+    n = p.n
+    T = round(int(p.tfs_ns[n - 1]) / (n - 1)) if n > 1 else grid_period_ns
+    if n > 1 and abs(T - grid_period_ns) > grid_period_ns // 100:
+        raise PreviewError(f"reference preview: points {T} ns apart, the samples {grid_period_ns} ns")
+    check_preview(p, T)
 
 
 def _decode_command(msg) -> list[float]:
@@ -210,7 +241,7 @@ class _Spec:
     topic: str
     fields: tuple[str, ...]
     decode: Callable
-    keep: str   # which message of a repeated stamp: "last" | "first"
+    keep: str   # which message of a repeated stamp: "last" | "first"; "preview": the reference rule
 
 
 SPECS = (
@@ -221,7 +252,7 @@ SPECS = (
     _Spec("estimate", ESTIMATE_TOPIC,
           ("force_hat_N", "spool_hat_A", "residual_force_N_s", "residual_spool_A_s", "innovation_N",
            "residual_force_accel_N_s2"), _decode_estimate, "last"),
-    _Spec("reference", REFERENCE_TOPIC, ("ref_N", "ref_rate_N_s", "ref_accel_N_s2"), _decode_reference, "last"),
+    _Spec("reference", REFERENCE_TOPIC, ("ref_N", "ref_rate_N_s", "ref_accel_N_s2"), None, "preview"),
     _Spec("command", COMMAND_TOPIC, ("u_cmd_V",), _decode_command, "first"),
 )
 
@@ -489,6 +520,78 @@ def _dedupe(stamps: np.ndarray, logs: np.ndarray, keep: str) -> np.ndarray:
     return order[first]
 
 
+def _reference_fields(spec: _Spec, messages: tuple[list[int], list[bytes]], samples: np.ndarray,
+                      warnings: list[str], counts: dict[str, int]) -> dict[str, np.ndarray]:
+    """The reference fields on the sample grid from the recorded previews (module docstring).
+
+    Two passes over the messages so that memory does not grow with the run: the first decodes
+    and checks each preview into one reused buffer, keeping its start, length and spacing; then
+    every sample is given its preview (newest in log order starting at or before it); the second
+    pass decodes only the previews some sample uses and reads their points."""
+    logs_list, datas = messages
+    N = samples.size
+    grid_T = int(round(float(np.median(np.diff(samples))))) if N > 1 else 1_000_000
+    grid_T = max(grid_T, 1)
+    M = len(datas)
+    order = np.lexsort((np.arange(M), np.asarray(logs_list, dtype=np.int64))) if M else np.zeros(0, dtype=np.int64)
+    starts = np.zeros(M, dtype=np.int64)
+    npts = np.zeros(M, dtype=np.int64)
+    period = np.ones(M, dtype=np.int64)
+    ok = np.zeros(M, dtype=bool)
+    buf = Preview()
+    bad, first_error = 0, ""
+    for j, m in enumerate(order.tolist()):           # j: log order
+        try:
+            p = _decode_preview(datas[m], buf)
+            _check_recorded_preview(p, grid_T)
+        except Exception as exc:   # noqa: BLE001 - a bad message is skipped and counted, as the controller does
+            bad += 1
+            first_error = first_error or f"{type(exc).__name__}: {exc}"
+            continue
+        starts[j], npts[j], period[j], ok[j] = p.start_ns, p.n, p.period_ns, True
+    if bad:
+        warnings.append(f"{spec.topic}: {bad} of {M} message(s) could not be decoded or break the preview "
+                        f"contract, skipped (first: {first_error})")
+    counts[spec.topic] = int(ok.sum())
+    logs = np.asarray(logs_list, dtype=np.int64)[order] if M else np.zeros(0, dtype=np.int64)
+    good = np.flatnonzero(ok)                        # log-order indices of the valid previews
+    has = np.zeros(N, dtype=bool)
+    log_out = np.full(N, MISSING_NS, dtype=np.int64)
+    cols = {name: np.full(N, np.nan) for name in spec.fields}
+    if good.size:
+        by_start = good[np.argsort(starts[good], kind="stable")]
+        newest = np.maximum.accumulate(by_start)     # newest (log order) among those starting <= each
+        pos = np.searchsorted(starts[by_start], samples, side="right") - 1
+        cand = pos >= 0
+        use = np.full(N, -1, dtype=np.int64)
+        use[cand] = newest[pos[cand]]
+        k = np.flatnonzero(cand)
+        j = use[k]
+        i = preview_index(samples[k], starts[j], period[j])
+        covered = i < npts[j]
+        k, j, i = k[covered], j[covered], i[covered]
+        has[k] = True
+        log_out[k] = logs[j]
+        dt = (samples[k] - (starts[j] + i * period[j])) / 1e9
+        point = np.empty((3, k.size))
+        srt = np.argsort(j, kind="stable")
+        js = j[srt]
+        bounds = np.flatnonzero(np.diff(js)) + 1
+        for a, b in zip(np.concatenate(([0], bounds)).tolist(), np.concatenate((bounds, [js.size])).tolist()):
+            if a == b:
+                continue
+            p = _decode_preview(datas[int(order[js[a]])], buf)
+            sel = srt[a:b]
+            ii = i[sel]
+            point[0, sel], point[1, sel], point[2, sel] = p.r[ii], p.dr[ii], p.ddr[ii]
+        r, dr, ddr = preview_taylor(point[0], point[1], point[2], dt)
+        for name, values in zip(spec.fields, (r, dr, ddr)):
+            cols[name][k] = values
+    if M and (short := N - int(has.sum())):
+        warnings.append(f"{spec.topic}: {short} of {N} samples are covered by no preview (NaN there)")
+    return {**cols, f"has_{spec.key}": has, f"{spec.key}_log_ns": log_out}
+
+
 def _classify_clock(ns: int) -> str:
     return "wall" if ns >= WALL_CLOCK_MIN_NS else "sim"
 
@@ -598,6 +701,8 @@ def load_run(bag_dir: str | Path, *, required: Iterable[str] = REQUIRED_TOPICS,
     decoded: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     counts = dict(raw.listed)
     for spec in SPECS:
+        if spec.decode is None:
+            continue                   # the reference previews: _reference_fields below
         logs_list, datas = raw.messages[spec.topic]
         n = len(datas)
         stamps = np.empty(n, dtype=np.int64)
@@ -642,6 +747,9 @@ def load_run(bag_dir: str | Path, *, required: Iterable[str] = REQUIRED_TOPICS,
     fields["measurement_log_ns"] = m_logs[idx].copy()
 
     for spec in SPECS[1:]:
+        if spec.decode is None:
+            fields.update(_reference_fields(spec, raw.messages[spec.topic], samples, warnings, counts))
+            continue
         stamps, logs, values = decoded[spec.key]
         has = np.zeros(N, dtype=bool)
         log_out = np.full(N, MISSING_NS, dtype=np.int64)

@@ -21,7 +21,10 @@ nodes were fed, rebuilt from the bag the way ``lepex_ros.ros.conversions`` parse
   changed while it ran (the nodes rebuild their cores then), is not reproduced from the start;
 * controller: :meth:`ForceLoop.compute` on each fed sample that has a measurement, an estimate and a
   reference (the node answers only complete samples), with the **recorded** estimate (``parse_estimate``:
-  position and velocity finite, a non-finite ``effort[1]`` read as 0) and the recorded reference.
+  position and velocity finite, a non-finite ``effort[1]`` read as 0) and the reference the
+  controller sampled from the recorded previews (``RunData.ref_*``: the controller's rule, its own
+  float expression, so bit-identical for the same preview; a sample no preview covers was held at
+  0 V by the controller and is not fed).
   It is an open-loop re-run: the recorded plant never saw the new commands, so from the first
   differing command on, the controller is fed measurements it would not have seen in closed loop.
 

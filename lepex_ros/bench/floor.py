@@ -5,18 +5,19 @@ message types, QoS, executors and threading as the stack, without any of its com
 
 ``ping`` (driver-like, ``python -m lepex_ros.bench.floor ping``)
     A dedicated thread ticks every T on absolute ``clock_nanosleep`` deadlines (the driver's
-    :class:`~lepex_ros.nodes.hydraulic_driver.AbsoluteSleeper`, GIL switch interval 0.1 ms as in the
-    driver's ``main``), stamps a measurement-shaped JointState with the wall clock
-    (``time.time_ns``), and publishes it with ``LOOP_QOS``. Like the driver it takes the replies by
+    :class:`~lepex_ros.nodes.hydraulic_driver.AbsoluteSleeper`), stamps a measurement-shaped JointState with the wall clock
+    (``time.time_ns``), and publishes it as raw CDR (``ros.codecs``) with the driver's writer QoS,
+    at the driver's scheduling (SCHED_FIFO 80 where permitted). Like the driver it takes the replies by
     polling, at each tick, a ``COMMAND_QOS`` subscription owned by a node no executor spins; their
     arrival is the DDS ``received_timestamp`` (the *transport* round trip). The main thread spins a
-    SingleThreadedExecutor (the driver's and the recorder's) serving a second, raw reply
+    the driver's EventsExecutor serving a second, raw reply
     subscription that logs each reply with the node clock in its callback, exactly as
     ``bag_recorder`` logs the command (same QoS, ``raw=True``, ``get_clock().now()``).
 ``echo`` (controller-like, ``python -m lepex_ros.bench.floor echo``)
     A node run by :func:`lepex_ros.ros.node_utils.run_node`, i.e. the controller's executor
     (``make_executor()``: the EventsExecutor unless ``LEPEX_EXECUTOR=single``), that answers each
-    measurement with a command-shaped JointState (``fill_command``) carrying the same header stamp.
+    measurement with a command-shaped JointState carrying the same header stamp, raw CDR both ways,
+    at the controller's scheduling (SCHED_FIFO 78 where permitted).
 
 Round trip = reply log time - stamp, the definition of the stack's ``latency_stamp_s`` (command log
 time in the recorder - measurement stamp), so stack p99 / floor p99 compares like with like. The
@@ -41,7 +42,6 @@ from pathlib import Path
 MEASUREMENT_TOPIC = "/lepex_floor/measurement"
 COMMAND_TOPIC = "/lepex_floor/valve_command"
 PERIOD_NS = 1_000_000
-GIL_SWITCH_INTERVAL_S = 1e-4      # as hydraulic_driver.main
 MATCH_TIMEOUT_S = 30.0
 SETTLE_S = 0.5                    # after matching, as run.Monitor.wait_for_graph
 DRAIN_S = 0.3                     # after the last tick: the last replies still arrive
@@ -53,17 +53,18 @@ _CDR_STAMP = struct.Struct("<iI")  # header.stamp (sec, nanosec) right after the
 def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
     import numpy as np
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import JointState
 
     from ..core.loop import Measurement
+    from ..interfaces import COMMAND_NAMES, MEASUREMENT_NAMES
     from ..nodes.bag_recorder import SUBSCRIPTION_QOS
     from ..nodes.hydraulic_driver import AbsoluteSleeper
     from ..ros import conversions as conv
-    from ..ros.node_utils import COMMAND_QOS, LOOP_QOS
+    from ..ros.codecs import JointStateCodec, encode_measurement
+    from ..ros.node_utils import COMMAND_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor
+    from ..ros.scheduling import DEFAULT_PRIORITY, apply_scheduling
 
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda signum, frame: stop.set())
@@ -71,8 +72,8 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
     node = rclpy.create_node("lepex_floor_driver")
     poll_node = rclpy.create_node("_lepex_floor_driver_commands", use_global_arguments=False,
                                   enable_rosout=False, start_parameter_services=False)
-    pub = node.create_publisher(JointState, MEASUREMENT_TOPIC, LOOP_QOS)
-    poll_sub = poll_node.create_subscription(JointState, COMMAND_TOPIC, lambda msg: None, COMMAND_QOS)
+    pub = node.create_publisher(JointState, MEASUREMENT_TOPIC, LOOP_WRITER_QOS)
+    poll_sub = poll_node.create_subscription(JointState, COMMAND_TOPIC, lambda msg: None, COMMAND_QOS, raw=True)
     now = node.get_clock().now
     n = int(round(duration_s * 1e9 / period_ns)) + 1
     # raw timings, preallocated and touched now (np.full), so the ping's RSS stays flat while it runs
@@ -89,14 +90,16 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
             count["log"] = i + 1
 
     log_sub = node.create_subscription(JointState, COMMAND_TOPIC, on_reply, SUBSCRIPTION_QOS, raw=True)
-    executor = SingleThreadedExecutor()
+    executor = make_executor()                        # the driver's (EventsExecutor)
     executor.add_node(node)
+    # the driver's scheduling (ros.scheduling: SCHED_FIFO 80 on every thread), as far as permitted
+    scheduling = apply_scheduling(DEFAULT_PRIORITY["hydraulic_driver"])
     overruns = [0]
     failure: list[str] = []
 
     def sampling() -> None:
         sleeper = AbsoluteSleeper()
-        msg = conv.new_measurement_msg()
+        codec, reply_codec = JointStateCodec(MEASUREMENT_NAMES, "measurement"), JointStateCodec(COMMAND_NAMES)
         meas = Measurement(force_N=500.0, pressure_A_Pa=2.0e6, pressure_B_Pa=1.0e6)
         handle, msg_type = poll_sub.handle, poll_sub.msg_type
         deadline = time.monotonic_ns()
@@ -112,17 +115,17 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
                 stamp = time.time_ns()
                 with handle:                           # the driver's _poll_commands
                     while True:
-                        taken = handle.take_message(msg_type, False)
+                        taken = handle.take_message(msg_type, True)
                         if taken is None:
                             break
                         reply, info = taken
                         j = count["poll"]
                         if j < cap:
-                            poll_stamp[j] = conv.stamp_to_ns(reply.header.stamp)
+                            poll_stamp[j] = conv.stamp_to_ns(reply_codec.decode(reply).header.stamp)
                             poll_recv[j] = info.get("received_timestamp", 0) or stamp
                             count["poll"] = j + 1
                 meas.sample, meas.time_s = k, k * period_ns * 1e-9
-                pub.publish(conv.fill_measurement(msg, meas, stamp))
+                pub.publish(encode_measurement(meas, stamp, codec))
                 stamps[k], ticks[k] = stamp, tick
                 k += 1
                 count["tick"] = k
@@ -145,16 +148,18 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
         thread = threading.Thread(target=sampling, name="lepex_floor_sampling", daemon=True)
         wall0 = time.time_ns()
         thread.start()
-        while thread.is_alive():
-            executor.spin_once(timeout_sec=0.05)
+        from rclpy.task import Future
+        never = Future()
+        while thread.is_alive():                       # as the driver: whole windows, not one event per call
+            executor.spin_until_future_complete(never, timeout_sec=0.5)
         wall1 = time.time_ns()
         drain = time.monotonic() + DRAIN_S
         while time.monotonic() < drain:
             executor.spin_once(timeout_sec=0.02)
         with poll_sub.handle:                          # replies to the last sample(s), for the transport figures
-            while (taken := poll_sub.handle.take_message(poll_sub.msg_type, False)) is not None and count["poll"] < cap:
+            while (taken := poll_sub.handle.take_message(poll_sub.msg_type, True)) is not None and count["poll"] < cap:
                 j = count["poll"]
-                poll_stamp[j] = conv.stamp_to_ns(taken[0].header.stamp)
+                poll_stamp[j] = _CDR_STAMP.unpack_from(taken[0], 4)[0] * 1_000_000_000 + _CDR_STAMP.unpack_from(taken[0], 4)[1]
                 poll_recv[j] = taken[1].get("received_timestamp", 0) or time.time_ns()
                 count["poll"] = j + 1
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -165,7 +170,7 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
                      "period_ns": period_ns, "requested_samples": n, "overruns": overruns[0],
                      "wall_start_ns": wall0, "wall_end_ns": wall1, "interrupted": stop.is_set(),
                      "failure": failure[0] if failure else "", "timing": AbsoluteSleeper().method,
-                     "executor": type(executor).__name__})))
+                     "executor": type(executor).__name__, "scheduling": scheduling})))
         code = 1 if failure else 0
     finally:
         executor.shutdown(timeout_sec=1.0)
@@ -180,22 +185,25 @@ def run_echo() -> int:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from ..ros import conversions as conv
-    from ..ros.node_utils import COMMAND_QOS, LOOP_QOS, run_node
+    from ..ros.codecs import COMMAND, stamp_ns
+    from ..ros.node_utils import COMMAND_WRITER_QOS, LOOP_QOS, run_node
+    from ..ros.scheduling import DEFAULT_PRIORITY
 
     class EchoNode(Node):
-        """Answers each measurement with a command of the same stamp (the controller without its core)."""
+        """Answers each measurement with a command of the same stamp (the controller without its core),
+        raw CDR both ways as the controller."""
 
         def __init__(self):
             super().__init__("lepex_floor_echo")
-            self._cmd = conv.new_command_msg()
-            self._pub = self.create_publisher(JointState, COMMAND_TOPIC, COMMAND_QOS)
-            self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement, LOOP_QOS)
+            self._pub = self.create_publisher(JointState, COMMAND_TOPIC, COMMAND_WRITER_QOS)
+            self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement, LOOP_QOS, raw=True)
 
-        def _on_measurement(self, msg: JointState) -> None:
-            self._pub.publish(conv.fill_command(self._cmd, 0.0, conv.stamp_to_ns(msg.header.stamp)))
+        def _on_measurement(self, data: bytes) -> None:
+            self._pub.publish(COMMAND.encode(stamp_ns(data), (0.0,)))
 
-    return run_node(EchoNode, args=["lepex_floor_echo"])
+    # the controller's scheduling (run_node applies rt_priority: SCHED_FIFO 78 where permitted)
+    return run_node(EchoNode, args=["lepex_floor_echo", "--ros-args", "-p",
+                                    f"rt_priority:={DEFAULT_PRIORITY['force_controller']}"])
 
 
 # ----------------------------------------------------------------------------- metrics

@@ -43,6 +43,8 @@ import threading
 import time
 from pathlib import Path
 
+from ..interfaces import MEASUREMENT_TOPIC, SIM_TRUTH_TOPIC
+
 SAMPLE_PERIOD_S = 0.1
 RSS_WARMUP_S = 2.0                 # RSS slope: the first min(this, 30 % of the window) is left out
 RSS_LIMIT_KIB_PER_MIN = 1000 * 60 / 1024   # one byte per 1 kHz tick
@@ -259,6 +261,7 @@ STACK_KINDS = {   # stage key -> (stack_spec options, column heading)
 SUMMARY_KEY = {"stack_composed": "composed", "stack_in_process": "in_process"}   # result[...] of a column
 TARGET_LABEL = {"stack": "5 processes", "stack_composed": "composed", "stack_in_process": "in-process loop"}
 DRIVER_LATENCY_SOURCE = "driver: sample stamp -> command computed in its sampling thread (whole run)"
+DRIVER_ARRIVAL_SOURCE = "driver: sample stamp -> DDS arrival of the command at the driver (whole run)"
 
 
 def driver_view(status: dict) -> dict:
@@ -333,18 +336,20 @@ def bench_stack(cfg, config_path: Path, scenario, duration_s: float, env: dict, 
     run = load_run(record)
     m = metrics_for_config(run, cfg, duration_s)
     m["driver_view"] = dv = driver_view(status)
-    if in_process:
-        # the bag's command times are the recorder's receive times, not when the driver had the command:
-        # for the in-process loop the driver's own accounting is the measure (as `lepex run --in-process`)
-        m["recorder_view"] = {k: m.get(k) for k in ("late_command_ratio", "sample_to_command_latency_ms")}
-        m["late_command_ratio"] = dv["late_command_ratio"]
-        m["sample_to_command_latency_ms"] = dict(dv["command_latency_run_ms"])
-        m["latency_source"] = DRIVER_LATENCY_SOURCE
+    # the bag's command times are the recorder's receive times (nice 19: it lags by design), not when the
+    # driver had the command: the driver's own accounting is the measure (as `lepex run --mode realtime`)
+    m["recorder_view"] = {k: m.get(k) for k in ("late_command_ratio", "sample_to_command_latency_ms")}
+    m["late_command_ratio"] = dv["late_command_ratio"]
+    m["sample_to_command_latency_ms"] = dict(dv["command_latency_run_ms"])
+    m["latency_source"] = DRIVER_LATENCY_SOURCE if in_process else DRIVER_ARRIVAL_SOURCE
     m.update({"composed": composed, "in_process": in_process, "processes_started": [n.name for n in spec.nodes],
               "sampling_priority": int(sampling_priority), "sampling_cpu": int(sampling_cpu), "wall_s": float(wall),
               "exit_codes": codes, "driver_diagnostics": status, "warnings": list(run.warnings),
               "n_samples_expected": int(round(duration_s / cfg.loop.sample_period_s)) + 1})
     m["driver_command_latency_ms"] = _driver_latency(windows)
+    # what the recorder lost of what the driver published (it publishes exactly n_samples_expected of each)
+    expected = m["n_samples_expected"]
+    m["recorder_lost"] = {t: expected - run.topic_counts.get(t, 0) for t in (MEASUREMENT_TOPIC, SIM_TRUTH_TOPIC)}
     m["processes"] = sampler.summary(int(run.samples[0]), int(run.samples[-1]))
     return m
 
@@ -367,10 +372,49 @@ def _driver_latency(windows: list[dict]) -> dict:
             "windows": len(means)}
 
 
+HOG_CODE = "while True: pass"
+
+
+class CpuHogs:
+    """``n`` busy-loop processes at normal priority beside the stages (``--hog``), stopped by PID.
+
+    What the loop's SCHED_FIFO priorities buy: a process that wants all the CPU it can get, at the
+    priority every ordinary program on the rig runs at."""
+
+    def __init__(self, n: int):
+        self.n, self.procs = int(n), []
+
+    def __enter__(self):
+        import subprocess
+        self.procs = [subprocess.Popen([sys.executable, "-c", HOG_CODE], stdin=subprocess.DEVNULL)
+                      for _ in range(self.n)]
+        return self
+
+    def __exit__(self, *exc):
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+        self.procs = []
+
+
 def run_bench(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
               composed: bool = False, in_process: bool = False, sampling_priority: int = 0, sampling_cpu: int = -1,
-              progress=print) -> dict:
-    """All stages; the result dict (:data:`REQUIRED_KEYS` at the top, the stages under ``stages``)."""
+              progress=print, hog: int = 0) -> dict:
+    """All stages; the result dict (:data:`REQUIRED_KEYS` at the top, the stages under ``stages``).
+
+    ``hog``: that many busy-loop processes at normal priority run through every stage (floor and
+    stacks alike, so the ratios stay like for like)."""
+    with CpuHogs(hog):
+        result = _run_stages(cfg, config_path, scenario, duration_s, env, work, composed=composed,
+                             in_process=in_process, sampling_priority=sampling_priority, sampling_cpu=sampling_cpu,
+                             progress=progress)
+    result["cpu_hogs"] = int(hog)
+    return result
+
+
+def _run_stages(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
+                composed: bool, in_process: bool, sampling_priority: int, sampling_cpu: int, progress) -> dict:
     from .core import bench_core, numpy_vs_floats
 
     machine = machine_info()
@@ -402,7 +446,8 @@ def _ratio(a, b):
 
 
 def stack_summary(stack: dict, floor: dict) -> dict:
-    lat, flo = stack.get("sample_to_command_latency_ms", {}), floor.get("round_trip_ms", {})
+    # like for like: the driver's stamp -> command's DDS arrival against the floor's stamp -> reply's DDS arrival
+    lat, flo = stack.get("sample_to_command_latency_ms", {}), floor.get("transport_round_trip_ms", {})
     out = {
         "late_command_ratio": stack.get("late_command_ratio"),
         "deadline_miss_ratio": stack.get("deadline_miss_ratio"),
@@ -414,8 +459,8 @@ def stack_summary(stack: dict, floor: dict) -> dict:
         "jitter_p99_ms": stack.get("jitter_p99_ms"), "period_std_ms": stack.get("period_std_ms"),
         "period_max_ms": stack.get("period_max_ms"),
     }
-    if stack.get("in_process"):
-        # late ratio and latency above are the driver's (no topic hop in the loop); the bag's, for comparison
+    if "recorder_view" in stack:
+        # late ratio and latency above are the driver's; the bag's (recorder receive times), for comparison
         rv = stack.get("recorder_view", {})
         rlat = rv.get("sample_to_command_latency_ms") or {}
         out.update({"latency_source": stack.get("latency_source", DRIVER_LATENCY_SOURCE),
@@ -438,7 +483,7 @@ def _rss_worst(stage: dict) -> tuple[str | None, float | None]:
 
 
 def targets(result: dict) -> list[dict]:
-    """Pass/fail per target of issue [5/6] (reported, never asserted)."""
+    """Pass/fail per target of issues 6 and 11 (reported, never asserted)."""
     short = result["duration_s"] < TARGET_DURATION_S
     out = []
     for key, label in TARGET_LABEL.items():          # every stack column on its own
@@ -458,6 +503,11 @@ def targets(result: dict) -> list[dict]:
                     "pass": r is not None and r <= 1.5,
                     "note": failed or ("driver's sample stamp -> command computed: no topic hop in the loop, "
                                        "not a transport round trip (footnote 1)" if key == "stack_in_process" else "")})
+        lost = s.get("recorder_lost")
+        if lost is not None:
+            n_lost = sum(lost.values())
+            out.append({"target": f"recorder samples lost ({label})", "value": n_lost, "limit": 0, "unit": "samples",
+                        "pass": n_lost == 0, "note": failed or ", ".join(f"{t} {n}" for t, n in lost.items())})
         name, slope = _rss_worst(s)
         out.append({"target": f"RSS slope, worst process ({label})", "value": slope,
                     "limit": RSS_LIMIT_KIB_PER_MIN, "unit": "KiB/min", "pass": slope is not None and
@@ -473,10 +523,11 @@ def targets(result: dict) -> list[dict]:
 def summarize(stages: dict, duration_s: float) -> dict:
     floor, core = stages["floor"], stages["core"]
     out = stack_summary(stages["stack"], floor)
-    rt = floor.get("round_trip_ms", {})
+    # like for like with the stack's driver view: stamp -> DDS arrival of the reply at the pinging process
+    rt = floor.get("transport_round_trip_ms", {})
     out.update({"floor_latency_p50_ms": rt.get("p50"), "floor_latency_p99_ms": rt.get("p99"),
                 "floor_latency_max_ms": rt.get("max"),
-                "floor_late_reply_ratio": floor.get("late_reply_ratio"),
+                "floor_late_reply_ratio": floor.get("transport_late_reply_ratio"),
                 "floor_deadline_miss_ratio": floor.get("deadline_miss_ratio"),
                 "compute_fraction_of_budget": core["compute_fraction_of_budget"],
                 "compute_fraction_of_budget_p99": core["compute_fraction_of_budget_p99"],
@@ -551,7 +602,7 @@ def markdown_section(result: dict) -> str:
           + f"; numpy {mc['numpy']}; LEPEX_EXECUTOR {mc['lepex_executor']}. "
           f"Load average (1 min) at start / end: {load}.", "",
           _sampling_line(result, stacks), "",
-          "### Targets (issue [5/6]; reported, not asserted)", "",
+          "### Targets (issues 6 and 11; reported, not asserted)", "",
           "| target | measured | limit | result | note |", "|---|---|---|---|---|"]
     for t in result["targets"]:
         L.append(f"| {t['target']} | {_value(t)} | {_limit(t)} | {'PASS' if t['pass'] else 'FAIL'} | {t['note']} |")
@@ -580,8 +631,9 @@ def markdown_section(result: dict) -> str:
                 f"{_f(dv.get('deadline_misses'), '{}')} / {_f(dv.get('overruns'), '{}')}, "
                 f"{_f(dv.get('loop_period_max_ms'), '{:.3f}')}")
 
-    row("sample-to-command latency p50 / p99 / max ms (floor: round trip"
-        + ("; in-process: the driver's, ¹" if in_proc else "") + ")", lambda s: _lat(s["round_trip_ms"]),
+    row("sample-to-command latency p50 / p99 / max ms (the driver's: stamp -> command's DDS arrival; floor: "
+        "stamp -> reply's DDS arrival" + ("; in-process: command computed, ¹" if in_proc else "") + ")",
+        lambda s: _lat(s["transport_round_trip_ms"]),
         lambda s, k: _lat(s["sample_to_command_latency_ms"]))
     row("latency over floor p50 / p99 / max", lambda s: "(the reference)",
         lambda s, k: " / ".join(_f(summ[k].get(f"latency_ratio_{q}"), "{:.2f}") for q in ("p50", "p99", "max")))
@@ -591,7 +643,7 @@ def markdown_section(result: dict) -> str:
         transport({"mean": s["driver_command_latency_ms"]["mean_of_windows"],
                    "max": s["driver_command_latency_ms"]["max"]}) + " (driver diagnostics)")
     row("late commands (floor: late replies" + ("; in-process: the driver's count, ¹" if in_proc else "") + ")",
-        lambda s: _pct(s["late_reply_ratio"]), lambda s, k: _pct(s["late_command_ratio"]))
+        lambda s: _pct(s["transport_late_reply_ratio"]), lambda s, k: _pct(s["late_command_ratio"]))
     row("driver's final count: late / applied commands, deadline misses / overruns, period max ms",
         lambda s: "—", driver_counts)
     row("deadline misses of the driver (period > 1.5 T)", lambda s: _pct(s["deadline_miss_ratio"]),
@@ -710,7 +762,7 @@ def write_markdown(result: dict, path: Path) -> Path:
 def format_summary(result: dict) -> str:
     st = result["stages"]
     lines = [f"lepex bench: {result['duration_s']:g} s, scenario {result['scenario']}",
-             f"  floor round trip p50/p99/max ms   {_lat(st['floor'].get('round_trip_ms', {}))}",
+             f"  floor round trip p50/p99/max ms   {_lat(st['floor'].get('transport_round_trip_ms', {}))}",
              f"  stack latency p50/p99/max ms      {_lat(st['stack'].get('sample_to_command_latency_ms', {}))}"
              f"  (p99 {_f(result['latency_ratio_p99'], '{:.2f}')}x floor)"]
     if "stack_composed" in st:
@@ -756,6 +808,8 @@ def reproduce_command(args: argparse.Namespace) -> str:
         parts.append(f"--sampling-priority {args.sampling_priority}")
     if getattr(args, "sampling_cpu", -1) != -1:
         parts.append(f"--sampling-cpu {args.sampling_cpu}")
+    if getattr(args, "hog", 0):
+        parts.append(f"--hog {args.hog}")
     if args.scenario != "paper":
         parts.append(f"--scenario {args.scenario}")
     if str(args.config) != "config/paper_rig.yaml":
@@ -780,7 +834,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     try:
         result = run_bench(cfg, args.config, scenario, args.duration, env, work, composed=args.composed,
                            in_process=args.in_process, sampling_priority=args.sampling_priority,
-                           sampling_cpu=args.sampling_cpu)
+                           sampling_cpu=args.sampling_cpu, hog=args.hog)
     except KeyboardInterrupt:
         print(f"lepex bench: interrupted; every process started was stopped (logs in {work})", file=sys.stderr)
         return 130
@@ -806,13 +860,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     """The ``bench`` subcommand (``lepex_ros.cli.build_parser``)."""
-    p = sub.add_parser("bench", help="realtime performance: rclpy floor vs the realtime stack vs the core (issue [5/6])",
+    p = sub.add_parser("bench", help="realtime performance: rclpy floor vs the realtime stack vs the core",
                        description="In one invocation: (a) the floor, a bare rclpy ping-pong between two processes "
                                    "with the stack's message types, QoS and executors at 1 kHz; (b) the stack in realtime "
                                    "mode (one process per node; optionally composed, and the in-process loop); "
                                    "(c) observer + controller compute without ROS. Reports "
                                    "latency (and its ratio to the floor), jitter, deadline misses, late commands, compute, "
-                                   "CPU and RSS per process; pass/fail per target of issue [5/6].")
+                                   "CPU and RSS per process; pass/fail per target.")
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S,
                    help=f"seconds of each ROS stage (default {DEFAULT_DURATION_S:g}; the targets are judged over 60 s)")
     p.add_argument("--json", type=Path, help="write the results JSON here")
@@ -834,6 +888,8 @@ def register(sub) -> None:
 
     p.add_argument("--scenario", default="paper", choices=sorted(SCENARIOS), help="scenario name (default paper)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a random one per run)")
+    p.add_argument("--hog", type=int, default=0, metavar="N",
+                   help="run N busy-loop processes at normal priority beside every stage (what the priorities buy)")
     p.add_argument("--note", default="", help="a remark printed with the results (e.g. 'measured while other work ran')")
     p.add_argument("--work-dir", type=Path, default=None,
                    help="keep bags and logs here (default: a temporary directory, removed after a successful run)")

@@ -10,7 +10,9 @@ It has :class:`lepex_ros.core.loop.SimDriver`'s interface (``sample``, ``integra
   phi in rad; F_L = A1 p_A - A2 p_B (eq. 1's load force from the measured pressures); x_c' and phi'
   by the model-aided alpha-beta filter of :mod:`.velocity` (``filter.velocity_bandwidth_hz``), 0 at
   the first sample.
-- Every scan goes through :class:`~.faults.SensorFaultDetector`. A fault puts the rig in the safe
+- Every scan goes through :class:`~.faults.SensorFaultDetector` (on a device that does not pace
+  the plant by its scans, with the time that really passed since the previous good scan, so that
+  a late tick of a realtime driver is not taken for a spike). A fault puts the rig in the safe
   state at once (valve output 0 V, valve amplifier and pump enables low) and latches: every later
   commit writes 0 V, until a new DaqDriver (the node's cleanup + configure). A missed scan repeats
   the last good values in the measurement (the valve is already safe then).
@@ -22,6 +24,7 @@ The device is used from one thread at a time (the node's lock), never from a sig
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from typing import Optional
 
@@ -57,6 +60,7 @@ class DaqDriver:
         self._phys = [0.0] * len(self.cal)
         self.velocity = JointVelocity(cfg.plant, self.T, daq.filter.velocity_bandwidth_hz)
         self.missed = 0
+        self._scan_t: Optional[float] = None     # monotonic time of the last good scan (wall-clock devices)
         device.open()
         self._write_safe()
 
@@ -109,7 +113,13 @@ class DaqDriver:
         v, x = self._volts, self._phys
         for i, c in enumerate(self.cal):
             x[i] = c.gain * v[i] + c.offset
-        fault = self.detector.check(self.k, v, x)
+        elapsed = None
+        if not self.device.scan_clocked:        # the plant moved on for as long as the scan was late
+            now = time.monotonic()
+            if self._scan_t is not None:
+                elapsed = now - self._scan_t
+            self._scan_t = now
+        fault = self.detector.check(self.k, v, x, elapsed)
         pa, pb, pos, phi = x
         force = self.area_A * pa - self.area_B * pb
         dphi, dxc = self.velocity.update(phi, pos, force)

@@ -63,6 +63,10 @@ OP_HELLO, OP_SCAN, OP_WRITE_AO, OP_WRITE_DO, OP_INJECT, OP_STATUS = 1, 2, 3, 4, 
 ST_OK, ST_DROPPED, ST_ERROR = 0, 1, 2
 MAX_MSG = 65536
 SCAN_CLOCKED_TIMEOUT_S = 1.0
+# A write (D/A, digital) answered late is a stalled machine, not a failed device: a card's write
+# never times out, and a loaded 2-core VM pauses for tens of milliseconds now and then (a 50 ms
+# bound here latched a false 'device' fault in a test). Only no answer at all counts.
+WRITE_TIMEOUT_S = 1.0
 
 
 # ----------------------------------------------------------------------------- faults
@@ -486,12 +490,12 @@ class EmulatedDevice(AnalogDevice):
 
     def write_analog(self, volts: Sequence[float]) -> None:
         counts = [ch.to_counts(v) for ch, v in zip(self.channels.outputs, volts)]
-        status, _ = self._call(OP_WRITE_AO, struct.pack(f"<{len(counts)}i", *counts), len(counts), timeout=0.05)
+        status, _ = self._call(OP_WRITE_AO, struct.pack(f"<{len(counts)}i", *counts), len(counts), timeout=WRITE_TIMEOUT_S)
         if status != ST_OK:
             raise DeviceError(f"emulated device {self.path}: analog write refused")
 
     def write_digital(self, values: Sequence[bool]) -> None:
-        status, _ = self._call(OP_WRITE_DO, bytes(int(bool(v)) for v in values), len(values), timeout=0.05)
+        status, _ = self._call(OP_WRITE_DO, bytes(int(bool(v)) for v in values), len(values), timeout=WRITE_TIMEOUT_S)
         if status != ST_OK:
             raise DeviceError(f"emulated device {self.path}: digital write refused")
 
@@ -508,6 +512,9 @@ class EmulatedDevice(AnalogDevice):
 
 
 # ----------------------------------------------------------------------------- lepex rig-emulator
+EMULATOR_RT_PRIORITY = 85
+
+
 def cmd_rig_emulator(args) -> int:
     """Run the emulator until SIGINT/SIGTERM; write the per-scan log if asked."""
     import signal
@@ -519,6 +526,10 @@ def cmd_rig_emulator(args) -> int:
     cfg = load_config(args.config)
     daq = load_daq_config(args.daq_config or default_daq_config_path())
     faults = [parse_fault(f) for f in args.fault]
+    if args.rt_priority:
+        # it stands in for the rig's hardware, which never waits for software: above the loop's chain
+        from ..ros.scheduling import apply_scheduling
+        print(f"lepex rig-emulator: scheduling {apply_scheduling(args.rt_priority)}", flush=True)
     emu = RigEmulator(cfg, daq, scenario=args.scenario, clock=args.clock, seed=args.seed, faults=faults)
     path = args.socket or daq.socket_path()
     stop = threading.Event()
@@ -551,6 +562,9 @@ def register(sub) -> None:
                    help=f"inject a sensor fault ({', '.join(FAULT_KINDS)}; repeatable)")
     p.add_argument("--seed", type=int, default=None, help="noise seed (default: rig_daq.yaml emulator.seed)")
     p.add_argument("--log", type=Path, default=None, help="write the per-scan record (npz) here at exit")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="PRIO",
+                   help="SCHED_FIFO priority of the emulator (it stands in for hardware: lepex run gives it "
+                        f"{EMULATOR_RT_PRIORITY} with --clock wall, above the loop's 80); 0: normal")
     p.set_defaults(func=cmd_rig_emulator)
 
 

@@ -5,7 +5,11 @@ Checked on every scan, per input channel, in this order (the first that holds is
 ``rail``          the reading is within ``fault_detection.rail_margin_counts`` of count 0 or full
                   scale: an open wire (live-zero transducers read 0 V), a short, or a saturated sensor
 ``out_of_range``  the physical value is outside ``physical_min .. physical_max``
-``rate``          |change| / elapsed time since the previous good reading exceeds ``max_rate`` (spikes)
+``rate``          |change| / elapsed time since the previous good reading exceeds ``max_rate`` (spikes);
+                  the elapsed time is the sample periods between the two scans or, when the caller
+                  gives it (a device that does not pace the plant by its scans: a rig, the wall-clock
+                  emulator), the time that really passed if longer: a late scan finds the plant
+                  further on, which is no spike
 ``frozen``        ``frozen_samples`` identical readings in a row (a stuck converter or sensor; only on
                   channels whose noise makes exact repeats impossible, e.g. the pressures)
 ``missed``        the scan did not complete, ``fault_detection.missed_samples_limit + 1`` times in a row
@@ -54,10 +58,15 @@ class SensorFaultDetector:
         self.missed_streak = 0
         self.missed_total = 0
 
-    def check(self, k: int, volts: Sequence[float], phys: Sequence[float]) -> Optional[SensorFault]:
+    def check(self, k: int, volts: Sequence[float], phys: Sequence[float],
+              elapsed_s: Optional[float] = None) -> Optional[SensorFault]:
+        """The first fault this scan shows (or None). ``elapsed_s``: the time since the previous good
+        scan, if known (wall-clock devices); the rate check uses it when it exceeds the sample periods."""
         self.missed_streak = 0
         found = None
         dt = (k - self._prev_k) * self.T if self._prev_k >= 0 else math.nan
+        if elapsed_s is not None and elapsed_s > dt:
+            dt = elapsed_s
         for i, (name, cal, ch) in enumerate(zip(self.names, self.cal, self.chan)):
             v, x = volts[i], phys[i]
             same = self._same[i] + 1 if v == self._prev_volts[i] else 0

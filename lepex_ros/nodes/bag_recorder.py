@@ -11,10 +11,73 @@ Parameters:
   until they appear. Quote the entries on the command line (rcl's YAML parser rejects a plain
   ``a:b`` in a flow list): ``-p 'topic_types:=["/lepex/measurement:sensor_msgs/msg/JointState"]'``.
 
+* ``rt_priority``, ``cpu_affinity``, ``nice`` (:func:`lepex_ros.ros.scheduling.declare_scheduling`;
+  defaults 0, any CPU, **nice 19**): applied to the whole process at start-up (and once more 1 s
+  later for threads created since); what the system granted is the diagnostics value
+  ``scheduling``. The loop runs SCHED_FIFO 80/79/78; the recorder lags behind it and catches up,
+  the loop never waits for it.
+
 Each subscription is ``raw=True`` (the CDR bytes from the middleware go straight into the bag, no
 deserialisation in the 1 kHz path), reliable, keep-last 1000. A message is stored with its receive
 time on the node clock (rosbag2 semantics: log time = publish time = receive time; the node clock
-follows /clock when ``use_sim_time`` is set).
+follows /clock when ``use_sim_time`` is set). The receive time is when the callback runs: after a
+stall the backlog is logged at the time it is taken (the header stamps keep the sample times).
+
+Keeping every sample at nice 19 (issue 11). Figures measured on this 2-core VM (rclpy 7.1.6,
+rmw_fastrtps_cpp 8.4.3 / Fast DDS 2.14.5, shared-memory transport, raw 1 kHz feeds of the five
+loop topics):
+
+* Executor: rclpy's EventsExecutor (:func:`~lepex_ros.ros.node_utils.make_executor`;
+  ``LEPEX_EXECUTOR=single`` forces the SingleThreadedExecutor). With the SingleThreadedExecutor
+  the recorder cost 356-532 us of process CPU per message and, fed 5 x 1 kHz, took only 74 % of
+  the messages (it is saturated above ~2 topics x 1 kHz). With the EventsExecutor, same feed,
+  120 s: 47 us (median; p10-p90 42-52) of executor-thread CPU per message (take + dispatch +
+  callback + bag write), 66 us (60-75) for the whole process (Fast DDS's receive threads
+  included), the callback alone 22-24 us; nothing lost. The recorder once lost messages on it
+  (182 of 3000); re-measured, those were samples published before DDS had matched its readers
+  (the driver now waits for them), lost with either executor.
+* The callback: receive time from ``time.time_ns()`` (0.5 us; ``Clock.now()`` takes 19 us here)
+  unless ``use_sim_time``; the bag writer appends the MCAP record itself (7-9 us instead of
+  14-23 us, :mod:`lepex_ros.ros.bag`).
+* Spinning: one ``spin_until_future_complete(stopped, timeout_sec=5)`` call, whose future the
+  signal handler completes; the handler runs inside the next Python callback, so a stop takes
+  effect within one tick timer period (0.25 s). Not ``spin_once`` in a loop: it returns after
+  every event (~100 us per call here). Not many short ``spin_until_future_complete`` windows
+  either: each call of this rclpy's EventsExecutor leaks ~24 B of Python and ~170-300 B of
+  native memory (measured: 0.1 s windows grow an idle node's RSS by 107 KiB/min, 5 s windows
+  by 8). :func:`drain` takes what DDS still holds after the stop in 10 ms windows (at most 1 s,
+  once).
+* Depth: the reader keeps the last 1000 samples per topic (1 s at 1 kHz: DDS's backlog while
+  the executor catches up), and the publishers of the loop topics keep 1000 too
+  (:func:`~lepex_ros.ros.node_utils.writer_qos`): a full KEEP_LAST writer history drops its
+  oldest sample acknowledged or not, so the writer's depth, not the reader's, is what lets DDS
+  repair what a stopped reader could not receive. A stopped recorder can hold what fits the
+  shared-memory port (512 messages of all topics: ~100 ms at 5 kHz; measured, writers keeping 10
+  lost nothing in 100 ms stopped, 18 per topic in 120 ms); beyond that, samples come back by repair
+  from the writers' history. Measured (test_bag_recorder.py::
+  test_recorder_stopped_mid_burst_loses_no_sample): SIGSTOPped for 250 samples of 5 topics at
+  1 kHz, writers keeping 10 lost 148 of 850 per topic, keeping 1000 none; 600 ms stopped: none
+  lost; 900 ms: 19 lost on one topic (the bound: ~1 s of samples). At nice 19 the recorder gets
+  little CPU against *normal-priority* load: with two recorders and the feeder on these 2 cores
+  (load average 3-9 from other work) it fell > 1 s behind and lost 5-25 %; alone beside the feeder
+  it lost nothing.
+* CPU per message in /diagnostics: ``cpu_per_message_us`` (executor thread),
+  ``process_cpu_per_message_us`` (whole process), both over the last 1 s window, and
+  ``callback_cpu_us``/``callback_cpu_max_us`` (thread CPU time of 1 callback in 16, since start;
+  the max is a chunk completion, zstd of ~1 MiB and the metadata.yaml rewrite, 12-30 ms once a
+  second). The per-callback clock is sampled because one ``thread_time_ns`` costs ~3 us here.
+* Memory (RSS): flat once Fast DDS's histories have been through a first stall. Real growth found
+  (and removed): (1) glibc's heap, fragmented by the ~1 MiB chunk buffers once its dynamic mmap
+  threshold had risen: [heap] +4 MiB in 90 s, RSS +0.8-2 MiB/min; :func:`main` fixes the
+  threshold (:func:`fix_malloc_mmap_threshold`); (2) mcap's list of chunk indexes, ~580 B of
+  Python objects per chunk (one a second: ~35 KiB/min), kept serialised now (~130 B,
+  :mod:`lepex_ros.ros.bag`); (3) per-window ``spin_until_future_complete`` calls (above).
+  tracemalloc (60-96 s at 5 kHz) found no other Python growth: no per-message objects, counts
+  dicts or statistics accumulate. A one-off plateau, not a slope: Fast DDS allocates reader
+  history entries as it needs them, up to 1000 per topic, i.e. a step each time the recorder lags
+  further than ever before (+3 MiB at a 1.2 s stall, measured); after a 1.5 s stop at the start
+  the RSS over the next 100 s rose 22-50 KiB/min (fit after 20-30 s; [heap] constant), within the
+  +-0.5 MiB the chunk buffers make it swing every second.
 
 SIGINT and SIGTERM both stop the recorder and close the bag (exactly once); the bag path and the
 per-topic counts are printed at exit. Crash robustness (kill -9) is described in
@@ -45,7 +108,9 @@ never the run.
 """
 from __future__ import annotations
 
+import ctypes
 import errno as errno_mod
+import os
 import signal
 import sys
 import time
@@ -53,25 +118,33 @@ from functools import partial
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
-from ..ros.bag import BagError, BagSummary, BagWriteError, BagWriter
+from ..core.params import ParameterError
 from ..interfaces import RECORDED_TOPICS
-from ..ros.node_utils import ERROR, OK, WARN, DiagnosticsPublisher
+from ..ros.bag import BagError, BagSummary, BagWriteError, BagWriter
+from ..ros.node_utils import ERROR, OK, WARN, DiagnosticsPublisher, make_executor
 from ..ros.node_utils import message_class as _message_class
+from ..ros.scheduling import declare_scheduling
 
 NODE_NAME = "bag_recorder"
 DEFAULT_TOPICS = list(RECORDED_TOPICS)
+# why 1000: the reader history holds what DDS has received (and acknowledged) but the executor has
+# not taken yet; after a stall the backlog of each topic must fit (1 s at 1 kHz). The writers' depth
+# is the other half (node_utils.LOOP_WRITER_QOS): it is what lets DDS repair what never arrived.
 SUBSCRIPTION_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1000,   # why: bursts (lockstep, a busy executor) must not overflow
+    history=HistoryPolicy.KEEP_LAST, depth=1000,
     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 DISCOVERY_PERIOD_S = 0.2     # graph polling for topics whose type or publishers are not known yet
 TICK_PERIOD_S = 0.25         # completes chunks older than 1 s when messages stop arriving
 WAITING_LOG_PERIOD_S = 5.0
+SPIN_SAFETY_S = 5.0          # the main spin returns at a signal; at the latest after this
+CALLBACK_SAMPLE_EVERY = 16   # thread CPU time of 1 callback in 16 (a clock read costs ~3 us here)
 
 
 class RecorderError(RuntimeError):
@@ -120,6 +193,9 @@ def parse_topic_types(entries: list[str]) -> dict[str, str]:
 class BagRecorder(Node):
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
+        # rt_priority / cpu_affinity / nice (default nice 19: the recorder lags and catches up, the
+        # loop never waits for it); applied to this process now, text in diagnostics `scheduling`
+        self.scheduling = declare_scheduling(self)
         output_dir = self.declare_parameter(
             "output_dir", "", ParameterDescriptor(
                 type=ParameterType.PARAMETER_STRING, read_only=True,
@@ -166,7 +242,11 @@ class BagRecorder(Node):
     def _start(self, topics: list[str], known: dict[str, str]) -> None:
         self._closed_summary: BagSummary | None = None
         self.write_error: BagWriteError | None = None
-        self._now = self.get_clock().now
+        self._clock_now = self.get_clock().now
+        # Receive time: the node clock. Without use_sim_time that is the system clock, which
+        # time.time_ns() reads in 0.5 us where Clock.now().nanoseconds takes 19 us (measured here).
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
         self._subscriptions_by_topic = {}
         self._types: dict[str, str] = {}
         self._waiting_type = [t for t in topics if t not in known]
@@ -184,9 +264,19 @@ class BagRecorder(Node):
         self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._resolve_from_graph)
         self._tick_timer = self.create_timer(TICK_PERIOD_S, self._tick)
         self._last_counts: dict[str, int] = {}
+        self._cpu = _CpuWindow()
+        self._callback_cpu_ns = 0        # of the sampled callbacks
+        self._callback_samples = 0
+        self._callback_max_ns = 0
+        self._callback_seq = 0
         self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
         self.get_logger().info(
             f"recording {len(topics)} topic(s) to {self.bag.path}: {', '.join(topics)}")
+
+    def _on_parameters_set(self, params) -> None:
+        for p in params:
+            if p.name == "use_sim_time":
+                self._sim_time = bool(p.value)
 
     # ----------------------------------------------------------------- topics
 
@@ -258,6 +348,10 @@ class BagRecorder(Node):
     # ----------------------------------------------------------------- hot path
 
     def _on_message(self, topic: str, data: bytes) -> None:
+        self._callback_seq += 1
+        sampled = self._callback_seq % CALLBACK_SAMPLE_EVERY == 0
+        if sampled:
+            t0 = time.thread_time_ns()
         try:
             if self._unseen and topic in self._unseen:
                 # First message: its publisher exists, so its QoS can go into the MCAP channel,
@@ -265,9 +359,15 @@ class BagRecorder(Node):
                 self._unseen.discard(topic)
                 if topic in self._waiting_qos:
                     self._update_qos(topic)
-            self.bag.write(topic, self._now().nanoseconds, data)
+            self.bag.write(topic, self._clock_now().nanoseconds if self._sim_time else time.time_ns(), data)
         except BagWriteError as exc:
             self._write_failed(exc)
+        if sampled:
+            dt = time.thread_time_ns() - t0
+            self._callback_cpu_ns += dt
+            self._callback_samples += 1
+            if dt > self._callback_max_ns:
+                self._callback_max_ns = dt
 
     def _tick(self) -> None:
         try:
@@ -319,10 +419,25 @@ class BagRecorder(Node):
         matched = {f"matched_{t}": sub.get_publisher_count() for t, sub in self._subscriptions_by_topic.items()}
         values = {"bag": str(self.bag.path), "messages": self.bag.message_count,
                   **{f"count_{t}": c for t, c in counts.items()}, **rates, **matched,
-                  "waiting_topics": ",".join(self.waiting_topics), "recording": "true"}
+                  "waiting_topics": ",".join(self.waiting_topics), "recording": "true",
+                  **self._cpu_values(), "scheduling": getattr(self, "scheduling_text", "")}
         if self.waiting_topics:
             return WARN, f"recording; waiting for {len(self.waiting_topics)} topic(s)", values
         return OK, "recording", values
+
+    def _cpu_values(self) -> dict[str, str]:
+        """CPU per message over the last diagnostics window (this runs on the executor thread):
+        ``cpu_per_message_us`` the executor thread (take + dispatch + callback + bag write),
+        ``process_cpu_per_message_us`` the whole process (DDS receive threads included),
+        ``callback_cpu_us``/``callback_cpu_max_us`` the callback alone (1 in 16 sampled, since start)."""
+        thread_s, process_s, messages = self._cpu.window(self.bag.message_count)
+
+        def per(x: float) -> str:
+            return f"{x * 1e6 / messages:.1f}" if messages else "nan"
+        n = self._callback_samples
+        return {"cpu_per_message_us": per(thread_s), "process_cpu_per_message_us": per(process_s),
+                "callback_cpu_us": f"{self._callback_cpu_ns / n / 1e3:.1f}" if n else "nan",
+                "callback_cpu_max_us": f"{self._callback_max_ns / 1e3:.1f}"}
 
     # ----------------------------------------------------------------- closing
 
@@ -341,6 +456,47 @@ class BagRecorder(Node):
         return self._closed_summary
 
 
+MALLOC_MMAP_THRESHOLD = 128 * 1024   # glibc's initial default, made fixed (see below)
+
+
+def fix_malloc_mmap_threshold(nbytes: int = MALLOC_MMAP_THRESHOLD) -> bool:
+    """``mallopt(M_MMAP_THRESHOLD, nbytes)``: allocations of ``nbytes`` and more get their own
+    mapping, returned to the system when freed. glibc's default threshold is *dynamic*: once such a
+    block is freed the threshold rises to its size (up to 32 MiB), so the ~1 MiB chunk buffers
+    of the bag writer (the chunk being built, its copy, the zstd output, once per second) come
+    from the main heap from then on, which fragments and only grows: measured here, the
+    recorder's [heap] grew 16.8 -> 20.8 MiB in 90 s (RSS +2 MiB/min after warm-up) with the
+    default and stayed at 17.2 MiB with the fixed threshold (RSS slope ~0), same feed, same run.
+    A no-op returning False where there is no glibc ``mallopt`` or the environment already sets
+    ``MALLOC_MMAP_THRESHOLD_``."""
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    m_mmap_threshold = -3        # <malloc.h>
+    return bool(mallopt(ctypes.c_int(m_mmap_threshold), ctypes.c_int(int(nbytes))))
+
+
+class _CpuWindow:
+    """CPU time of the calling thread and of the process between two :meth:`window` calls."""
+
+    def __init__(self) -> None:
+        self._thread, self._process, self._messages = time.thread_time(), self._process_s(), 0
+
+    @staticmethod
+    def _process_s() -> float:
+        t = os.times()
+        return t.user + t.system
+
+    def window(self, messages: int) -> tuple[float, float, int]:
+        thread, process = time.thread_time(), self._process_s()
+        out = (thread - self._thread, process - self._process, messages - self._messages)
+        self._thread, self._process, self._messages = thread, process, messages
+        return out
+
+
 def format_summary(summary: BagSummary, never_seen: list[str]) -> str:
     lines = [f"{NODE_NAME}: bag {summary.path.resolve()}: {summary.message_count} messages "
              f"over {summary.duration_ns / 1e9:.3f} s"
@@ -354,15 +510,24 @@ def format_summary(summary: BagSummary, never_seen: list[str]) -> str:
     return "\n".join(lines)
 
 
+def spin_window(executor, seconds: float) -> None:
+    """Dispatch every event that arrives within ``seconds`` (a never-completed future: with the
+    EventsExecutor one call dispatches a whole window, where ``spin_once`` returns after each
+    event and costs ~100 us per call here; the SingleThreadedExecutor accepts the same call).
+    For a bounded number of calls only (:func:`drain`): each call leaks ~200 B with rclpy 7.1.6's
+    EventsExecutor, so the main loop waits on one future instead (see :func:`main`)."""
+    executor.spin_until_future_complete(Future(), timeout_sec=seconds)
+
+
 def drain(executor, node: BagRecorder, quiet_s: float = 0.05, max_s: float = 1.0) -> None:
     """After a stop request, take what the middleware already holds for us (messages acknowledged
     to the publishers but not yet taken), until nothing arrives for ``quiet_s`` (at most
-    ``max_s``)."""
+    ``max_s``). Spins in windows of ``quiet_s / 5``, each dispatching all its events."""
     deadline = time.monotonic() + max_s
     count = node.bag.message_count
     quiet_since = time.monotonic()
     while rclpy.ok() and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=quiet_s / 5)
+        spin_window(executor, quiet_s / 5)
         now = time.monotonic()
         if node.bag.message_count != count:
             count, quiet_since = node.bag.message_count, now
@@ -372,17 +537,23 @@ def drain(executor, node: BagRecorder, quiet_s: float = 0.05, max_s: float = 1.0
 
 def main(args: list[str] | None = None) -> int:
     stop: list[str] = []
+    stopped = Future()       # completed by the first signal: ends the spin at once
 
     def on_signal(signum, _frame) -> None:
-        # Only note the request: the spin loop sees it within one spin_once timeout and the bag
-        # is closed from the main flow, so a second signal during close cannot interrupt it.
+        # Only note the request (and complete the future the spin waits on: Python runs this
+        # handler inside the next callback, at most a tick timer period, 0.25 s, after the
+        # signal); the bag is closed from the main flow, so a second signal during close cannot
+        # interrupt it.
         stop.append(signal.Signals(signum).name)
+        if not stopped.done():
+            stopped.set_result(stop[0])
 
     # Our own handlers, installed before anything can raise KeyboardInterrupt, and rclpy's
     # handlers disabled: its SIGINT handler would shut the context down under our feet
     # (ExternalShutdownException / KeyboardInterrupt from spin).
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    fix_malloc_mmap_threshold()     # a flat RSS (see there); this process only, not for in-process users
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:   # noqa: BLE001 - RCLError for malformed --ros-args
@@ -392,17 +563,19 @@ def main(args: list[str] | None = None) -> int:
     try:
         try:
             node = BagRecorder()
-        except (RecorderError, BagError) as exc:
+        except (RecorderError, BagError, ParameterError) as exc:
             print(f"{NODE_NAME}: error: {exc}", file=sys.stderr)
             return 2
-        # why not make_executor(): measured with rclpy 7.1.6's EventsExecutor, the recorder took only
-        # 182 of 3000 realtime measurements (the topic published back to back with sim_truth from the
-        # driver's sampling thread); a recording must not lose messages, so it keeps the SingleThreadedExecutor
-        executor = SingleThreadedExecutor()
+        # The EventsExecutor (make_executor; LEPEX_EXECUTOR=single forces the other): see the
+        # module docstring, "Executor", for why and for the figures.
+        executor = make_executor()
         executor.add_node(node)
         try:
             while not stop and rclpy.ok():
-                executor.spin_once(timeout_sec=0.1)
+                # One call per SPIN_SAFETY_S, not per window: each spin_until_future_complete
+                # call of rclpy 7.1.6's EventsExecutor leaks ~24 B of Python and ~170-300 B of
+                # native memory (measured here), i.e. ~3 KiB/s at 10 calls/s.
+                executor.spin_until_future_complete(stopped, timeout_sec=SPIN_SAFETY_S)
             drain(executor, node)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass

@@ -1,16 +1,50 @@
-"""``force_reference``: answers every /lepex/measurement with a /lepex/reference at the same stamp.
+"""``force_reference``: publishes on /lepex/reference a *preview* of the coming force reference.
 
-The profile is sampled at t = (stamp - stamp of the first measurement this node answered), so a
-lockstep run (stamps k T) samples it at k T and a realtime run (wall-clock stamps) starts it at
-0. Only the stamp of a measurement is used, so every measurement with a valid stamp is answered,
-whatever its content (the observer and controller judge the content). A measurement with the stamp
-of the last answered one (a lockstep re-send) is answered again with the same reference.
+Off the per-sample path: this node does not answer measurements. It publishes, about every
+``preview_period_s`` (50 Hz), a ``trajectory_msgs/JointTrajectory`` covering the next
+``preview_horizon_s`` (100 ms) of the reference on the sample grid; the controller samples the
+newest preview at each measurement's stamp (docs/ros_interfaces.md, the rule:
+:meth:`lepex_ros.interfaces.PreviewRing.sample`).
+
+The preview
+-----------
+``header.stamp`` = the stamp of the first point (a sample stamp), then ``n = round(horizon / T) +
+1`` points every sample period T (``loop.sample_period_s``): ``positions [r]``, ``velocities
+[r']``, ``accelerations [r'']``, ``time_from_start = i T``, ``joint_names [load_force]``. Point i
+is the profile at ``t = (start + i T - t0)`` with t0 the stamp of the first measurement this node
+saw, the time base of the previous one-point-per-sample design (a lockstep run, stamps k T, samples
+it at k T exactly: the run equals ``lepex sim``). Published as raw CDR bytes from a preallocated
+template (:func:`~lepex_ros.ros.conversions.new_preview_encoder`; deserializing a 101-point
+JointTrajectory costs ~2 ms in rclpy, the controller reads the bytes with numpy in ~0.1 ms).
+
+How the node knows "now": a raw reader of /lepex/measurement (best effort, keep last 10) on a private
+node that no executor spins (like hydraulic_driver's command reader), polled by a steady-clock
+timer every ``preview_period_s``: the held messages are taken as bytes and only the newest stamp is
+read (a few struct reads, no per-sample callback; the first time, the oldest held one is the time
+base t0, so the first preview covers from the first sample this node could see).
+The very first measurement is waited for by a short-lived thread blocked in an rcl wait set on that
+reader (no executor involved), so the first preview goes out right after the first sample instead
+of up to one poll period later (realtime: every sample before it waits in the controller, which the
+driver counts as late). At each poll, when the newest stamp has moved since the last preview's
+start, a new preview starting at that stamp is published: the coverage left at the next poll would
+otherwise fall below ``horizon - period``. So while this node runs, the controller's newest preview
+reaches 80-100 ms (horizon - period .. horizon) past the newest sample, less the poll's lateness; a
+dead node leaves it that much to run before the controller's safe hold (docs/safety.md).
+Lockstep: the sim advances ~300 samples/s here, i.e. ~6 samples per 20 ms poll, far inside the
+100-sample horizon; if a preview did run out (a lockstep loop faster than horizon / period =
+5000 samples/s), the controller waits for the next one (sim-time stamps), so lockstep stays exact.
 
 Parameters:
 - ``reference`` (string, default ``sine``: the paper's 200 sin(3 pi t) N): the profile in the CLI
   form ``KIND:key=value,...`` (:func:`lepex_ros.core.references.parse_reference_spec`).
-  ``set_parameters`` switches the profile at the next measurement, on the same time base; a bad
-  spec is refused with the parser's message (kinds and keys) and the old profile kept.
+  ``set_parameters`` switches the profile on the same time base; a bad spec is refused with the
+  parser's message (kinds and keys) and the old profile kept. The switch is published at once: a
+  preview starting at the newest stamp known + 2 samples (what the previous previews cover before
+  that stays, so the samples in flight keep the old profile; two samples leave the message time to
+  reach the controller). A change of ``force_limit_N``, ``rate_limit_N_s``, ``preview_horizon_s``
+  or a schema parameter is published the same way.
+- ``preview_horizon_s`` (0.1 s, > 0) and ``preview_period_s`` (0.02 s, below the horizon): the span
+  of a preview and the poll period. The horizon is at most (PREVIEW_MAX_POINTS - 1) T (10 s at 1 kHz).
 - ``force_limit_N`` (default 0 = derived: 0.9 A1 p_s of the schema's plant, 1608.75 N on the
   paper rig, i.e. 90 % of the stall force at supply pressure, which leaves the controller some
   authority; > 0: that value) and ``rate_limit_N_s`` (default 2e5 N/s = 200 N per 1 ms sample:
@@ -22,35 +56,51 @@ Parameters:
   rate come from the profile's parameters (sine, chirp: exact; multisine: the sum of the
   components' amplitudes and rates, an upper bound; step: 15/8 amplitude / rise_s, an ideal step
   (rise_s 0) being a jump, refused unless the rate limit is 0; gait and others: the maximum of the
-  sampled profile over a stride / 10 s). **Clipped at run time**: what is published is still
-  limited, r to +-force_limit_N (r' = r'' = 0 while clipped: ``clipped_force``) and its change
-  since the previous published sample to rate_limit_N_s times the stamp interval (r' =
-  +-rate_limit_N_s, r'' = 0 while limited: ``rate_limited``); the first sample is rate-limited
-  from the measured force when that is finite. What can still trigger it: a profile switch (the new
-  profile starts where it is at that time), a jump of the time base, a plant change lowering the
-  derived force limit. Unclipped samples are published exactly as the profile gives them.
+  sampled profile over a stride / 10 s). **Clipped at run time**, over the preview's points: the
+  change of r from the previous point to rate_limit_N_s times the stamp interval (r' =
+  +-rate_limit_N_s, r'' = 0 while limited: ``rate_limited``), then r to +-force_limit_N (r' = r'' =
+  0 while clipped: ``clipped_force``; applied last, so no published point is ever beyond the force
+  limit, also while a lowered limit is being reached). The previous point of a preview's first one is the point the
+  controller would use at the stamp one period earlier (the newest earlier preview, by the
+  controller's rule), so the limits hold across previews; the first preview is rate-limited from
+  the measured force of the first measurement when that is finite. What can still trigger it: a
+  profile switch (the new profile starts where it is at that time), a jump of the time base, a
+  plant change lowering the derived force limit. Unclipped points are published exactly as the
+  profile gives them. Counters count each stamp once per profile (the points beyond the previous
+  preview's end, or from the start of a preview published for a change).
 - ``max_consecutive_rejects``, ``input_check.max_stamp_jump_samples``,
-  ``input_check.max_clock_lead_s``: stamp checks (:class:`~lepex_ros.ros.node_utils.StampGate`):
-  a measurement whose stamp is malformed, older than the last answered (``stamp_past``) or too far
-  ahead (``stamp_future``) is not answered, counted (``rejected_<reason>``, ``last_rejection``)
-  and reported as WARN, ERROR while more than ``max_consecutive_rejects`` were in a row.
-- the whole schema (``declare_schema``), of which ``loop.sample_period_s`` (the gap count in
-  diagnostics, the stamp jump bound) and the ``plant`` (the derived force limit) are used.
+  ``input_check.max_clock_lead_s``: stamp checks (:class:`~lepex_ros.ros.node_utils.StampGate`) of
+  the polled stamps: malformed, older than the last used (``stamp_past``) or too far ahead
+  (``stamp_future``; the jump bound is max_stamp_jump_samples periods plus how far the stamps may
+  have moved since the last accepted poll: up to the wall clock for wall-clock stamps, 2x the wall
+  time elapsed for sim time; consecutive polls are ~20 samples apart) are not used, counted
+  (``rejected_<reason>``, ``last_rejection``) and reported as WARN, ERROR while more than
+  ``max_consecutive_rejects`` were in a row. Only the polled (newest) stamps are judged.
+- the whole schema (``declare_schema``), of which ``loop.sample_period_s`` (the grid) and the
+  ``plant`` (the derived force limit) are used.
 """
 from __future__ import annotations
 
 import math
+import threading
+import time
 
 import numpy as np
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from lepex_ros.core.params import PlantParams
 from lepex_ros.core.references import (ChirpReference, MultisineReference, Reference, SineReference, StepReference,
                                        describe_reference_kinds, format_reference_spec, parse_reference_spec)
-from lepex_ros.ros.conversions import BadMessage, fill_reference, new_reference_msg
-from lepex_ros.ros.node_utils import (ERROR, LOOP_QOS, MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, OK, REFERENCE_TOPIC,
+from lepex_ros.interfaces import PREVIEW_MAX_POINTS, WALL_CLOCK_MIN_NS, PreviewRing, preview_index
+from lepex_ros.ros.conversions import BadMessage, new_preview_encoder, raw_stamp_ns
+from lepex_ros.ros.node_utils import (ERROR, MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, OK, REFERENCE_TOPIC,
                                       STAMP_CHECK_SPECS, WARN, DiagnosticsPublisher, RejectStats,
                                       declare_checked_parameter, declare_node_parameters, node_spec, run_node,
                                       stamp_gate)
@@ -58,6 +108,21 @@ from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "force_reference"
 DERIVED_FORCE_LIMIT_FRACTION = 0.9   # force_limit_N 0: this fraction of A1 p_s
+SWITCH_LEAD_SAMPLES = 2              # a change takes effect this many samples after the newest stamp known
+FIRST_SAMPLE_WAIT_S = 0.5            # the first-sample thread re-checks its stop flag this often
+
+# The preview writer: reliable, 50 previews (1 s at 50 Hz) of history for a reader that stalls (the
+# recorder at nice 19); a preview is ~5.7 kB, so the loop topics' 1000-deep writer history would
+# hold 5.7 MB for nothing.
+PREVIEW_WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.VOLATILE)
+
+# The "now" reader: best effort, keep last 10. Only the newest stamp matters: a reliable reader that
+# falls behind (this node is not in the loop's priority chain) is repaired in order, i.e. it would
+# get the backlog first and the newest sample last; best effort gets what is sent now and costs the
+# driver's writer no acknowledgements. A lost sample only means the next one is "now".
+NOW_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.BEST_EFFORT,
+                            durability=DurabilityPolicy.VOLATILE)
 
 LIMIT_SPECS = (
     node_spec("force_limit_N", 0.0, "N", 0.0, 1e7,
@@ -67,11 +132,23 @@ LIMIT_SPECS = (
               "largest |r'| and change of r per second published; 0: none. Profiles steeper than it are "
               "refused, published values rate-limited"),
 )
-SPECS = LIMIT_SPECS + (MAX_REJECTS_SPEC,) + STAMP_CHECK_SPECS
+PREVIEW_SPECS = (
+    node_spec("preview_horizon_s", 0.1, "s", 0.0, 10.0,
+              "span of each /lepex/reference preview (points every loop.sample_period_s from the newest "
+              "sample); what the controller has left when this node stops", lo_open=True),
+    node_spec("preview_period_s", 0.02, "s", 0.0, 10.0,
+              "poll and re-publish period of the preview (steady clock); below preview_horizon_s", lo_open=True),
+)
+SPECS = LIMIT_SPECS + PREVIEW_SPECS + (MAX_REJECTS_SPEC,) + STAMP_CHECK_SPECS
 
 
 def derived_force_limit_N(plant: PlantParams) -> float:
     return DERIVED_FORCE_LIMIT_FRACTION * plant.area_A_m2 * plant.supply_pressure_Pa
+
+
+def preview_points(horizon_s: float, period_s: float) -> int:
+    """Points of a preview: the first at its start, the last ``horizon_s`` later."""
+    return round(horizon_s / period_s) + 1
 
 
 def profile_extremes(ref: Reference) -> tuple[float, float]:
@@ -97,9 +174,19 @@ def profile_extremes(ref: Reference) -> tuple[float, float]:
     return float(np.max(np.abs(r))), float(np.max(np.abs(dr)))
 
 
+class _Stamp:
+    """What StampGate.check reads of a stamp."""
+
+    __slots__ = ("sec", "nanosec")
+
+    def __init__(self):
+        self.sec = self.nanosec = 0
+
+
 class ForceReferenceNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
+        self._lock = threading.RLock()   # timer, parameter callbacks (executor) and the first-sample thread
         # All groups, although only loop.sample_period_s and the plant are read: cross-group
         # constraints (e.g. loop.plant_substeps against the plant's leakage pole) are then checked
         # against the rig's own plant, not the schema defaults, exactly as in the other nodes.
@@ -107,24 +194,44 @@ class ForceReferenceNode(Node):
         self.limits = declare_node_parameters(self, SPECS, self._set_limits, check=self._check_limits)
         self.reference: Reference = declare_checked_parameter(
             self, "reference", "sine",
-            "force reference profile KIND:key=value,... (list items separated by '|'); a change switches "
-            "the profile at the next measurement, keeping the time base; refused when its peak or steepest "
-            "rate exceeds force_limit_N / rate_limit_N_s", self._parse_reference,
+            "force reference profile KIND:key=value,... (list items separated by '|'); a change is published at "
+            "once and takes effect 2 samples after the newest one, keeping the time base; refused when its peak "
+            "or steepest rate exceeds force_limit_N / rate_limit_N_s", self._parse_reference,
             self._set_reference, allowed=describe_reference_kinds())
-        self.params.on_change.append(lambda cfg, changes: self._apply_limits())
+        self.params.on_change.append(lambda cfg, changes: self._on_schema_change())
         self.rejects = RejectStats(self.limits["max_consecutive_rejects"])
         self.switches = 0
-        self.answered = 0
+        self.previews = 0               # previews published
+        self.change_previews = 0        # of them published at once for a change
+        self.polls = 0
         self.clipped_force = 0
         self.rate_limited = 0
-        self.t0_ns: int | None = None
-        self.last_ns = 0
-        self._last_r: float | None = None   # last published r
-        self._missing = 0
+        self.t0_ns: int | None = None   # the time base: stamp of the first measurement seen
+        self.newest_ns: int | None = None
+        self._first_force: float = math.nan
+        self._accepted_mono = 0         # monotonic ns of the last accepted poll
+        self._counted_to_ns = -1        # limit counters: stamps up to here are counted
+        self._ahead_min_ns: int | None = None   # least coverage left seen at a poll (diagnostics window)
+        self._sent = PreviewRing(size=4)        # what was published (the controller's rule, for rate continuity)
+        self._stamp = _Stamp()
+        self._window_limited = 0
+        self._timer = None
         self._apply_limits()
-        self._msg = new_reference_msg()
-        self._pub = self.create_publisher(JointTrajectory, REFERENCE_TOPIC, LOOP_QOS)
-        self._sub = self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement, LOOP_QOS)
+        self._build_preview()
+        self._pub = self.create_publisher(JointTrajectory, REFERENCE_TOPIC, PREVIEW_WRITER_QOS)
+        # a private node of the same context that no executor spins: the measurement reader
+        # (best effort, keep last 10, raw: only the stamp of the newest is read, when polled)
+        self._poll_node = rclpy.create_node(f"_{self.get_name()}_poll", context=self.context,
+                                            namespace=self.get_namespace(), use_global_arguments=False,
+                                            enable_rosout=False, start_parameter_services=False)
+        self._meas_sub = self._poll_node.create_subscription(
+            JointState, self.resolve_topic_name(MEASUREMENT_TOPIC), lambda msg: None, NOW_READER_QOS, raw=True)
+        self._make_timer()
+        self._stop_waiting = threading.Event()
+        self._wake = _rclpy.GuardCondition(self.context.handle)
+        self._waiter = threading.Thread(target=self._wait_first_sample, name="force_reference_first_sample",
+                                        daemon=True)
+        self._waiter.start()
         self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
 
     # ------------------------------------------------------------ limits and the profile
@@ -153,6 +260,14 @@ class ForceReferenceNode(Node):
         return ref
 
     def _check_limits(self, candidate) -> None:
+        horizon, period = candidate["preview_horizon_s"], candidate["preview_period_s"]
+        if not period < horizon:
+            raise ValueError(f"preview_period_s = {period:g} s must be below preview_horizon_s = {horizon:g} s "
+                             "(each preview must outlast the poll period)")
+        T = self.params.config.loop.sample_period_s
+        if preview_points(horizon, T) > PREVIEW_MAX_POINTS:
+            raise ValueError(f"preview_horizon_s = {horizon:g} s is {preview_points(horizon, T)} points of "
+                             f"loop.sample_period_s = {T:g} s, more than {PREVIEW_MAX_POINTS}")
         ref = getattr(self, "reference", None)
         if ref is None:          # start-up: the profile is declared (and checked) after the limits
             return
@@ -161,94 +276,273 @@ class ForceReferenceNode(Node):
             raise ValueError(f"refused: the current {problem}")
 
     def _set_limits(self, changes) -> None:
-        self.limits.update(changes)
-        self.rejects.limit = self.limits["max_consecutive_rejects"]
-        self._apply_limits()
+        with self._lock:
+            self.limits.update(changes)
+            self.rejects.limit = self.limits["max_consecutive_rejects"]
+            self._apply_limits()
+            if "preview_horizon_s" in changes:
+                self._build_preview()
+            if "preview_period_s" in changes:
+                self._make_timer()
+            if set(changes) & {"force_limit_N", "rate_limit_N_s", "preview_horizon_s"}:
+                self._publish_change()
+
+    def _on_schema_change(self) -> None:
+        with self._lock:
+            self._apply_limits()
+            self._build_preview()
+            self._publish_change()
 
     def _apply_limits(self) -> None:
         cfg = self.params.config
         self.force_limit_N = self._force_limit(self.limits["force_limit_N"])
         self.rate_limit_N_s = self.limits["rate_limit_N_s"] or math.inf
         self.gate = stamp_gate(self.limits, cfg.loop.sample_period_s, keep=getattr(self, "gate", None))
+        self._base_jump_ns = self.gate.max_jump_ns
+
+    def _build_preview(self) -> None:
+        T = self.params.config.loop.sample_period_s
+        self.period_ns = round(T * 1e9)
+        n = min(preview_points(self.limits["preview_horizon_s"], T), PREVIEW_MAX_POINTS)
+        if getattr(self, "_encoder", None) is None or self._encoder.n != n or self._encoder.period_ns != self.period_ns:
+            self._encoder = new_preview_encoder(n, self.period_ns)
+            self._r, self._dr, self._ddr = np.zeros(n), np.zeros(n), np.zeros(n)
+
+    def _make_timer(self) -> None:
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+        self._timer = self.create_timer(self.limits["preview_period_s"], self._on_timer,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _set_reference(self, reference: Reference) -> None:
-        self.reference = reference
-        self.switches += 1
+        with self._lock:
+            self.reference = reference
+            self.switches += 1
+            self._publish_change()
 
-    # ------------------------------------------------------------ per sample
-    def _on_measurement(self, msg: JointState) -> None:
-        gate = self.gate
+    # ------------------------------------------------------------ "now": the newest measurement stamp
+    def _wait_first_sample(self) -> None:
+        """Thread: block on the measurement reader until the first usable stamp, publish the first preview."""
         try:
-            ns = gate.check(msg.header.stamp)
+            ws = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, self.context.handle)
+            while not self._stop_waiting.is_set():
+                ws.clear_entities()
+                ws.add_subscription(self._meas_sub.handle)
+                ws.add_guard_condition(self._wake)
+                ws.wait(int(FIRST_SAMPLE_WAIT_S * 1e9))
+                if self._stop_waiting.is_set():
+                    return
+                with self._lock:
+                    if self.t0_ns is None:
+                        self._poll_and_publish()
+                    if self.t0_ns is not None:
+                        return
+        except Exception as exc:   # noqa: BLE001 - shutdown while waiting; the timer polls instead
+            if not self._stop_waiting.is_set():
+                self.get_logger().warning(f"first-sample wait ended ({type(exc).__name__}: {exc}); "
+                                          "the poll timer takes over")
+
+    def _on_timer(self) -> None:
+        with self._lock:
+            if self.t0_ns is None and self._waiter.is_alive():
+                return          # the first-sample thread owns the reader until the first sample
+            self._poll_and_publish()
+
+    def _poll(self) -> bool:
+        """Take what the measurement reader holds (caller holds the lock); True if "now" moved on.
+
+        The newest stamp is "now"; before the first one the oldest held (up to 10 samples back)
+        becomes the time base t0 and "now", so the first preview covers from the first sample
+        this node could see."""
+        if self._poll_node is None:      # destroyed
+            return False
+        sub = self._meas_sub
+        first = data = None
+        with sub.handle:
+            while True:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                data = taken[0]
+                if first is None:
+                    first = data
+        self.polls += 1
+        if data is None:
+            return False
+        if self.t0_ns is None:
+            if self._use(first, first=True) and first is not data:
+                self._use(data)
+            return self.t0_ns is not None
+        return self._use(data)
+
+    def _use(self, data: bytes, first: bool = False) -> bool:
+        """Judge one polled measurement's stamp; make it "now" (and the time base, ``first``)."""
+        gate = self.gate
+        now = time.monotonic_ns()
+        try:
+            self._stamp.sec, self._stamp.nanosec = raw_stamp_ns(data)
+            gate.max_jump_ns = self._base_jump_ns + self._allowed_advance_ns(now)
+            ns = gate.check(self._stamp)
         except BadMessage as exc:
             if self.rejects.reject(exc) and self.rejects.streak == self.rejects.limit + 1:
                 self.get_logger().error(f"{self.rejects.streak} measurement stamps rejected in a row (last: {exc})")
-            return
+            return False
         self.rejects.accepted()
-        self.answered += 1
-        if ns == gate.last_ns:       # a re-send of the last answered sample
-            self._pub.publish(self._msg)
-            return
-        if self.t0_ns is None:
-            self.t0_ns = ns
-        r, dr, ddr = self.reference.sample((ns - self.t0_ns) / 1e9)
-        limit = self.force_limit_N
-        if not -limit <= r <= limit:
-            r, dr, ddr = math.copysign(limit, r), 0.0, 0.0
-            self.clipped_force += 1
-        last = self._last_r
-        if last is None:           # the first sample: from the measured force, if it has one
-            f = msg.position[2] if len(msg.position) > 2 else math.nan
-            last = f if -limit <= f <= limit else None
-            dt = self.params.config.loop.sample_period_s
-        else:
-            dt = (ns - gate.last_ns) / 1e9
-        rate = self.rate_limit_N_s
-        if last is not None:
-            step = rate * dt
-            if r - last > step:
-                r, dr, ddr = last + step, rate, 0.0
-                self.rate_limited += 1
-            elif last - r > step:
-                r, dr, ddr = last - step, -rate, 0.0
-                self.rate_limited += 1
-        if not -rate <= dr <= rate:
-            dr, ddr = math.copysign(rate, dr), 0.0
-            self.rate_limited += 1
-        self._last_r = r
+        self._accepted_mono = now
+        if ns == gate.last_ns:       # the same sample (a lockstep re-send, or no new sample)
+            return False
         gate.accept(ns)
-        self.last_ns = ns
-        self._pub.publish(fill_reference(self._msg, (r, dr, ddr), ns))
+        if first:
+            self.t0_ns = ns
+            try:
+                msg = deserialize_message(data, JointState)
+                self._first_force = float(msg.position[2]) if len(msg.position) > 2 else math.nan
+            except Exception:   # noqa: BLE001 - the force only seeds the rate limiter
+                self._first_force = math.nan
+        self.newest_ns = ns
+        return True
 
+    def _allowed_advance_ns(self, now_mono: int) -> int:
+        """How far the stamps may have moved since the last accepted poll, beyond the jump bound.
+
+        Polls are ~20 samples apart, and this node may lag (it is not in the loop's priority
+        chain): wall-clock stamps (realtime) may catch up with the wall clock (their lead over it
+        is checked on its own); sim-time stamps (lockstep) may move 2x the wall time elapsed."""
+        newest = self.gate.newest_ns
+        elapsed = now_mono - self._accepted_mono if self._accepted_mono else 0
+        if newest is not None and newest >= WALL_CLOCK_MIN_NS:
+            return max(elapsed, time.time_ns() - newest)
+        return 2 * elapsed
+
+    def _poll_and_publish(self) -> None:
+        """Poll; publish a preview from the newest stamp when it moved past the last preview's start."""
+        self._poll()
+        newest = self.newest_ns
+        if newest is None:
+            return
+        last = self._sent.newest
+        if last is not None:
+            ahead = last.end_ns - newest
+            if self._ahead_min_ns is None or ahead < self._ahead_min_ns:
+                self._ahead_min_ns = ahead
+            if newest <= last.start_ns:
+                return
+        self._publish(newest, change=False)
+
+    def _publish_change(self) -> None:
+        """A profile, limit or grid change: published at once, from the newest stamp + 2 samples."""
+        if self.t0_ns is None:
+            return            # nothing published yet: the first preview uses the new settings
+        self._poll()
+        last = self._sent.newest
+        start = self.newest_ns + SWITCH_LEAD_SAMPLES * self.period_ns
+        if last is not None and last.start_ns > start:
+            start = last.start_ns
+        self._publish(start, change=True)
+        self.change_previews += 1
+
+    # ------------------------------------------------------------ the preview
+    def _continuity(self, start_ns: int) -> tuple[float | None, float]:
+        """``(r the controller would use one period before start_ns, seconds from that point to start_ns)``."""
+        T = self.period_ns
+        p = self._sent.find(start_ns - T)
+        if p is None:
+            p = self._sent.find(start_ns - 1)
+        if p is None:       # the first preview: from the measured force, if it has one
+            f = self._first_force
+            return (f if -self.force_limit_N <= f <= self.force_limit_N else None), T / 1e9
+        i = min(max(preview_index(start_ns - T, p.start_ns, T), 0), p.n - 1)
+        return float(p.r[i]), max(start_ns - (p.start_ns + i * T), 1) / 1e9
+
+    def _publish(self, start_ns: int, change: bool) -> None:
+        T = self.period_ns
+        n = self._encoder.n
+        ref, t0 = self.reference, self.t0_ns
+        limit, rate = self.force_limit_N, self.rate_limit_N_s
+        r_out, dr_out, ddr_out = self._r, self._dr, self._ddr
+        last, dt = self._continuity(start_ns)
+        count_from = start_ns if change else self._counted_to_ns + 1
+        clipped = limited = 0
+        ns = start_ns
+        step_T = rate * (T / 1e9)
+        for i in range(n):
+            r, dr, ddr = ref.sample((ns - t0) / 1e9)
+            counted = ns >= count_from
+            if last is not None:
+                step = rate * dt if i == 0 else step_T
+                if r - last > step:
+                    r, dr, ddr = last + step, rate, 0.0
+                    limited += counted
+                elif last - r > step:
+                    r, dr, ddr = last - step, -rate, 0.0
+                    limited += counted
+            if not -rate <= dr <= rate:
+                dr, ddr = math.copysign(rate, dr), 0.0
+                limited += counted
+            if not -limit <= r <= limit:       # last: the force limit wins over the rate limit
+                r, dr, ddr = math.copysign(limit, r), 0.0, 0.0
+                clipped += counted
+            r_out[i], dr_out[i], ddr_out[i] = r, dr, ddr
+            last = r
+            ns += T
+        self.clipped_force += clipped
+        self.rate_limited += limited
+        self._pub.publish(self._encoder.encode(start_ns, r_out, dr_out, ddr_out))
+        self._sent.spare().set_points(start_ns, T, r_out, dr_out, ddr_out)
+        self._sent.commit()
+        self._counted_to_ns = max(self._counted_to_ns, start_ns + (n - 1) * T)
+        self.previews += 1
+
+    # ------------------------------------------------------------ shutdown
+    def destroy_node(self):
+        self._stop_waiting.set()
+        try:
+            self._wake.trigger_guard_condition()
+        except Exception:   # noqa: BLE001 - context already shut down
+            pass
+        if self._waiter.is_alive() and self._waiter is not threading.current_thread():
+            self._waiter.join(timeout=2.0)
+        with self._lock:
+            if self._poll_node is not None:
+                self._poll_node.destroy_node()
+                self._poll_node = None
+        return super().destroy_node()
+
+    # ------------------------------------------------------------ 1 Hz
     def _streak_text(self) -> str:
         return f"{self.rejects.streak} measurement stamps rejected in a row ({self.rejects.last})"
 
     def _diagnostics(self):
-        values = {"reference": format_reference_spec(self.reference), "answered": self.answered,
-                  "switches": self.switches, "force_limit_N": f"{self.force_limit_N:.6g}",
-                  "rate_limit_N_s": f"{self.rate_limit_N_s:.6g}", "clipped_force": self.clipped_force,
-                  "rate_limited": self.rate_limited, **self.rejects.values()}
-        new_rejections = self.rejects.new_in_window()
-        new_limited = self.clipped_force + self.rate_limited - getattr(self, "_window_limited", 0)
-        self._window_limited = self.clipped_force + self.rate_limited
-        if self.t0_ns is None:
+        with self._lock:
+            last = self._sent.newest
+            ahead_min, self._ahead_min_ns = self._ahead_min_ns, None
+            values = {"reference": format_reference_spec(self.reference), "previews": self.previews,
+                      "change_previews": self.change_previews, "switches": self.switches, "polls": self.polls,
+                      "preview_points": self._encoder.n,
+                      "preview_horizon_s": f"{self.limits['preview_horizon_s']:.6g}",
+                      "preview_period_s": f"{self.limits['preview_period_s']:.6g}",
+                      "force_limit_N": f"{self.force_limit_N:.6g}", "rate_limit_N_s": f"{self.rate_limit_N_s:.6g}",
+                      "clipped_force": self.clipped_force, "rate_limited": self.rate_limited,
+                      **self.rejects.values()}
+            new_rejections = self.rejects.new_in_window()
+            new_limited = self.clipped_force + self.rate_limited - self._window_limited
+            self._window_limited = self.clipped_force + self.rate_limited
+            if self.t0_ns is None:
+                if self.rejects.persistent:
+                    return ERROR, self._streak_text(), values
+                return OK, "waiting for the first measurement", values
+            values.update(profile_time_s=f"{(self.newest_ns - self.t0_ns) / 1e9:.6f}",
+                          newest_stamp_ns=self.newest_ns,
+                          preview_start_ns=last.start_ns if last else "none",
+                          preview_ahead_ms=f"{(last.end_ns - self.newest_ns) / 1e6:.3f}" if last else "none",
+                          preview_ahead_min_ms=f"{ahead_min / 1e6:.3f}" if ahead_min is not None else "none")
             if self.rejects.persistent:
                 return ERROR, self._streak_text(), values
-            return OK, "waiting for the first measurement", values
-        elapsed_s = (self.last_ns - self.t0_ns) / 1e9
-        # samples since the first one that got no measurement (gaps in the stream, or duplicates if < 0)
-        missing = round(elapsed_s / self.params.config.loop.sample_period_s) + 1 - self.answered
-        new_missing, self._missing = missing - self._missing, missing
-        values.update(profile_time_s=f"{elapsed_s:.6f}", missing_samples=missing)
-        if self.rejects.persistent:
-            return ERROR, self._streak_text(), values
-        if new_rejections:
-            return WARN, f"{new_rejections} measurement stamp(s) rejected in the last period", values
-        if new_limited > 0:
-            return WARN, f"{new_limited} reference sample(s) clipped or rate-limited in the last period", values
-        if new_missing > 0:
-            return WARN, f"{new_missing} sample(s) missing from the measurement stream in the last period", values
-        return OK, "ok", values
+            if new_rejections:
+                return WARN, f"{new_rejections} measurement stamp(s) rejected in the last period", values
+            if new_limited > 0:
+                return WARN, f"{new_limited} reference point(s) clipped or rate-limited in the last period", values
+            return OK, "ok", values
 
 
 def main(args=None) -> int:

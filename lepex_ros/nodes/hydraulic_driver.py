@@ -124,10 +124,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lifecycle_msgs.srv import ChangeState
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
@@ -138,13 +136,17 @@ from lepex_ros.core.loop import SimDriver
 from lepex_ros.core.loopstats import ERROR as STATS_ERROR, WARN as STATS_WARN, LatencyWindow, PeriodStats, Thresholds, judge
 from lepex_ros.core.params import ParameterError
 from lepex_ros.core.scenarios import SCENARIOS, get_scenario
-from lepex_ros.ros import conversions as conv
-from lepex_ros.ros.node_utils import make_executor
+from lepex_ros.ros import codecs, conversions as conv
+from lepex_ros.core.watchdog import DEFAULT_HOLD_S, DEFAULT_RAMP_S, StallPolicy
+from lepex_ros.ros import scheduling
+from lepex_ros.ros.node_utils import CLOCK_QOS, COMMAND_QOS, COMMAND_WRITER_QOS, DIAGNOSTICS_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor, spin_until_stopped
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "hydraulic_driver"
 from ..interfaces import CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, MEASUREMENT_TOPIC  # noqa: E402
 from ..interfaces import ESTIMATE_TOPIC, REFERENCE_TOPIC  # noqa: E402
+from ..interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES, TRUTH_NAMES  # noqa: E402
+from ..interfaces import PreviewError, preview_span_ns  # noqa: E402
 from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC  # noqa: E402
 
 BACKENDS = ("sim", "daq")
@@ -152,18 +154,11 @@ MODES = ("lockstep", "realtime")
 REJECT_LIMIT = 3          # more consecutive rejected commands than this: valve held at 0 V
 DIAGNOSTICS_PERIOD_S = 1.0
 SCHEMA_GROUPS = ("plant", "loop", "sensors", "observer", "controller", "pid")   # the last three: in_process_loop
-GIL_SWITCH_INTERVAL_S = 1e-4
+GIL_SWITCH_INTERVAL_S = 1e-4     # lepex_stack only: four nodes' callbacks share the GIL with the sampling thread
 LOCKSTEP_POLL_S = 0.01    # lockstep: first-sample gate and re-send check
 REALTIME_READER_WAIT_S = 10.0   # realtime: the first sample waits at most this long for its readers
 LOG_THROTTLE_S = 1.0      # watchdog trip/recovery and reject logs: at most one per second each
 
-# QoS of docs/ros_interfaces.md (local until node_utils is merged).
-LOOP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10,
-                      durability=DurabilityPolicy.VOLATILE)
-COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
-                         durability=DurabilityPolicy.VOLATILE)
-CLOCK_QOS = COMMAND_QOS
-DIAGNOSTICS_QOS = LOOP_QOS
 
 _SUCCESS, _FAILURE, _ERROR = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
                               TransitionCallbackReturn.ERROR)
@@ -257,8 +252,12 @@ class HydraulicDriver(LifecycleNode):
         self._declare("scenario", "paper", f"sim backend plant/sensors, one of {', '.join(SCENARIOS)}")
         self._declare("mode", "realtime",
                       "'realtime': 1 kHz on the wall clock; 'lockstep': one sample per command, sim time on /clock")
-        self._declare("command_timeout_s", 0.005,
-                      "command watchdog: no fresh command for this long (wall clock) -> valve 0 V [unit: s]")
+        self._declare("command_timeout_s", DEFAULT_HOLD_S,
+                      "command watchdog: no fresh command for this long (wall clock): the held voltage starts "
+                      "its ramp to the safe 0 V (core.watchdog.StallPolicy) [unit: s]")
+        self._declare("safe_ramp_s", DEFAULT_RAMP_S,
+                      "command watchdog: the ramp from the held voltage to 0 V after command_timeout_s; the valve "
+                      "is safe command_timeout_s + safe_ramp_s after the last fresh command; 0: a step [unit: s]")
         self._declare("valve_limit_V", float(self.bridge.config.plant.valve_voltage_limit_V),
                       "command saturation +- (at most plant.valve_voltage_limit_V) [unit: V]")
         self._declare("duration_s", 0.0, "0: sample for ever; else stop after round(duration_s/T)+1 samples [unit: s]")
@@ -304,6 +303,7 @@ class HydraulicDriver(LifecycleNode):
         self._priority = "normal"
         self._period_ns = int(round(self.bridge.config.loop.sample_period_s * 1e9))
 
+        self.scheduling = scheduling.declare_scheduling(self, NODE_NAME)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics, clock=steady)
@@ -349,13 +349,16 @@ class HydraulicDriver(LifecycleNode):
         self._wd_trips = 0
         self._wd_last_reaction_s = math.nan
         self._wd_missing = ""
+        self._wd_unreported = 0          # trips not yet logged (the tick never formats strings)
+        self._wd_recovered = 0           # recoveries not yet logged
         self._late = 0
         self._applied = 0
         self._unmatched = 0
         self._clamped = 0
         self._rejected = 0
         self._reject_streak = 0
-        self._last_reject = ""
+        self._last_reject_exc = None     # the newest rejected command's BadMessage (formatted at 1 Hz only)
+        self._rejected_logged = 0
         self._ignored_inactive = 0
         self._overruns = 0
         self._resends = 0
@@ -387,8 +390,8 @@ class HydraulicDriver(LifecycleNode):
     def _configure(self) -> TransitionCallbackReturn:
         log = self.get_logger()
         p = {n: self.get_parameter(n).value for n in ("backend", "scenario", "mode", "command_timeout_s",
-                                                      "valve_limit_V", "duration_s", "lockstep_resend_s")}
-        for n in ("command_timeout_s", "valve_limit_V", "duration_s", "lockstep_resend_s"):
+                                                      "safe_ramp_s", "valve_limit_V", "duration_s", "lockstep_resend_s")}
+        for n in ("command_timeout_s", "safe_ramp_s", "valve_limit_V", "duration_s", "lockstep_resend_s"):
             v = p[n]
             p[n] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
         cfg = self.bridge.config
@@ -401,6 +404,8 @@ class HydraulicDriver(LifecycleNode):
             problem = f"mode {p['mode']!r}: unknown; allowed: {', '.join(MODES)}"
         elif not (math.isfinite(p["command_timeout_s"]) and p["command_timeout_s"] > 0):
             problem = f"command_timeout_s {p['command_timeout_s']!r}: must be a finite number > 0"
+        elif not (math.isfinite(p["safe_ramp_s"]) and p["safe_ramp_s"] >= 0):
+            problem = f"safe_ramp_s {p['safe_ramp_s']!r}: must be a finite number >= 0 (0: a step to 0 V)"
         elif not 0 < p["valve_limit_V"] <= cfg.plant.valve_voltage_limit_V:
             problem = (f"valve_limit_V {p['valve_limit_V']!r}: must be in (0, plant.valve_voltage_limit_V = "
                        f"{cfg.plant.valve_voltage_limit_V:g}] V")
@@ -428,6 +433,7 @@ class HydraulicDriver(LifecycleNode):
 
         self._backend, self._scenario, self._mode = p["backend"], p["scenario"], p["mode"]
         self._timeout_ns = int(round(p["command_timeout_s"] * 1e9))
+        self._stall = StallPolicy(p["command_timeout_s"], p["safe_ramp_s"])
         self._limit_V = p["valve_limit_V"]
         self._angle_limit = cfg.plant.joint_angle_limit_rad
         self._resend_ns = int(round(p["lockstep_resend_s"] * 1e9))
@@ -459,14 +465,18 @@ class HydraulicDriver(LifecycleNode):
             self._fault = ""
             self._sensor_fault = ""
             self._limit_fault = ""
-        self._meas_msg, self._truth_msg, self._clock_msg = conv.new_measurement_msg(), conv.new_truth_msg(), ClockMsg()
-        self._pubs = {"measurement": self.create_publisher(JointState, MEASUREMENT_TOPIC, LOOP_QOS)}
+        # raw CDR (ros.codecs): the floats patched into a byte template, ~2 us instead of ~14 us for a message
+        # object; the driver's own codec instances (a codec is not thread-safe; lepex_stack shares the module)
+        self._meas_codec, self._truth_codec = codecs.JointStateCodec(MEASUREMENT_NAMES, "measurement"), \
+            codecs.JointStateCodec(TRUTH_NAMES, "sim truth")
+        self._clock_msg = ClockMsg()
+        self._pubs = {"measurement": self.create_publisher(JointState, MEASUREMENT_TOPIC, LOOP_WRITER_QOS)}
         if self._backend == "sim":        # a rig has no truth to publish
-            self._pubs["truth"] = self.create_publisher(JointState, TRUTH_TOPIC, LOOP_QOS)
+            self._pubs["truth"] = self.create_publisher(JointState, TRUTH_TOPIC, LOOP_WRITER_QOS)
         if self._local is not None:       # what the three nodes would publish, for the recorder
-            self._pubs["estimate"] = self.create_publisher(JointState, ESTIMATE_TOPIC, LOOP_QOS)
-            self._pubs["reference"] = self.create_publisher(JointTrajectory, REFERENCE_TOPIC, LOOP_QOS)
-            self._pubs["command"] = self.create_publisher(JointState, COMMAND_TOPIC, COMMAND_QOS)
+            self._pubs["estimate"] = self.create_publisher(JointState, ESTIMATE_TOPIC, LOOP_WRITER_QOS)
+            self._pubs["reference"] = self.create_publisher(JointTrajectory, REFERENCE_TOPIC, LOOP_WRITER_QOS)
+            self._pubs["command"] = self.create_publisher(JointState, COMMAND_TOPIC, COMMAND_WRITER_QOS)
         if self._mode == "lockstep":
             self._pubs["clock"] = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
             self._lockstep_timer = self.create_timer(LOCKSTEP_POLL_S, self._lockstep_poll,
@@ -479,7 +489,7 @@ class HydraulicDriver(LifecycleNode):
                                            enable_rosout=False, start_parameter_services=False)
         self._inputs = {
             topic: [None, self._cmd_node.create_subscription(ty, self.resolve_topic_name(topic), lambda msg: None,
-                                                             COMMAND_QOS)]
+                                                             COMMAND_QOS, raw=True)]
             for topic, ty in ((ESTIMATE_TOPIC, JointState), (REFERENCE_TOPIC, JointTrajectory))}
         if self._mode == "realtime" and self._local is not None:
             self._cmd_sub = None                  # commands are computed here, none are taken
@@ -491,9 +501,11 @@ class HydraulicDriver(LifecycleNode):
             # node of the same context that no executor spins (hidden name, no global arguments:
             # the topic is resolved with this node's remappings first).
             self._cmd_sub = self._cmd_node.create_subscription(
-                JointState, self.resolve_topic_name(COMMAND_TOPIC), lambda msg: None, COMMAND_QOS)
+                JointState, self.resolve_topic_name(COMMAND_TOPIC), lambda msg: None, COMMAND_QOS, raw=True)
         else:
-            self._cmd_sub = self.create_subscription(JointState, COMMAND_TOPIC, self._on_command, COMMAND_QOS)
+            self._cmd_sub = self.create_subscription(JointState, COMMAND_TOPIC, self._on_command, COMMAND_QOS,
+                                                     raw=True)
+        self._cmd_codec = codecs.JointStateCodec(COMMAND_NAMES, "valve command")
         log.info(f"configured: backend {self._backend} ({self._device}), scenario {self._scenario}, mode {self._mode}, T {T:g} s, "
                  f"command timeout {self._timeout_ns * 1e-9:g} s, valve limit +-{self._limit_V:g} V, "
                  f"{'duration for ever' if not self._n_samples else f'{self._n_samples} samples'}"
@@ -516,8 +528,8 @@ class HydraulicDriver(LifecycleNode):
             return f"reference: {exc}"
         self._local = InProcessLoop(kind, scenario.model_params(cfg.plant), cfg.replace(**{"loop.delay_samples": 1}),
                                     ref, scenario.initial_force_N)
-        self._est_msg, self._ref_msg, self._cmd_msg = (conv.new_estimate_msg(), conv.new_reference_msg(),
-                                                       conv.new_command_msg())
+        self._est_codec, self._ref_msg = codecs.JointStateCodec(ESTIMATE_NAMES, "estimate"), conv.new_reference_msg()
+        self._out_cmd_codec = codecs.JointStateCodec(COMMAND_NAMES, "valve command")
         return ""
 
     def _open_daq(self, cfg) -> str:
@@ -557,6 +569,7 @@ class HydraulicDriver(LifecycleNode):
                 self._stamps = deque(maxlen=self._delay)
                 self._cmd_fresh_ns = time.monotonic_ns()
                 self._wd_tripped = False
+                self._stall.reset()
                 self._sampling = True
                 self._sim.enable()
                 if self._mode == "lockstep":
@@ -667,9 +680,9 @@ class HydraulicDriver(LifecycleNode):
             c = self._clock_msg
             conv.set_stamp_ns(c.clock, stamp_ns)
             self._pubs["clock"].publish(c)
-        self._pubs["measurement"].publish(conv.fill_measurement(self._meas_msg, m, stamp_ns))
+        self._pubs["measurement"].publish(codecs.encode_measurement(m, stamp_ns, self._meas_codec))
         if "truth" in self._pubs:
-            self._pubs["truth"].publish(conv.fill_truth(self._truth_msg, m, stamp_ns))
+            self._pubs["truth"].publish(codecs.encode_truth(m, stamp_ns, self._truth_codec))
         self._k_published = sim.k
         if stamp_ns != self._prev_stamp_ns:
             self._stamps.append(stamp_ns)
@@ -722,7 +735,12 @@ class HydraulicDriver(LifecycleNode):
                     taken = sub.handle.take_message(sub.msg_type, sub.raw)
                     if taken is None:
                         break
-                    entry[0] = conv.stamp_to_ns(taken[0].header.stamp)
+                    data = taken[0]
+                    try:              # raw: a preview's end is a few struct reads, its deserialization ~2 ms
+                        entry[0] = (preview_span_ns(data)[1] if topic == REFERENCE_TOPIC
+                                    else codecs.stamp_ns(data, topic))
+                    except (conv.BadMessage, PreviewError):
+                        pass          # a malformed message says nothing about who is missing
             last = entry[0]
             node = "rbf_observer" if topic == ESTIMATE_TOPIC else "force_reference"
             if last is None:
@@ -733,22 +751,43 @@ class HydraulicDriver(LifecycleNode):
             return f"{COMMAND_TOPIC} (force_controller): estimate and reference are current"
         return "; ".join(behind)
 
+    def _unmatched_readers(self, readers: int) -> list[str]:
+        """Publishers of the sampling thread still short of readers: measurement below ``readers``, any
+        topic below the subscriptions the graph already lists for it (DDS matches lag the graph)."""
+        short = []
+        for key, pub in self._pubs.items():
+            if key == "clock":
+                continue
+            want = self.count_subscribers(pub.topic_name)
+            if key == "measurement":
+                want = max(want, readers)
+            if pub.get_subscription_count() < want:
+                short.append(f"{pub.topic_name} {pub.get_subscription_count()}/{want}")
+        return short
+
     def _run_realtime(self) -> None:
+        own = self.get_parameter("sampling_priority").value > 0 or self.get_parameter("sampling_cpu").value >= 0
+        if own:    # this thread's own setting; the process's scheduling (ros.scheduling) leaves it alone
+            scheduling.OWN_SCHEDULING_TIDS.add(threading.get_native_id())
         self._priority = realtime_setup(self.get_parameter("sampling_priority").value,
                                         self.get_parameter("sampling_cpu").value,
                                         self.get_parameter("lock_memory").value, self.get_logger())
+        if not own:
+            self._priority = f"as the process: {self.scheduling_text}"
         T = self._period_ns
         # like lockstep's first sample: a sample published before the recorder (and the observer,
-        # reference, controller) matched is lost to them, so wait for min_measurement_readers
+        # controller) matched is lost to them (volatile topics), so wait for min_measurement_readers
+        # and for every reader the graph lists on the other topics this thread publishes (sim_truth, ...)
         readers = max(0, int(self.get_parameter("min_measurement_readers").value))   # 0: start at once
         self._awaiting_peers = True
         give_up = time.monotonic() + REALTIME_READER_WAIT_S      # a rig must not wait for ever on a monitor
-        while self._sampling and not self._stopping and \
-                self._pubs["measurement"].get_subscription_count() < readers:
+        while self._sampling and not self._stopping:
+            short = self._unmatched_readers(readers)
+            if not short:
+                break
             if time.monotonic() > give_up:
-                self.get_logger().warning(
-                    f"realtime: only {self._pubs['measurement'].get_subscription_count()} of {readers} measurement "
-                    f"readers matched after {REALTIME_READER_WAIT_S:g} s: sampling anyway")
+                self.get_logger().warning(f"realtime: readers not matched after {REALTIME_READER_WAIT_S:g} s "
+                                          f"({', '.join(short)}): sampling anyway")
                 break
             time.sleep(LOCKSTEP_POLL_S)
         with self._lock:
@@ -780,11 +819,14 @@ class HydraulicDriver(LifecycleNode):
                         self._u_committed = u
                         self._ahead = False
                     self._publish_sample(stamp, now)
-                    if self._sampling:
-                        sim.integrate()
-                        self._ahead = True
-                        if self._local is not None:
-                            self._answer_locally(stamp)
+                    integrate = self._sampling
+                    if integrate and self._local is not None:
+                        self._answer_locally(stamp)
+                if integrate:
+                    # outside the lock (0.1-0.3 ms): the executor thread's services and diagnostics need not
+                    # wait for it; it touches only the plant, which nothing else steps
+                    sim.integrate()
+                    self._ahead = True
                 deadline += T
         except Exception as exc:  # noqa: BLE001 - report, go safe, stop
             self._fault = f"sampling thread failed: {exc!r}"
@@ -803,40 +845,41 @@ class HydraulicDriver(LifecycleNode):
         latency = time.time_ns() - stamp
         self._latency.add(latency)
         self._latency_run.add(latency)
-        self._pubs["estimate"].publish(conv.fill_estimate(self._est_msg, loop.estimator.est, stamp))
+        self._pubs["estimate"].publish(codecs.encode_estimate(loop.estimator.est, stamp, self._est_codec))
         self._pubs["reference"].publish(conv.fill_reference(self._ref_msg, loop.ref, stamp))
-        self._pubs["command"].publish(conv.fill_command(self._cmd_msg, u, stamp))
+        self._pubs["command"].publish(codecs.encode_command(u, stamp, self._out_cmd_codec))
 
     def _realtime_voltage(self, now_ns: int) -> float:
-        """The voltage to commit at this tick (caller holds the lock)."""
+        """The voltage to commit at this tick (caller holds the lock); no string work here (1 kHz path)."""
         # the command for [t_k, t_k+1) answers sample k-d (d = loop.delay_samples)
         cmd = self._cmds.pop(self._stamps[0], None) if len(self._stamps) == self._stamps.maxlen else None
-        fresh = cmd is not None
-        if fresh:
+        stall = self._stall
+        if cmd is not None:
             self._cmd_fresh_ns = cmd[1]
             self._applied += 1
+            if self._wd_tripped:
+                self._wd_tripped = False
+                self._wd_recovered += 1           # logged by the diagnostics callback
+            stall.fresh()
         else:
             self._late += 1
             self._late_window += 1
-        # in_process_loop: this thread computed the answer to every sample it published, so a late
-        # tick of its own (a stall) is no missing controller; the watchdog guards the topic path
-        starved = self._local is None and now_ns - self._cmd_fresh_ns > self._timeout_ns
-        if starved and not self._wd_tripped:
+        if self._estop or self._reject_streak > REJECT_LIMIT or self._sensor_fault:
+            return 0.0                            # faults are no stall: safe at once
+        if cmd is not None:
+            return self._saturate(cmd[0])
+        if self._local is not None:
+            # in_process_loop: this thread computed the answer to every sample it published, so a late
+            # tick of its own (a stall) is no missing controller: hold; the watchdog guards the topic path
+            return self._u_committed
+        # no fresh command: hold, then ramp to the safe 0 V (core.watchdog: a stall is not a dead controller)
+        u = stall.voltage(now_ns - self._cmd_fresh_ns, self._u_committed)
+        if stall.tripped and not self._wd_tripped:
             self._wd_tripped = True
             self._wd_trips += 1
             self._wd_last_reaction_s = (now_ns - self._cmd_fresh_ns) * 1e-9
-            self._wd_missing = self._missing_inputs()
-            # one warning per trip (not per tick), and at most one per second when the watchdog flaps
-            self.get_logger().warning(f"command watchdog tripped (trip {self._wd_trips}): no fresh valve command for "
-                                      f"{self._wd_last_reaction_s * 1e3:.1f} ms (> {self._timeout_ns * 1e-6:g} ms): "
-                                      f"valve 0 V; missing: {self._wd_missing}", throttle_duration_sec=LOG_THROTTLE_S)
-        elif not starved and self._wd_tripped:
-            self._wd_tripped = False
-            self.get_logger().info(f"valve commands resumed: watchdog cleared (trip {self._wd_trips})",
-                                   throttle_duration_sec=LOG_THROTTLE_S)
-        if self._estop or self._wd_tripped or self._reject_streak > REJECT_LIMIT or self._sensor_fault:
-            return 0.0
-        return self._saturate(cmd[0]) if fresh else self._u_committed
+            self._wd_unreported += 1              # the diagnostics callback names the missing input and logs
+        return u
 
     def _saturate(self, u: float) -> float:
         if abs(u) > self._limit_V:
@@ -844,19 +887,20 @@ class HydraulicDriver(LifecycleNode):
             return math.copysign(self._limit_V, u)
         return u
 
-    def _parse(self, msg: JointState) -> Optional[float]:
-        """The command's voltage, or None (rejected and counted) for a malformed or non-finite one."""
+    def _parse(self, data: bytes) -> Optional[tuple[float, int]]:
+        """``(voltage, stamp ns)`` of a raw command, or None (rejected and counted: malformed or non-finite;
+        logged by the diagnostics callback, not here)."""
         try:
+            msg = self._cmd_codec.decode(data)
             u = conv.parse_command(msg)
+            stamp = conv.stamp_to_ns(msg.header.stamp)
         except conv.BadMessage as exc:
             self._rejected += 1
             self._reject_streak += 1
-            self._last_reject = str(exc)
-            self.get_logger().warning(f"valve command rejected ({self._rejected} so far): {exc}",
-                                      throttle_duration_sec=LOG_THROTTLE_S)
+            self._last_reject_exc = exc
             return None
         self._reject_streak = 0
-        return u
+        return u, stamp
 
     def _poll_commands(self, now_ns: int) -> None:
         """realtime: take what the command subscription holds (from the sampling thread, at the tick)."""
@@ -871,10 +915,10 @@ class HydraulicDriver(LifecycleNode):
                 if not self._sampling:
                     self._ignored_inactive += 1
                     continue
-                u = self._parse(msg)
-                if u is None:
+                parsed = self._parse(msg)
+                if parsed is None:
                     continue
-                stamp = conv.stamp_to_ns(msg.header.stamp)
+                u, stamp = parsed
                 received = info.get("received_timestamp", 0) or wall      # DDS arrival, system clock
                 if self._stamps and stamp >= self._stamps[0]:   # older answers can never be applied
                     self._cmds[stamp] = (u, now_ns - max(0, wall - received))  # arrival, monotonic clock
@@ -895,15 +939,15 @@ class HydraulicDriver(LifecycleNode):
             self._poll_commands(time.monotonic_ns())
             self._sampling = sampling
 
-    def _on_command(self, msg: JointState) -> None:
+    def _on_command(self, data: bytes) -> None:
         """lockstep: the command answering the current sample advances the sim by one sample."""
         if not self._sampling:
             self._ignored_inactive += 1
             return
-        u = self._parse(msg)
-        if u is None:
+        parsed = self._parse(data)
+        if parsed is None:
             return
-        stamp = conv.stamp_to_ns(msg.header.stamp)
+        u, stamp = parsed
         with self._lock:
             if not self._sampling or stamp != self._prev_stamp_ns:
                 self._unmatched += 1
@@ -966,6 +1010,11 @@ class HydraulicDriver(LifecycleNode):
             self.get_logger().info(resp.message)
         return resp
 
+    @property
+    def _last_reject(self) -> str:
+        exc = self._last_reject_exc
+        return "" if exc is None else str(exc)
+
     def _faults(self) -> list[str]:
         out = []
         if self._sampling and self._mode == "realtime" and self._wd_tripped:
@@ -982,6 +1031,8 @@ class HydraulicDriver(LifecycleNode):
 
     # ------------------------------------------------------------------ diagnostics
     def publish_diagnostics(self) -> None:
+        # Under the lock only the numbers are copied (the sampling thread waits for it); reading the
+        # input monitors, formatting and logging happen after it is released.
         with self._lock:
             mean, std, mx = self._stats.summary()
             window_misses = self._stats.window_misses
@@ -992,61 +1043,80 @@ class HydraulicDriver(LifecycleNode):
             lat_max = lw.max * 1e-9 if lw.n else math.nan
             lw.reset()
             late_window, self._late_window = self._late_window, 0
+            trips, self._wd_unreported = self._wd_unreported, 0
+            recovered, self._wd_recovered = self._wd_recovered, 0
+            tripped = self._wd_tripped
             stalled = (self._mode == "lockstep" and not self._awaiting_peers
                        and time.monotonic_ns() - self._last_publish_ns > 500_000_000)   # no answer for 0.5 s
-            missing = self._missing_inputs() if (self._wd_tripped or stalled) and self._sim is not None else ""
-            if missing and self._wd_tripped:
-                self._wd_missing = missing            # the newest view while the trip lasts
-            state = self.lifecycle_state
             sim = self._sim
             applied = sim.u_now_V if (sim is not None and self._sampling) else 0.0
-            realtime = self._mode == "realtime"
-            watchdog = ("tripped" if self._wd_tripped else "ok") if (realtime and self._sampling) else (
-                "n/a (lockstep)" if self._mode == "lockstep" else "idle")
-            values = {
-                "lifecycle_state": state,
-                "backend": self._backend, "scenario": self._scenario, "mode": self._mode, "device": self._device,
-                "sensor_fault": self._sensor_fault or "none",
-                "missed_scans": str(getattr(sim, "missed", 0)),
-                "timing": (f"{self._sleeper.method}, sampling thread {self._priority}" if realtime
-                           else "lockstep (one sample per command)"),
-                "sampling": str(self._sampling).lower(),
-                "sample": "" if sim is None else str(sim.k),
-                "sim_time_s": "" if sim is None else f"{sim.k * self._period_ns * 1e-9:.6f}",
-                "loop_period_mean_s": f"{mean:.6g}", "loop_period_std_s": f"{std:.6g}",
-                "loop_period_max_s": f"{mx:.6g}",
-                "deadline_misses": str(self._stats.misses), "deadline_misses_window": str(window_misses),
-                "overruns": str(self._overruns),
-                "late_commands": str(self._late), "applied_commands": str(self._applied),
-                "command_latency_mean_s": f"{lat_mean:.6g}", "command_latency_max_s": f"{lat_max:.6g}",
-                "command_latency_p50_s": f"{lat_p50:.6g}", "command_latency_p99_s": f"{lat_p99:.6g}",
-                "samples_window": str(samples),
-                "measurement_readers_matched": str(self._pubs["measurement"].get_subscription_count()
-                                                   if "measurement" in self._pubs else 0),
-                "command_latency_run_p50_s": f"{self._latency_run.quantile_s(0.5):.6g}",
-                "command_latency_run_p99_s": f"{self._latency_run.quantile_s(0.99):.6g}",
-                "command_latency_run_max_s": f"{self._latency_run.max * 1e-9 if self._latency_run.n else math.nan:.6g}",
-                "in_process_loop": str(self._local is not None).lower(),
-                "late_ratio_window": f"{late_window / samples:.6g}" if samples else "nan",
-                "deadline_miss_ratio_window": f"{window_misses / samples:.6g}" if samples else "nan",
-                "missing_input": missing or self._wd_missing or "none",
-                "limit_fault": self._limit_fault or "none",
-                "unmatched_commands": str(self._unmatched), "clamped_commands": str(self._clamped),
-                "ignored_inactive_commands": str(self._ignored_inactive),
-                "watchdog": watchdog, "watchdog_trips": str(self._wd_trips),
-                "watchdog_last_reaction_s": f"{self._wd_last_reaction_s:.6g}",
-                "estop": "latched" if self._estop else "clear",
-                "rejected_commands": str(self._rejected), "last_reject_reason": self._last_reject,
-                "lockstep_resends": str(self._resends),
-                "applied_voltage_V": f"{applied:.6g}",
-                "finished": str(self._finished).lower(),
-            }
-            level, message = self._summary(state, watchdog, window_misses)
-            if realtime and self._sampling and level == DiagnosticStatus.OK:
-                stats_level, stats_msg = judge(self._thresholds, samples, late_window, window_misses, lat_p99)
-                if stats_level:
-                    level = DiagnosticStatus.ERROR if stats_level == STATS_ERROR else DiagnosticStatus.WARN
-                    message = f"loop statistics: {stats_msg}"
+            stall_state = self._stall.state if hasattr(self, "_stall") else "ok"
+        missing = self._missing_inputs() if (tripped or stalled or trips) and sim is not None else ""
+        if missing and (tripped or trips):
+            self._wd_missing = missing            # the newest view while the trip lasts
+        if trips:
+            self.get_logger().warning(
+                f"command watchdog tripped ({trips} time(s) in the last period, {self._wd_trips} in all): no fresh "
+                f"valve command for {self._wd_last_reaction_s * 1e3:.1f} ms (> {self._timeout_ns * 1e-6:g} ms): "
+                f"valve ramping to 0 V over {self._stall.ramp_ns * 1e-6:g} ms; missing: {self._wd_missing}")
+        rejected = self._rejected
+        if rejected != self._rejected_logged:
+            self.get_logger().warning(f"valve commands rejected: {rejected - self._rejected_logged} in the last period, "
+                                      f"{rejected} so far (last: {self._last_reject})")
+            self._rejected_logged = rejected
+        if recovered and not tripped:
+            self.get_logger().info(f"valve commands resumed: watchdog cleared (trip {self._wd_trips})")
+        # formatted without the lock: a value read while the sampling thread updates it is at most one tick old
+        state = self.lifecycle_state
+        realtime = self._mode == "realtime"
+        watchdog = ("tripped" if self._wd_tripped else "ok") if (realtime and self._sampling) else (
+            "n/a (lockstep)" if self._mode == "lockstep" else "idle")
+        values = {
+            "lifecycle_state": state,
+            "backend": self._backend, "scenario": self._scenario, "mode": self._mode, "device": self._device,
+            "sensor_fault": self._sensor_fault or "none",
+            "missed_scans": str(getattr(sim, "missed", 0)),
+            "timing": (f"{self._sleeper.method}, sampling thread {self._priority}" if realtime
+                       else "lockstep (one sample per command)"),
+            "sampling": str(self._sampling).lower(),
+            "sample": "" if sim is None else str(sim.k),
+            "sim_time_s": "" if sim is None else f"{sim.k * self._period_ns * 1e-9:.6f}",
+            "loop_period_mean_s": f"{mean:.6g}", "loop_period_std_s": f"{std:.6g}",
+            "loop_period_max_s": f"{mx:.6g}",
+            "deadline_misses": str(self._stats.misses), "deadline_misses_window": str(window_misses),
+            "overruns": str(self._overruns),
+            "late_commands": str(self._late), "applied_commands": str(self._applied),
+            "command_latency_mean_s": f"{lat_mean:.6g}", "command_latency_max_s": f"{lat_max:.6g}",
+            "command_latency_p50_s": f"{lat_p50:.6g}", "command_latency_p99_s": f"{lat_p99:.6g}",
+            "samples_window": str(samples),
+            "measurement_readers_matched": str(self._pubs["measurement"].get_subscription_count()
+                                               if "measurement" in self._pubs else 0),
+            "command_latency_run_p50_s": f"{self._latency_run.quantile_s(0.5):.6g}",
+            "command_latency_run_p99_s": f"{self._latency_run.quantile_s(0.99):.6g}",
+            "command_latency_run_max_s": f"{self._latency_run.max * 1e-9 if self._latency_run.n else math.nan:.6g}",
+            "in_process_loop": str(self._local is not None).lower(),
+            "late_ratio_window": f"{late_window / samples:.6g}" if samples else "nan",
+            "deadline_miss_ratio_window": f"{window_misses / samples:.6g}" if samples else "nan",
+            "missing_input": missing or self._wd_missing or "none",
+            "limit_fault": self._limit_fault or "none",
+            "unmatched_commands": str(self._unmatched), "clamped_commands": str(self._clamped),
+            "ignored_inactive_commands": str(self._ignored_inactive),
+            "watchdog": watchdog, "watchdog_trips": str(self._wd_trips), "watchdog_state": stall_state,
+            "watchdog_time_to_safe_s": f"{self._stall.time_to_safe_s:.6g}" if hasattr(self, "_stall") else "nan",
+            "scheduling": self.scheduling_text,
+            "watchdog_last_reaction_s": f"{self._wd_last_reaction_s:.6g}",
+            "estop": "latched" if self._estop else "clear",
+            "rejected_commands": str(self._rejected), "last_reject_reason": self._last_reject,
+            "lockstep_resends": str(self._resends),
+            "applied_voltage_V": f"{applied:.6g}",
+            "finished": str(self._finished).lower(),
+        }
+        level, message = self._summary(state, watchdog, window_misses)
+        if realtime and self._sampling and level == DiagnosticStatus.OK:
+            stats_level, stats_msg = judge(self._thresholds, samples, late_window, window_misses, lat_p99)
+            if stats_level:
+                level = DiagnosticStatus.ERROR if stats_level == STATS_ERROR else DiagnosticStatus.WARN
+                message = f"loop statistics: {stats_msg}"
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: loop", message=message,
                                   hardware_id=f"{self._backend or 'none'}:{self._scenario or 'none'}",
                                   values=[KeyValue(key=k, value=v) for k, v in values.items()])
@@ -1066,7 +1136,8 @@ class HydraulicDriver(LifecycleNode):
         if self._sampling and self._reject_streak > REJECT_LIMIT:
             return DiagnosticStatus.WARN, "rejecting valve commands: valve 0 V"
         if watchdog == "tripped":
-            return DiagnosticStatus.WARN, f"command watchdog tripped: valve 0 V (missing: {self._wd_missing or '?'})"
+            return DiagnosticStatus.WARN, (f"command watchdog tripped: valve {self._stall.state} (ramp to 0 V; missing: "
+                                           f"{self._wd_missing or '?'})")
         if self._finished:
             return DiagnosticStatus.OK, "duration reached: sampling stopped, valve 0 V"
         if not self._sampling:
@@ -1079,12 +1150,13 @@ class HydraulicDriver(LifecycleNode):
 
 
 # ----------------------------------------------------------------------------- entry point
-def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = "single") -> int:
+def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = "events") -> int:
     """Spin ``driver`` (and ``others``, the composed loop) until SIGINT/SIGTERM; return the exit code.
 
-    ``executor_kind``: the driver alone spins a SingleThreadedExecutor (its hot path is the sampling
-    thread; measured: with the EventsExecutor in the driver's process a separate recorder received
-    only ~200 of 3000 realtime measurements); the composed stack asks for ``"events"``.
+    ``executor_kind``: rclpy's EventsExecutor (~100 us per message against the SingleThreadedExecutor's
+    ~400 us, ../shared/rt_probe; ``LEPEX_EXECUTOR=single`` forces the latter). An earlier measurement
+    blamed it for a recorder that lost realtime samples; those were samples published before DDS had
+    matched the recorder's readers, which the sampling thread now waits for.
     The valve goes safe before anything is torn down: the signal handler only asks the driver to
     stop (no lock taken in the handler), the loop ends within one 0.1 s spin, then make_safe,
     the lifecycle shutdown transition, and the nodes are destroyed. Autostart failure exits 1.
@@ -1104,8 +1176,7 @@ def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = 
         if driver.get_parameter("autostart").value and not driver.autostart():
             rc = 1
             stop.set()
-        while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)   # returns at least every 0.1 s so a signal is seen
+        spin_until_stopped(executor, driver, stop)   # returns within 0.1 s of a signal
     finally:
         driver.make_safe()
         driver.get_logger().info("shutting down: valve 0 V")
@@ -1125,9 +1196,6 @@ def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = 
 
 def main(args=None) -> int:
     """Run the node until SIGINT/SIGTERM (see :func:`spin_with_driver`)."""
-    # The sampling thread shares the GIL with the executor: with CPython's default 5 ms switch
-    # interval a busy executor delays a tick by up to 5 ms; 0.1 ms bounds that wait.
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except _rclpy.RCLError as exc:          # e.g. a params file rcl cannot parse (names file and line)

@@ -60,9 +60,10 @@ from std_srvs.srv import Trigger
 
 from lepex_ros.core.loop import Estimator, Measurement
 from lepex_ros.core.scenarios import Scenario
-from lepex_ros.ros.conversions import (BadMessage, fill_estimate, fill_estimate_invalid, new_estimate_msg,
-                                       parse_measurement)
-from lepex_ros.ros.node_utils import (ERROR, ESTIMATE_TOPIC, INPUT_CHECK_SPECS, KEEP_WEIGHTS_SPEC, LOOP_QOS,
+from lepex_ros.interfaces import ESTIMATE_NAMES, MEASUREMENT_NAMES
+from lepex_ros.ros.codecs import JointStateCodec, encode_estimate, encode_estimate_invalid
+from lepex_ros.ros.conversions import BadMessage, parse_measurement
+from lepex_ros.ros.node_utils import (ERROR, ESTIMATE_TOPIC, INPUT_CHECK_SPECS, KEEP_WEIGHTS_SPEC, LOOP_QOS, LOOP_WRITER_QOS,
                                       MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, OK, WARN, DiagnosticsPublisher,
                                       RejectStats, TimingStats, declare_node_parameters, declare_scenario,
                                       input_bounds, node_spec, run_node, stamp_gate)
@@ -101,11 +102,13 @@ class RbfObserverNode(Node):
         self.answered = 0
         self.timing = TimingStats()
         self._meas = Measurement()
-        self._est_msg = new_estimate_msg()
-        self._flag_msg = fill_estimate_invalid(new_estimate_msg(), 0)
-        self._msg = self._est_msg    # the last one published (a repeated stamp gets it again)
-        self._pub = self.create_publisher(JointState, ESTIMATE_TOPIC, LOOP_QOS)
-        self._sub = self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement, LOOP_QOS)
+        # raw CDR both ways (ros.codecs): ~45 us per message on the EventsExecutor instead of ~100 us
+        self._meas_codec = JointStateCodec(MEASUREMENT_NAMES, "measurement")
+        self._est_codec = JointStateCodec(ESTIMATE_NAMES, "estimate")
+        self._msg = encode_estimate(self.estimator.est, 0, self._est_codec)   # the last published (re-sent on a repeat)
+        self._pub = self.create_publisher(JointState, ESTIMATE_TOPIC, LOOP_WRITER_QOS)
+        self._sub = self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement, LOOP_QOS,
+                                             raw=True)
         self._reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
         self.repeated = 0
         self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
@@ -159,10 +162,11 @@ class RbfObserverNode(Node):
             self.get_logger().error(f"{self.rejects.streak} measurements rejected in a row (last: {exc}); "
                                     "no estimates until valid ones resume")
 
-    def _on_measurement(self, msg: JointState) -> None:
+    def _on_measurement(self, data: bytes) -> None:
         t0 = time.perf_counter()
         gate = self.gate
         try:
+            msg = self._meas_codec.decode(data)
             ns = gate.check(msg.header.stamp)
         except BadMessage as exc:
             self._reject(exc)
@@ -198,13 +202,13 @@ class RbfObserverNode(Node):
                                     "until ~/reset")
             self._flag(ns)
             return
-        self._msg = fill_estimate(self._est_msg, est, ns)
+        self._msg = encode_estimate(est, ns, self._est_codec)
         self._pub.publish(self._msg)
         self.answered += 1
         self.timing.add(time.perf_counter() - t0)
 
     def _flag(self, ns: int) -> None:
-        self._msg = fill_estimate_invalid(self._flag_msg, ns)
+        self._msg = encode_estimate_invalid(ns, self._est_codec)
         self._pub.publish(self._msg)
         self.flagged += 1
 

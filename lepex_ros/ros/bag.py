@@ -28,6 +28,12 @@ Crash robustness (a ``kill -9`` at any moment):
   close. Until close it counts only the messages in completed chunks, i.e. exactly the messages
   a reader can get back from a crashed recording's data section.
 
+Cost and memory over a long recording (issue 11): :meth:`BagWriter.write` appends the MCAP
+message record itself (:class:`_FastMessages`, the bytes mcap 1.6.0's ``add_message`` writes, at
+about half its cost), and the chunk indexes the summary needs are kept serialised
+(:class:`_PackedChunkIndexes`, ~130 B per chunk instead of ~580 B of Python objects); nothing
+else grows with the number of messages.
+
 A crashed bag has no MCAP summary/footer; the ``mcap`` stream reader reads its messages up to the
 cut (see :func:`read_mcap_messages_tolerant`); ``mcap recover`` (Go CLI), :func:`recover_bag` or
 ``python -m lepex_ros.ros.bag recover CUT_BAG NEW_BAG`` rewrite such a bag into a complete one
@@ -54,6 +60,7 @@ import errno as errno_mod
 import io
 import os
 import re
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -63,6 +70,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import yaml
+from mcap.data_stream import RecordBuilder
 from mcap.writer import CompressionType, Writer as McapWriter
 
 __all__ = [
@@ -288,6 +296,114 @@ class _DirectFile:
 
 # --------------------------------------------------------------------------- the writer
 
+class _PackedChunkIndexes:
+    """Stand-in for the list in which mcap's ``Writer`` keeps one ``ChunkIndex`` per chunk for
+    the summary it writes at ``finish()``: each index is kept serialised (its MCAP record, ~130 B
+    with 6 channels) instead of as Python objects (a dataclass and a dict, ~580 B measured with
+    tracemalloc). With a chunk completed every second (the 1 s flush of the loop topics) that
+    was the one real growth of the recorder's Python heap, ~35 KiB/min; now ~8 KiB/min.
+    ``finish()`` only iterates it and calls ``write(builder)`` on what it yields."""
+
+    __slots__ = ("_data", "_n")
+
+    def __init__(self) -> None:
+        self._data = bytearray()
+        self._n = 0
+
+    def append(self, index) -> None:
+        builder = RecordBuilder()
+        index.write(builder)
+        self._data += builder.end()
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self):
+        if self._n:
+            yield _RawRecords(bytes(self._data))
+
+
+class _RawRecords:
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def write(self, builder: RecordBuilder) -> None:
+        builder.write(self.data)
+
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # opcode, record length, channel, sequence, log time, publish time
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_FIXED = 2 + 4 + 8 + 8
+_FAST_PATH_MCAP = ("1.6.0",)                # the mcap versions whose Writer internals it mirrors
+
+
+class _FastMessages:
+    """``Writer.add_message(channel_id, log_time, data, publish_time=log_time)`` of mcap 1.6.0's
+    chunked writer without its per-message ``Message`` object and eight small writes: the same
+    record bytes into the open chunk, the same chunk message index, start/end times and
+    statistics (test_bag_recorder.py checks that the file is byte for byte the same). Measured
+    here, :meth:`BagWriter.write` with chunk completion (zstd) included: 7-9 us per message
+    instead of 14-23 us. :meth:`create` returns None for another mcap version (then
+    ``add_message`` is used)."""
+
+    __slots__ = ("_stats", "_chunk", "_chunk_size", "_finalize", "_index_cls")
+
+    @classmethod
+    def create(cls, writer: McapWriter) -> "_FastMessages | None":
+        try:
+            if version("mcap") not in _FAST_PATH_MCAP:
+                return None
+            return cls(writer)
+        except (PackageNotFoundError, AttributeError):
+            return None
+
+    def __init__(self, writer: McapWriter):
+        from mcap.records import MessageIndex
+
+        self._stats = writer._Writer__statistics
+        self._chunk = writer._Writer__chunk_builder
+        self._chunk_size = writer._Writer__chunk_size
+        self._finalize = writer._Writer__finalize_chunk
+        self._index_cls = MessageIndex
+        if self._chunk is None or not hasattr(self._chunk.record_writer, "_buffer"):
+            raise AttributeError("not a chunked mcap 1.6 writer")
+
+    def add(self, channel_id: int, log_time: int, data: bytes) -> None:
+        stats, chunk = self._stats, self._chunk
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
+            chunk.message_start_time = log_time
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
+        index = chunk.message_indices.get(channel_id)
+        if index is None:
+            index = chunk.message_indices[channel_id] = self._index_cls(channel_id=channel_id, records=[])
+        buf = chunk.record_writer._buffer           # replaced by a new one at each chunk end
+        index.records.append((log_time, buf.tell()))
+        chunk.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED + len(data), channel_id, 0,
+                                     log_time, log_time))
+        buf.write(data)
+        if buf.tell() > self._chunk_size:
+            self._finalize()
+
+
+def _pack_chunk_indexes(writer: McapWriter) -> None:
+    """Swap the writer's chunk index list for :class:`_PackedChunkIndexes` (mcap 1.6.0's private
+    ``Writer.__chunk_indices``; a version without it keeps its list)."""
+    name = "_Writer__chunk_indices"
+    if isinstance(getattr(writer, name, None), list) and not getattr(writer, name):
+        setattr(writer, name, _PackedChunkIndexes())
+
+
 @dataclass
 class _Topic:
     name: str
@@ -397,6 +513,8 @@ class BagWriter:
                                f"{os_error_text(exc)}") from exc
             self._mcap = McapWriter(self._stream, chunk_size=chunk_size,
                                     compression=compressions[compression])
+            _pack_chunk_indexes(self._mcap)
+            self._fast = _FastMessages.create(self._mcap)
             try:
                 lib = f"lepex_ros bag_recorder; mcap-python {version('mcap')}"
             except PackageNotFoundError:   # pragma: no cover
@@ -537,8 +655,11 @@ class BagWriter:
             if entry.channel_id is None:
                 self._register_channel(entry)
             before = self._stream.tell()
-            self._mcap.add_message(channel_id=entry.channel_id, log_time=stamp_ns, data=data,
-                                   publish_time=stamp_ns)
+            if self._fast is not None:
+                self._fast.add(entry.channel_id, stamp_ns, data)
+            else:
+                self._mcap.add_message(channel_id=entry.channel_id, log_time=stamp_ns, data=data,
+                                       publish_time=stamp_ns)
             entry.count += 1
             self._span.add(stamp_ns)
             if self._stream.tell() != before:

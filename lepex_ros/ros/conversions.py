@@ -10,6 +10,13 @@ Hot path: every value is checked with one chained comparison ``lo <= v <= hi``, 
 false for NaN, and for +-inf because the default bounds are the largest finite floats; the
 reason is worked out only once a check failed.
 
+The reference *preview* (/lepex/reference, docs/ros_interfaces.md): :func:`new_preview_encoder`
+(raw bytes from a template, for the publisher), :func:`parse_preview` (raw bytes or a message into
+a preallocated :class:`~lepex_ros.interfaces.Preview`, checked: layout, spacing, finiteness, |r|
+and |r'| against the bounds), :func:`preview_span_ns` (first and last stamp, a few struct reads),
+:func:`raw_stamp_ns` (the header stamp of any serialized stamped message). The layout code and the
+sampling rule are ROS-free, in :mod:`lepex_ros.interfaces`, shared with the offline analysis.
+
 The estimate's *fault flag* (:func:`fill_estimate_invalid`): an estimate whose ``position`` values
 are all NaN says "the observer has no valid estimate for this stamp" (its divergence fault);
 :func:`parse_estimate` raises it as ``BadMessage`` with reason ``observer_fault``.
@@ -17,9 +24,11 @@ are all NaN says "the observer has no valid estimate for this stamp" (its diverg
 from __future__ import annotations
 
 import math
+import struct
 import sys
 
 from builtin_interfaces.msg import Time
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -28,6 +37,8 @@ from ..core.model import coefficients
 from ..core.params import PlantParams
 
 from ..interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES
+from ..interfaces import (PREVIEW_MAX_POINTS, Preview, PreviewEncoder, PreviewError, check_preview,  # noqa: F401
+                          decode_preview, preview_from_msg, preview_span_ns)
 
 NAN = float("nan")
 _BIG = sys.float_info.max
@@ -323,3 +334,77 @@ def parse_reference(msg: JointTrajectory, bounds: InputBounds = FINITE) -> tuple
         _fault("reference", (("r", r, -b.force_N, b.force_N), ("r'", dr, -b.force_rate_N_s, b.force_rate_N_s),
                              ("r''", ddr, -_BIG, _BIG)))
     return (r, dr, ddr)
+
+
+# ------------------------------------------------------------------ the reference preview
+_STAMP = struct.Struct("<iI")
+
+
+def raw_stamp_ns(data: bytes) -> tuple[int, int]:
+    """``(sec, nanosec)`` of ``header.stamp`` of a serialized message that starts with a
+    std_msgs/Header (XCDR1 little endian, as rclpy serializes); BadMessage (layout) otherwise."""
+    if len(data) < 12 or data[1] != 1:
+        raise BadMessage(f"stamp: not a little-endian CDR message with a header ({len(data)} bytes)", LAYOUT)
+    return _STAMP.unpack_from(data, 4)
+
+
+def parse_preview(msg, out: Preview, period_ns: int, bounds: InputBounds = FINITE) -> Preview:
+    """Fill ``out`` from a preview (serialized ``bytes`` from a raw subscription, or a
+    JointTrajectory) and check it (:func:`~lepex_ros.interfaces.check_preview`: joint name, at
+    least one point, time_from_start = i ``period_ns``, r and r' within ``bounds.force_N`` and
+    ``bounds.force_rate_N_s``, r'' finite). Raises :class:`BadMessage` naming the problem (reason
+    ``layout``, ``non_finite`` or ``out_of_range``); ``out`` may then hold a partial decode.
+    Bytes that are not little-endian CDR are deserialized by rclpy (then read as a message)."""
+    try:
+        if isinstance(msg, (bytes, bytearray, memoryview)):
+            try:
+                decode_preview(msg, out)
+            except PreviewError:
+                if len(msg) >= 4 and msg[1] == 1:
+                    raise                   # little endian and still malformed: the decoder's reason
+                try:
+                    obj = deserialize_message(bytes(msg), JointTrajectory)
+                except Exception as exc:   # noqa: BLE001 - any failure of the deserializer
+                    raise PreviewError(f"reference preview: not deserializable ({type(exc).__name__}: {exc})") from None
+                preview_from_msg(obj, out)
+        else:
+            preview_from_msg(msg, out)
+        check_preview(out, period_ns, bounds.force_N, bounds.force_rate_N_s)
+    except PreviewError as exc:
+        raise BadMessage(str(exc), exc.reason) from None
+    return out
+
+
+def new_preview_encoder(n: int, period_ns: int) -> PreviewEncoder:
+    """A :class:`~lepex_ros.interfaces.PreviewEncoder` of ``n`` points, checked once against rclpy:
+    a preview it encodes must deserialize to the stamp, names, values and time_from_start written
+    (RuntimeError otherwise)."""
+    enc = PreviewEncoder(n, period_ns)
+    probe = [float(i) + 0.25 for i in range(n)]
+    start = 1_234_567_891_011
+    msg = deserialize_message(enc.encode(start, probe, [-v for v in probe], [2.0 * v for v in probe]), JointTrajectory)
+    ok = (stamp_to_ns(msg.header.stamp) == start and list(msg.joint_names) == [REFERENCE_JOINT]
+          and len(msg.points) == n
+          and all(list(p.positions) == [v] and list(p.velocities) == [-v] and list(p.accelerations) == [2.0 * v]
+                  and len(p.effort) == 0
+                  and p.time_from_start.sec * 1_000_000_000 + p.time_from_start.nanosec == i * period_ns
+                  for i, (p, v) in enumerate(zip(msg.points, probe))))
+    if not ok:
+        raise RuntimeError("the preview byte template does not deserialize to what it was given "
+                           "(CDR layout of trajectory_msgs/JointTrajectory changed?)")
+    return enc
+
+
+def fill_preview(msg: JointTrajectory, start_ns: int, period_ns: int, r, dr, ddr) -> JointTrajectory:
+    """A preview as a message object (``len(r)`` points, time_from_start = i ``period_ns``); the
+    nodes publish :func:`new_preview_encoder`'s bytes instead, this is for tools and tests."""
+    set_stamp_ns(msg.header.stamp, start_ns)
+    msg.joint_names = [REFERENCE_JOINT]
+    points = []
+    for i, values in enumerate(zip(r, dr, ddr)):
+        p = JointTrajectoryPoint()
+        p.positions, p.velocities, p.accelerations = [float(values[0])], [float(values[1])], [float(values[2])]
+        p.time_from_start.sec, p.time_from_start.nanosec = divmod(i * int(period_ns), 1_000_000_000)
+        points.append(p)
+    msg.points = points
+    return msg

@@ -45,6 +45,7 @@ from lepex_ros.core.scenarios import SCENARIOS, Scenario, get_scenario
 from .conversions import (LAYOUT, REASONS, STAMP_FUTURE, STAMP_PAST, BadMessage, InputBounds,
                           stamp_to_ns)
 from .params import descriptor
+from .scheduling import declare_scheduling
 
 __all__ = [
     "MEASUREMENT_TOPIC", "SIM_TRUTH_TOPIC", "ESTIMATE_TOPIC", "REFERENCE_TOPIC", "COMMAND_TOPIC",
@@ -65,12 +66,27 @@ def _reliable(depth: int) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
-LOOP_QOS = _reliable(10)          # measurement, sim_truth, estimate, reference: every sample counts
-COMMAND_QOS = _reliable(1)        # an old command is never worth applying
+# Readers (and the contract of docs/ros_interfaces.md): shallow, so a lagging loop node is handed
+# the newest samples, never a backlog of stale ones.
+LOOP_QOS = _reliable(10)          # readers of measurement, sim_truth, estimate, reference
+COMMAND_QOS = _reliable(1)        # the command reader: an old command is never worth applying
 CLOCK_QOS = _reliable(1)
-DIAGNOSTICS_QOS = _reliable(10)
+DIAGNOSTICS_QOS = _reliable(10)   # 1 Hz: 10 s of history, readers and writers alike
 
-TOPIC_QOS: dict[str, QoSProfile] = {
+# Writers of the 1 kHz topics: deep. Fast DDS (2.14, DataWriterHistory::prepare_change) makes room
+# in a full KEEP_LAST writer history by dropping its *oldest* sample whether or not every reliable
+# reader has acknowledged it, so a writer's depth, not the reader's, is what bounds the stall a
+# reliable reader (the recorder at nice 19) can lag and still get every sample repaired: depth 10
+# bridges 10 ms at 1 kHz, depth 1000 bridges 1 s (the VM stalls seen here last 3-33 ms). The
+# history does not slow a reader down (each reader keeps its own shallow depth above); it costs
+# memory, filled once in the first second (about 1000 x the message size per writer), and repair
+# traffic only when a reader has really lost samples.
+WRITER_BRIDGE_S = 1.0                  # the stall a writer history bridges
+WRITER_HISTORY_DEPTH = 1000            # = 1 kHz x WRITER_BRIDGE_S
+LOOP_WRITER_QOS = _reliable(WRITER_HISTORY_DEPTH)      # measurement, sim_truth, estimate, reference
+COMMAND_WRITER_QOS = _reliable(WRITER_HISTORY_DEPTH)   # valve_command (its reader keeps last 1)
+
+TOPIC_QOS: dict[str, QoSProfile] = {        # reader profiles (the contract's table)
     MEASUREMENT_TOPIC: LOOP_QOS,
     SIM_TRUTH_TOPIC: LOOP_QOS,
     ESTIMATE_TOPIC: LOOP_QOS,
@@ -79,6 +95,40 @@ TOPIC_QOS: dict[str, QoSProfile] = {
     CLOCK_TOPIC: CLOCK_QOS,
     DIAGNOSTICS_TOPIC: DIAGNOSTICS_QOS,
 }
+
+TOPIC_WRITER_QOS: dict[str, QoSProfile] = {  # what every publisher of the topic uses
+    MEASUREMENT_TOPIC: LOOP_WRITER_QOS,
+    SIM_TRUTH_TOPIC: LOOP_WRITER_QOS,
+    ESTIMATE_TOPIC: LOOP_WRITER_QOS,
+    REFERENCE_TOPIC: LOOP_WRITER_QOS,
+    COMMAND_TOPIC: COMMAND_WRITER_QOS,
+    CLOCK_TOPIC: CLOCK_QOS,                  # lockstep: the driver waits for each answer anyway
+    DIAGNOSTICS_TOPIC: DIAGNOSTICS_QOS,
+}
+
+
+def writer_qos(topic: str, rate_hz: float | None = None) -> QoSProfile:
+    """The publisher profile of a contract topic (:data:`TOPIC_WRITER_QOS`); KeyError names the topic.
+
+    ``rate_hz``: for a loop topic published at another rate than 1 kHz (the 50 Hz reference
+    preview), a history of :data:`WRITER_BRIDGE_S` at that rate (``ceil(rate_hz * 1 s)``)."""
+    try:
+        profile = TOPIC_WRITER_QOS[topic]
+    except KeyError:
+        raise KeyError(f"{topic!r} is not a lepex topic (known: {', '.join(TOPIC_WRITER_QOS)})") from None
+    if rate_hz is None or profile.depth != WRITER_HISTORY_DEPTH:
+        return profile
+    import math
+    return _reliable(max(1, math.ceil(float(rate_hz) * WRITER_BRIDGE_S)))
+
+
+def reader_qos(topic: str) -> QoSProfile:
+    """The subscription profile of a contract topic (:data:`TOPIC_QOS`); KeyError names the topic."""
+    try:
+        return TOPIC_QOS[topic]
+    except KeyError:
+        raise KeyError(f"{topic!r} is not a lepex topic (known: {', '.join(TOPIC_QOS)})") from None
+
 
 # DiagnosticStatus levels (the message constants are 1-byte ``bytes``; these are ints)
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
@@ -128,6 +178,37 @@ def make_executor(context=None, prefer: str = "events"):
     return SingleThreadedExecutor(**kw)
 
 
+SPIN_WINDOW_S = 5.0     # the longest single spin call (each call leaks a little, see spin_until_stopped)
+
+
+def spin_until_stopped(executor, node: Node, stop: threading.Event, poll_s: float = 0.1) -> None:
+    """Spin ``executor`` until ``stop`` is set (seen within ``poll_s``) or rclpy shuts down.
+
+    A ``poll_s`` timer on ``node`` completes a future once ``stop`` is set; the executor spins until
+    that future is done, in windows of :data:`SPIN_WINDOW_S`. Why not ``spin_once`` or short
+    windows in a loop: ``spin_once`` returns after each event (~100 us per message on the
+    EventsExecutor), and each ``spin_until_future_complete`` call of rclpy 7.1.6's EventsExecutor
+    leaks ~24 B of Python and ~170-300 B of native memory (measured: 0.1 s windows grow an idle
+    node's RSS by 107 KiB/min, 5 s windows by 8). Why a timer: a Python signal handler runs only
+    when the main thread runs Python, i.e. in some callback; the timer is that callback. Spinning
+    in a second thread is no way out: this EventsExecutor fires no timer there and its shutdown hangs.
+    """
+    from rclpy.task import Future
+
+    done = Future()
+
+    def check() -> None:
+        if stop.is_set() and not done.done():
+            done.set_result(True)
+
+    timer = node.create_timer(poll_s, check)
+    try:
+        while not done.done() and not stop.is_set() and rclpy.ok():
+            executor.spin_until_future_complete(done, timeout_sec=SPIN_WINDOW_S)
+    finally:
+        node.destroy_timer(timer)
+
+
 def run_node(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """Run one node until SIGINT/SIGTERM; the body of every node's ``main()``.
 
@@ -152,10 +233,10 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None) ->
     code = 0
     try:
         node = node_factory()
+        declare_scheduling(node)
         executor = make_executor()
         executor.add_node(node)
-        while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+        spin_until_stopped(executor, node, stop)
     except ParameterError as exc:
         rclpy.logging.get_logger(name).fatal(f"refusing to start: {exc}")
         code = 2
@@ -262,6 +343,9 @@ class DiagnosticsPublisher:
         status.level = _level(level)
         status.message = message
         status.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
+        sched = getattr(self._node, "scheduling_text", None)     # ros.scheduling: what the process got
+        if sched is not None and "scheduling" not in values:
+            status.values.append(KeyValue(key="scheduling", value=sched))
         self._msg.header.stamp = self._node.get_clock().now().to_msg()
         self._msg.status = [status]
         self._pub.publish(self._msg)
