@@ -106,7 +106,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ValueError("--device, --daq-config, --fault: only with --backend daq")
     spec = stack_spec(cfg, scenario=scenario.name, controller=args.controller, mode=args.mode, duration_s=duration,
                       record_dir=record, reference=reference, backend=args.backend, composed=args.composed,
-                      daq=daq_params, in_process=args.in_process, scheduling=parse_sched(args.sched))
+                      daq=daq_params, in_process=args.in_process, scheduling=parse_sched(args.sched),
+                      rt_chain=args.rt_chain)
     drv = spec.node("hydraulic_driver") if any(n.name == "hydraulic_driver" for n in spec.nodes) else \
         next(n for n in spec.composed if n.name == "hydraulic_driver")
     drv.parameters.update({"sampling_priority": args.sampling_priority, "sampling_cpu": args.sampling_cpu,
@@ -241,11 +242,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--sampling-cpu", type=int, default=-1, metavar="CPU",
                      help="realtime: pin the sampling thread to this CPU (-1: no pinning)")
     run.add_argument("--lock-memory", action="store_true", help="realtime: mlockall in the driver")
+    run.add_argument("--rt-chain", action="store_true",
+                     help="realtime: SCHED_FIFO in chain order (driver 80 > observer 79 > controller 78 > reference "
+                          "70, recorder nice 19; docs/rig.md); not the default yet (docs/BENCHMARKS.md)")
     run.add_argument("--sched", action="append", default=[], metavar="NODE.KEY=VALUE",
                      help="a node's scheduling (KEY rt_priority, cpu_affinity or nice), e.g. "
-                          "hydraulic_driver.cpu_affinity=1, bag_recorder.nice=10 (repeatable); defaults: SCHED_FIFO "
-                          "driver 80 > observer 79 > controller 78 > reference 70, recorder nice 19 (realtime; "
-                          "lockstep: all normal)")
+                          "hydraulic_driver.cpu_affinity=1, bag_recorder.nice=10 (repeatable, over --rt-chain); default: "
+                          "normal scheduling")
     run.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random)")
     run.add_argument("--network-discovery", action="store_true", help="allow discovery beyond localhost")
     run.add_argument("--timeout", type=float, default=None, help="give up after this many wall seconds")

@@ -12,6 +12,7 @@ import yaml
 
 from .core.params import Config, dump_config
 from .core.watchdog import DEFAULT_HOLD_S
+from .ros.scheduling import CHAIN_NICE, CHAIN_PRIORITY
 from .core.references import Reference, format_reference_spec
 from .interfaces import RECORDED_TOPICS
 
@@ -72,7 +73,7 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
                duration_s: float = 10.0, record_dir: str | Path | None = None,
                reference: Reference | None = None, backend: str = "sim",
                command_timeout_s: float = DEFAULT_HOLD_S, composed: bool = False, daq: dict | None = None,
-               in_process: bool = False, scheduling: dict | None = None) -> StackSpec:
+               in_process: bool = False, scheduling: dict | None = None, rt_chain: bool = False) -> StackSpec:
     """Nodes and parameters of one run. Start order is the tuple order (the recorder first).
 
     ``composed``: the four loop nodes run in one process (executable ``lepex_stack``, same node
@@ -81,10 +82,10 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
     ``in_process``: realtime only; the driver steps observer, reference and controller in its sampling
     thread (``in_process_loop``) and the three nodes are not started; the recorder stays.
     ``scheduling``: ``{node name: {rt_priority, cpu_affinity, nice}}`` over the nodes' defaults
-    (``ros.scheduling``: SCHED_FIFO driver 80 > observer 79 > controller 78 > reference 70, recorder
-    nice 19). Lockstep runs every node at ``rt_priority`` 0 unless given here: sim time waits for the
-    loop, so priorities buy nothing there, and a FIFO chain stepping as fast as it can would only
-    crowd out the recorder.
+    (normal scheduling); ``rt_chain``: realtime at the design's ``ros.scheduling.CHAIN_PRIORITY``
+    (SCHED_FIFO driver 80 > observer 79 > controller 78 > reference 70, recorder nice 19). Lockstep runs every node at ``rt_priority`` 0 and nice 0 unless given here: sim time
+    waits for the loop, so priorities buy nothing there, and a loop stepping as fast as it can
+    outruns a nice-19 recorder (measured: it lost the end of a composed run 2 times in 3).
     """
     nodes = []
     if record_dir is not None:
@@ -105,7 +106,9 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
     ]
     for n in nodes:
         if mode == "lockstep":
-            n.parameters["rt_priority"] = 0
+            n.parameters.update(rt_priority=0, nice=0)
+        elif rt_chain:          # the design (ros.scheduling.CHAIN_PRIORITY; not the default yet, see there)
+            n.parameters.update(rt_priority=CHAIN_PRIORITY.get(n.name, 0), nice=CHAIN_NICE.get(n.name, 0))
         n.parameters.update((scheduling or {}).get(n.name, {}))
     if in_process:
         if composed or mode != "realtime":

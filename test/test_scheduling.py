@@ -10,7 +10,7 @@ import textwrap
 import pytest
 
 from lepex_ros.cli import parse_sched
-from lepex_ros.ros.scheduling import DEFAULT_NICE, DEFAULT_PRIORITY, Scheduling, parse_cpus
+from lepex_ros.ros.scheduling import CHAIN_NICE, CHAIN_PRIORITY, DEFAULT_NICE, DEFAULT_PRIORITY, Scheduling, parse_cpus
 
 
 def _child(code: str) -> str:
@@ -19,10 +19,24 @@ def _child(code: str) -> str:
     return out.stdout.strip()
 
 
-def test_chain_order_defaults():
-    p = DEFAULT_PRIORITY
+def test_chain_order_and_defaults():
+    p = CHAIN_PRIORITY
     assert p["hydraulic_driver"] > p["rbf_observer"] > p["force_controller"] > p["force_reference"] > 0
-    assert p["bag_recorder"] == 0 and DEFAULT_NICE["bag_recorder"] == 19
+    assert p["bag_recorder"] == 0 and CHAIN_NICE["bag_recorder"] == 19
+    assert DEFAULT_PRIORITY == {} and DEFAULT_NICE == {}      # normal until the loop's CPU budget is met
+
+
+def test_stack_spec_scheduling(cfg):
+    from lepex_ros.launch_spec import stack_spec
+    chain = stack_spec(cfg, scenario="paper", mode="realtime", record_dir="/tmp/x", rt_chain=True,
+                       scheduling={"hydraulic_driver": {"cpu_affinity": "1"}})
+    assert chain.node("hydraulic_driver").parameters["rt_priority"] == 80
+    assert chain.node("hydraulic_driver").parameters["cpu_affinity"] == "1"
+    assert chain.node("bag_recorder").parameters["nice"] == 19
+    lock = stack_spec(cfg, scenario="paper", mode="lockstep", record_dir="/tmp/x", rt_chain=True)
+    assert all(n.parameters["rt_priority"] == 0 and n.parameters["nice"] == 0 for n in lock.nodes)
+    plain = stack_spec(cfg, scenario="paper", mode="realtime", record_dir="/tmp/x")
+    assert all("rt_priority" not in n.parameters for n in plain.nodes)
 
 
 def test_parse_cpus_and_problems():

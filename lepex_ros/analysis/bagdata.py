@@ -220,12 +220,14 @@ def _decode_preview(data: bytes, out: Preview) -> Preview:
     return preview_from_msg(_typestore().deserialize_cdr(data, CONTRACT_TYPES[REFERENCE_TOPIC]), out)
 
 
-def _check_recorded_preview(p: Preview, grid_period_ns: int) -> None:
-    """The controller's layout checks (names, spacing: the samples' period within 1 %, finite values;
-    no plausibility bounds)."""
+def _check_recorded_preview(p: Preview, grid_period_ns: int | None) -> None:
+    """The controller's layout checks (names, spacing: the samples' period within 1 % where that is
+    known, finite values; no plausibility bounds). ``grid_period_ns`` None: realtime stamps, whose
+    spacing is the wall clock's (a stalled run skips deadlines), not the period: the preview's own
+    even spacing is checked only."""
     n = p.n
-    T = round(int(p.tfs_ns[n - 1]) / (n - 1)) if n > 1 else grid_period_ns
-    if n > 1 and abs(T - grid_period_ns) > grid_period_ns // 100:
+    T = round(int(p.tfs_ns[n - 1]) / (n - 1)) if n > 1 else (grid_period_ns or 1_000_000)
+    if n > 1 and grid_period_ns is not None and abs(T - grid_period_ns) > grid_period_ns // 100:
         raise PreviewError(f"reference preview: points {T} ns apart, the samples {grid_period_ns} ns")
     check_preview(p, T)
 
@@ -531,7 +533,7 @@ def _reference_fields(spec: _Spec, messages: tuple[list[int], list[bytes]], samp
     logs_list, datas = messages
     N = samples.size
     grid_T = int(round(float(np.median(np.diff(samples))))) if N > 1 else 1_000_000
-    grid_T = max(grid_T, 1)
+    grid_T = max(grid_T, 1) if not (N and int(samples[0]) >= WALL_CLOCK_MIN_NS) else None
     M = len(datas)
     order = np.lexsort((np.arange(M), np.asarray(logs_list, dtype=np.int64))) if M else np.zeros(0, dtype=np.int64)
     starts = np.zeros(M, dtype=np.int64)

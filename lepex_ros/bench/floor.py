@@ -39,6 +39,7 @@ import threading
 import time
 from pathlib import Path
 
+RT_CHAIN_ENV = "LEPEX_FLOOR_RT_CHAIN"   # set by lepex bench --rt-chain: the floor at the stack's priorities
 MEASUREMENT_TOPIC = "/lepex_floor/measurement"
 COMMAND_TOPIC = "/lepex_floor/valve_command"
 PERIOD_NS = 1_000_000
@@ -63,7 +64,7 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
     from ..ros import conversions as conv
     from ..ros.codecs import JointStateCodec, encode_measurement
     from ..ros.node_utils import COMMAND_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor
-    from ..ros.scheduling import DEFAULT_PRIORITY, apply_scheduling
+    from ..ros.scheduling import CHAIN_PRIORITY, apply_scheduling
 
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
@@ -93,7 +94,7 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
     executor = make_executor()                        # the driver's (EventsExecutor)
     executor.add_node(node)
     # the driver's scheduling (ros.scheduling: SCHED_FIFO 80 on every thread), as far as permitted
-    scheduling = apply_scheduling(DEFAULT_PRIORITY["hydraulic_driver"])
+    scheduling = apply_scheduling(CHAIN_PRIORITY["hydraulic_driver"] if os.environ.get(RT_CHAIN_ENV) else 0)
     overruns = [0]
     failure: list[str] = []
 
@@ -187,7 +188,7 @@ def run_echo() -> int:
 
     from ..ros.codecs import COMMAND, stamp_ns
     from ..ros.node_utils import COMMAND_WRITER_QOS, LOOP_QOS, run_node
-    from ..ros.scheduling import DEFAULT_PRIORITY
+    from ..ros.scheduling import CHAIN_PRIORITY
 
     class EchoNode(Node):
         """Answers each measurement with a command of the same stamp (the controller without its core),
@@ -203,7 +204,7 @@ def run_echo() -> int:
 
     # the controller's scheduling (run_node applies rt_priority: SCHED_FIFO 78 where permitted)
     return run_node(EchoNode, args=["lepex_floor_echo", "--ros-args", "-p",
-                                    f"rt_priority:={DEFAULT_PRIORITY['force_controller']}"])
+                                    f"rt_priority:={CHAIN_PRIORITY['force_controller'] if os.environ.get(RT_CHAIN_ENV) else 0}"])
 
 
 # ----------------------------------------------------------------------------- metrics

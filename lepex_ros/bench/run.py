@@ -291,7 +291,7 @@ def driver_view(status: dict) -> dict:
 
 def bench_stack(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
                 composed: bool = False, in_process: bool = False, sampling_priority: int = 0,
-                sampling_cpu: int = -1, progress=None, attempt: int = 0) -> dict:
+                sampling_cpu: int = -1, progress=None, attempt: int = 0, rt_chain: bool = False) -> dict:
     from ..analysis.bagdata import load_run
     from ..analysis.run_metrics import metrics_for_config
     from ..launch_spec import stack_spec
@@ -304,7 +304,7 @@ def bench_stack(cfg, config_path: Path, scenario, duration_s: float, env: dict, 
     record, logs = base / "bag", base / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     spec = stack_spec(cfg, scenario=scenario.name, mode="realtime", duration_s=duration_s, record_dir=record,
-                      reference=scenario.reference, composed=composed, in_process=in_process)
+                      reference=scenario.reference, composed=composed, in_process=in_process, rt_chain=rt_chain)
     drv = next(n for n in (*spec.nodes, *spec.composed) if n.name == "hydraulic_driver")
     drv.parameters.update({"sampling_priority": int(sampling_priority), "sampling_cpu": int(sampling_cpu)})
     params = spec.write_params_file(logs / "params.yaml")
@@ -400,21 +400,26 @@ class CpuHogs:
 
 def run_bench(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
               composed: bool = False, in_process: bool = False, sampling_priority: int = 0, sampling_cpu: int = -1,
-              progress=print, hog: int = 0) -> dict:
+              progress=print, hog: int = 0, rt_chain: bool = False) -> dict:
     """All stages; the result dict (:data:`REQUIRED_KEYS` at the top, the stages under ``stages``).
 
     ``hog``: that many busy-loop processes at normal priority run through every stage (floor and
     stacks alike, so the ratios stay like for like)."""
+    if rt_chain:                          # the floor at the stack's priorities too (like for like)
+        from .floor import RT_CHAIN_ENV
+        env = {**env, RT_CHAIN_ENV: "1"}
     with CpuHogs(hog):
         result = _run_stages(cfg, config_path, scenario, duration_s, env, work, composed=composed,
                              in_process=in_process, sampling_priority=sampling_priority, sampling_cpu=sampling_cpu,
-                             progress=progress)
+                             progress=progress, rt_chain=rt_chain)
     result["cpu_hogs"] = int(hog)
+    result["rt_chain"] = bool(rt_chain)
     return result
 
 
 def _run_stages(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
-                composed: bool, in_process: bool, sampling_priority: int, sampling_cpu: int, progress) -> dict:
+                composed: bool, in_process: bool, sampling_priority: int, sampling_cpu: int, progress,
+                rt_chain: bool = False) -> dict:
     from .core import bench_core, numpy_vs_floats
 
     machine = machine_info()
@@ -426,6 +431,7 @@ def _run_stages(cfg, config_path: Path, scenario, duration_s: float, env: dict, 
         opts = STACK_KINDS[key][0]
         stages[key] = attempts(lambda a: bench_stack(cfg, config_path, scenario, duration_s, env, work, **opts,
                                                      sampling_priority=sampling_priority, sampling_cpu=sampling_cpu,
+                                                     rt_chain=rt_chain,
                                                      progress=progress, attempt=a), key, progress)
     core_s = min(duration_s, CORE_MAX_DURATION_S)
     _note(progress, f"lepex bench: (c) core compute, {core_s:g} s of {scenario.name} offline ...")
@@ -808,6 +814,8 @@ def reproduce_command(args: argparse.Namespace) -> str:
         parts.append(f"--sampling-priority {args.sampling_priority}")
     if getattr(args, "sampling_cpu", -1) != -1:
         parts.append(f"--sampling-cpu {args.sampling_cpu}")
+    if getattr(args, "rt_chain", False):
+        parts.append("--rt-chain")
     if getattr(args, "hog", 0):
         parts.append(f"--hog {args.hog}")
     if args.scenario != "paper":
@@ -834,7 +842,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     try:
         result = run_bench(cfg, args.config, scenario, args.duration, env, work, composed=args.composed,
                            in_process=args.in_process, sampling_priority=args.sampling_priority,
-                           sampling_cpu=args.sampling_cpu, hog=args.hog)
+                           sampling_cpu=args.sampling_cpu, hog=args.hog, rt_chain=args.rt_chain)
     except KeyboardInterrupt:
         print(f"lepex bench: interrupted; every process started was stopped (logs in {work})", file=sys.stderr)
         return 130
@@ -888,6 +896,8 @@ def register(sub) -> None:
 
     p.add_argument("--scenario", default="paper", choices=sorted(SCENARIOS), help="scenario name (default paper)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a random one per run)")
+    p.add_argument("--rt-chain", action="store_true",
+                   help="stacks and floor at SCHED_FIFO in chain order (lepex run --rt-chain)")
     p.add_argument("--hog", type=int, default=0, metavar="N",
                    help="run N busy-loop processes at normal priority beside every stage (what the priorities buy)")
     p.add_argument("--note", default="", help="a remark printed with the results (e.g. 'measured while other work ran')")

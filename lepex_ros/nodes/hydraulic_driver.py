@@ -864,21 +864,23 @@ class HydraulicDriver(LifecycleNode):
         else:
             self._late += 1
             self._late_window += 1
-        if self._estop or self._reject_streak > REJECT_LIMIT or self._sensor_fault:
-            return 0.0                            # faults are no stall: safe at once
         if cmd is not None:
-            return self._saturate(cmd[0])
-        if self._local is not None:
+            u = self._saturate(cmd[0])
+        elif self._local is not None:
             # in_process_loop: this thread computed the answer to every sample it published, so a late
             # tick of its own (a stall) is no missing controller: hold; the watchdog guards the topic path
-            return self._u_committed
-        # no fresh command: hold, then ramp to the safe 0 V (core.watchdog: a stall is not a dead controller)
-        u = stall.voltage(now_ns - self._cmd_fresh_ns, self._u_committed)
-        if stall.tripped and not self._wd_tripped:
-            self._wd_tripped = True
-            self._wd_trips += 1
-            self._wd_last_reaction_s = (now_ns - self._cmd_fresh_ns) * 1e-9
-            self._wd_unreported += 1              # the diagnostics callback names the missing input and logs
+            u = self._u_committed
+        else:
+            # no fresh command: hold, then ramp to the safe 0 V (core.watchdog: a stall is not a dead
+            # controller); judged under a fault too, so that ~/reset_estop sees a missing controller
+            u = stall.voltage(now_ns - self._cmd_fresh_ns, self._u_committed)
+            if stall.tripped and not self._wd_tripped:
+                self._wd_tripped = True
+                self._wd_trips += 1
+                self._wd_last_reaction_s = (now_ns - self._cmd_fresh_ns) * 1e-9
+                self._wd_unreported += 1          # the diagnostics callback names the missing input and logs
+        if self._estop or self._reject_streak > REJECT_LIMIT or self._sensor_fault:
+            return 0.0                            # faults are no stall: safe at once
         return u
 
     def _saturate(self, u: float) -> float:
@@ -961,8 +963,9 @@ class HydraulicDriver(LifecycleNode):
     def _peers(self) -> bool:
         """A measurement reader and a command writer matched (DDS matches, not the graph cache)."""
         readers = max(1, int(self.get_parameter("min_measurement_readers").value))
-        return (self._pubs["measurement"].get_subscription_count() >= readers
-                and self._cmd_sub.get_publisher_count() > 0)
+        # every reader the graph lists on any topic this node publishes (the recorder's of sim_truth too:
+        # a volatile sample sent before a reader matched is lost to it)
+        return not self._unmatched_readers(readers) and self._cmd_sub.get_publisher_count() > 0
 
     def _lockstep_poll(self) -> None:
         """lockstep, every LOCKSTEP_POLL_S: publish the first sample of an activation once a controller is

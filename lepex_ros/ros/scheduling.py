@@ -10,6 +10,21 @@ Every node declares three parameters (:func:`declare_scheduling`):
 ``nice``          nice value -20..19 of every thread (SCHED_OTHER only); the recorder defaults to
                   19: it lags and catches up (its queue bridges a stall), the loop never waits for it.
 
+Why not the chain by default yet (measured 2026-12-16 on this 2-core machine): with the chain at
+SCHED_FIFO the stack still missed its budget (late commands 74-94 % with or without FIFO, idle
+machine, paper, 5-10 s), because the sim backend's sampling thread is itself at 60-98 % of a
+core (below), and a FIFO chain that saturates the CPU starves every normal-priority process: the
+recorder lost samples and the test harnesses could not keep up. Until the loop's CPU budget is
+met the defaults stay normal; the chain is one flag away.
+
+The recorder's nice: the design is 19 (it lags through a stall and catches up from the writers'
+1 s histories), but that holds only while the loop leaves it CPU. Today it does not: the realtime
+sim backend's plant integration alone costs 450-650 us of CPU per 1 ms tick in the driver's
+sampling thread (``SimDriver.integrate``, RK4 with 20 sub-steps in Python), and a nice-19 recorder
+lost up to 25 % of the samples in realtime runs here (3807 of 4999 in the soak test). So it
+defaults to 0 until the loop's CPU budget is met; ``nice: 19`` (``--sched bag_recorder.nice=19``)
+selects the design.
+
 The reference (``force_reference``) is off the per-sample path (a 100 ms preview at 50 Hz, ~0.1 ms
 of work each) but must not starve: at nice 19 beside a loaded machine it managed ~5 of its 50
 polls a second and the controller's preview ran out (measured in a 3 s realtime run with other
@@ -29,9 +44,13 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-DEFAULT_PRIORITY = {"hydraulic_driver": 80, "rbf_observer": 79, "force_controller": 78,
-                    "force_reference": 70, "bag_recorder": 0}
-DEFAULT_NICE = {"bag_recorder": 19}
+CHAIN_PRIORITY = {"hydraulic_driver": 80, "rbf_observer": 79, "force_controller": 78,
+                  "force_reference": 70, "bag_recorder": 0}
+# The defaults are normal scheduling for now (see "Why not the chain by default yet" below);
+# CHAIN_PRIORITY is the design, selected per node with rt_priority (lepex run --rt-chain).
+DEFAULT_PRIORITY: dict[str, int] = {}
+CHAIN_NICE = {"bag_recorder": 19}
+DEFAULT_NICE: dict[str, int] = {}      # bag_recorder: 19 is the design (issue 11), see below
 REAPPLY_AFTER_S = 1.0
 OWN_SCHEDULING_TIDS: set[int] = set()   # threads that set their own (the driver's sampling thread): left alone
 
@@ -155,7 +174,7 @@ def declare_scheduling(node, name: str | None = None, apply: bool = True) -> Sch
 
     prio = declare("rt_priority", int(DEFAULT_PRIORITY.get(name, 0)), ParameterType.PARAMETER_INTEGER,
                    "SCHED_FIFO priority of every thread of this process, 1..99; 0: normal scheduling "
-                   "(chain order: driver 80 > observer 79 > controller 78)")
+                   "(chain order: driver 80 > observer 79 > controller 78 > reference 70)")
     cpu_text = declare("cpu_affinity", "", ParameterType.PARAMETER_STRING,
                        "CPUs this process runs on, e.g. '1' or '0,1'; '': any")
     nice = declare("nice", int(DEFAULT_NICE.get(name, 0)), ParameterType.PARAMETER_INTEGER,
