@@ -303,7 +303,7 @@ def test_recorder_records_published_messages(tmp_path, ros_env, sig, use_topic_t
 
     bag = tmp_path / "rec"
     params = [f"output_dir:={bag}",
-              "topics:=[/lepex/measurement, /lepex/reference, /lepex/estimate]"]
+              "topics:=[/lepex/measurement, /lepex/reference, /lepex/estimate]", "nice:=19"]
     if use_topic_types:   # subscribed before any publisher exists; /lepex/reference never has one
         params.append('topic_types:=["/lepex/measurement:sensor_msgs/msg/JointState", '
                       '"/lepex/reference:trajectory_msgs/msg/JointTrajectory"]')
@@ -320,7 +320,7 @@ def test_recorder_records_published_messages(tmp_path, ros_env, sig, use_topic_t
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "recorder never subscribed"
             time.sleep(0.05)
-        with open(f"/proc/{proc.pid}/stat") as fh:      # its default scheduling: normal, nice 19
+        with open(f"/proc/{proc.pid}/stat") as fh:      # the scheduling asked for: normal, nice 19
             assert int(fh.read().rsplit(")", 1)[1].split()[16]) == 19
         for i in range(N):
             pub.publish(joint_state(i))

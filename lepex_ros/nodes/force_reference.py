@@ -103,7 +103,7 @@ from lepex_ros.ros.conversions import BadMessage, new_preview_encoder, raw_stamp
 from lepex_ros.ros.node_utils import (ERROR, MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, OK, REFERENCE_TOPIC,
                                       STAMP_CHECK_SPECS, WARN, DiagnosticsPublisher, RejectStats,
                                       declare_checked_parameter, declare_node_parameters, node_spec, run_node,
-                                      stamp_gate)
+                                      stamp_gate, take_all)
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "force_reference"
@@ -358,14 +358,9 @@ class ForceReferenceNode(Node):
             return False
         sub = self._meas_sub
         first = data = None
-        with sub.handle:
-            while True:
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                if taken is None:
-                    break
-                data = taken[0]
-                if first is None:
-                    first = data
+        for data, _info in take_all(sub):
+            if first is None:
+                first = data
         self.polls += 1
         if data is None:
             return False

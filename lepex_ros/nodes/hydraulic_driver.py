@@ -139,7 +139,7 @@ from lepex_ros.core.scenarios import SCENARIOS, get_scenario
 from lepex_ros.ros import codecs, conversions as conv
 from lepex_ros.core.watchdog import DEFAULT_HOLD_S, DEFAULT_RAMP_S, StallPolicy
 from lepex_ros.ros import scheduling
-from lepex_ros.ros.node_utils import CLOCK_QOS, COMMAND_QOS, COMMAND_WRITER_QOS, DIAGNOSTICS_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor, spin_until_stopped
+from lepex_ros.ros.node_utils import CLOCK_QOS, COMMAND_QOS, COMMAND_WRITER_QOS, DIAGNOSTICS_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor, spin_until_stopped, take_all
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "hydraulic_driver"
@@ -730,17 +730,12 @@ class HydraulicDriver(LifecycleNode):
         behind = []
         for topic, entry in self._inputs.items():
             sub = entry[1]
-            with sub.handle:
-                while True:
-                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                    if taken is None:
-                        break
-                    data = taken[0]
-                    try:              # raw: a preview's end is a few struct reads, its deserialization ~2 ms
-                        entry[0] = (preview_span_ns(data)[1] if topic == REFERENCE_TOPIC
-                                    else codecs.stamp_ns(data, topic))
-                    except (conv.BadMessage, PreviewError):
-                        pass          # a malformed message says nothing about who is missing
+            for data, _info in take_all(sub):
+                try:                  # raw: a preview's end is a few struct reads, its deserialization ~2 ms
+                    entry[0] = (preview_span_ns(data)[1] if topic == REFERENCE_TOPIC
+                                else codecs.stamp_ns(data, topic))
+                except (conv.BadMessage, PreviewError):
+                    pass              # a malformed message says nothing about who is missing
             last = entry[0]
             node = "rbf_observer" if topic == ESTIMATE_TOPIC else "force_reference"
             if last is None:

@@ -178,6 +178,17 @@ def make_executor(context=None, prefer: str = "events"):
     return SingleThreadedExecutor(**kw)
 
 
+def take_all(sub):
+    """Every message ``sub`` holds now, as ``(message or bytes, info)``, oldest first: for readers that no
+    executor spins and that are taken when asked (the driver's input monitors, the reference's poll)."""
+    with sub.handle:
+        while True:
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            if taken is None:
+                return
+            yield taken
+
+
 SPIN_WINDOW_S = 5.0     # the longest single spin call (each call leaks a little, see spin_until_stopped)
 
 
