@@ -20,7 +20,8 @@ from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.launch_spec import stack_spec
 
 ARGUMENTS = {"config": "", "scenario": "paper", "controller": "adaptive", "mode": "lockstep", "duration": "10.0",
-             "record": "", "reference": "", "backend": "sim", "device": "", "daq_config": "", "emulator_socket": ""}
+             "record": "", "reference": "", "backend": "sim", "device": "", "daq_config": "", "emulator_socket": "",
+             "rt_chain": "false"}
 
 
 def nodes_for(values: dict):
@@ -32,7 +33,8 @@ def nodes_for(values: dict):
                       mode=values.get("mode") or "lockstep", duration_s=float(values.get("duration") or 0.0),
                       record_dir=values.get("record") or None, reference=ref, backend=values.get("backend") or "sim",
                       daq=({k: values.get(k) or "" for k in ("device", "daq_config", "emulator_socket")}
-                           if values.get("backend") == "daq" else None))
+                           if values.get("backend") == "daq" else None),
+                      rt_chain=(values.get("rt_chain") or "false").lower() in ("true", "1", "yes"))
     params = spec.write_params_file(Path(tempfile.mkdtemp(prefix="lepex_launch_")) / "params.yaml")
     return spec, params
 
