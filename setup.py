@@ -18,6 +18,16 @@ CONSOLE_SCRIPTS = [
     'lepex_stack = lepex_ros.nodes.composed:main',
 ]
 
+INSTALL_REQUIRES = [
+    'numpy>=1.24',
+    'scipy>=1.10',
+    'matplotlib>=3.6',
+    'PyYAML>=6.0',
+    'mcap>=1.1',
+    'rosbags>=0.10',
+    'tqdm>=4.60',
+]
+
 setup(
     name=PACKAGE_NAME,
     version='0.1.0',
@@ -28,7 +38,10 @@ setup(
         ('share/' + PACKAGE_NAME + '/config', glob('config/*.yaml')),
         ('share/' + PACKAGE_NAME + '/launch', glob('launch/*.py')),
     ],
-    install_requires=['setuptools'],
+    # what the package imports (ranges; requirements.txt pins the tested versions, and
+    # test/test_packaging.py checks the two agree). ROS 2 itself (rclpy, message packages) is not
+    # listed: it comes from the ROS install (package.xml) or the ros-jazzy-* wheels.
+    install_requires=INSTALL_REQUIRES,
     zip_safe=True,
     maintainer='lepex team',
     maintainer_email='lepex@example.com',

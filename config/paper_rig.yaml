@@ -56,4 +56,4 @@ controller:                           # Table 1, adaptive controller
 loop:
   sample_period_s: 1.0e-3             # 1 kHz, Sec. 4.1
   delay_samples: 1
-  plant_substeps: 20
+  plant_substeps: 10                  # RK4; within 1e-4 N (eq1) / 6e-4 N (two_chamber) of 200 sub-steps

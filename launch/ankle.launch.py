@@ -10,6 +10,10 @@ Arguments: ``config`` (rig YAML, default the installed paper_rig.yaml), ``scenar
 (daq: channel map; empty = the installed rig_daq.yaml), ``emulator_socket`` (daq, emulated).
 On the rig: ``ros2 launch lepex_ros ankle.launch.py backend:=daq mode:=realtime duration:=0``; with
 the emulator, start ``lepex rig-emulator --clock wall`` first (docs/rig.md).
+
+When ``hydraulic_driver`` exits (its ``duration`` reached, a refused start, a crash) the launch shuts
+down, so no node is left running without the driver (the valve is safe: the driver puts it at 0 V
+before it exits). The parameters file written for the nodes is removed at shutdown.
 """
 from pathlib import Path
 import tempfile
@@ -39,6 +43,15 @@ def nodes_for(values: dict):
     return spec, params
 
 
+def remove_params(params: Path) -> None:
+    """Delete the parameters file of :func:`nodes_for` and its folder (at launch shutdown)."""
+    params.unlink(missing_ok=True)
+    try:
+        params.parent.rmdir()
+    except OSError:
+        pass
+
+
 def _share() -> Path:
     try:
         from ament_index_python.packages import get_package_share_directory
@@ -48,13 +61,23 @@ def _share() -> Path:
 
 
 def _launch_setup(context, *args, **kwargs):
+    from launch.actions import EmitEvent, OpaqueFunction, RegisterEventHandler
+    from launch.event_handlers import OnProcessExit, OnShutdown
+    from launch.events import Shutdown
     from launch.substitutions import LaunchConfiguration
     from launch_ros.actions import Node
 
     values = {k: LaunchConfiguration(k).perform(context) for k in ARGUMENTS}
     spec, params = nodes_for(values)
-    return [Node(package="lepex_ros", executable=n.executable, name=n.name, output="screen",
-                 parameters=[str(params)]) for n in spec.nodes]
+    nodes = [Node(package="lepex_ros", executable=n.executable, name=n.name, output="screen",
+                  parameters=[str(params)]) for n in spec.nodes]
+    driver = next(node for node, n in zip(nodes, spec.nodes) if n.executable == "hydraulic_driver")
+    return nodes + [
+        RegisterEventHandler(OnProcessExit(target_action=driver, on_exit=[
+            EmitEvent(event=Shutdown(reason="hydraulic_driver exited"))])),
+        RegisterEventHandler(OnShutdown(on_shutdown=[
+            OpaqueFunction(function=lambda _context: remove_params(params))])),
+    ]
 
 
 def generate_launch_description():

@@ -166,9 +166,13 @@ def cmd_run(args: argparse.Namespace) -> int:
                                    u_limit_V=cfg.plant.valve_voltage_limit_V)
         import numpy as np
 
+        from .plots import LATENCY_LABELS
+
         lat = d["latency_stamp_s"] if args.mode == "realtime" else d["latency_log_s"]
-        paths += plot_histograms(args.plot, latency_ms=1e3 * lat[np.isfinite(lat)], period_ms=1e3 * d["period_s"],
-                                 nominal_period_ms=1e3 * cfg.loop.sample_period_s)
+        per = d["period_s"]
+        paths += plot_histograms(args.plot, latency_ms=1e3 * lat[np.isfinite(lat)], period_ms=1e3 * per[np.isfinite(per)],
+                                 nominal_period_ms=1e3 * cfg.loop.sample_period_s,
+                                 latency_label=LATENCY_LABELS["stamp" if args.mode == "realtime" else "log"])
         print(f"  figures: {', '.join(str(p) for p in paths)}")
     bad = {n: c for n, c in exit_codes.items() if c not in (0, -signal.SIGINT)}
     if bad:
@@ -214,11 +218,22 @@ def _add_run_options(p: argparse.ArgumentParser, *, duration_help: str, plot_hel
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lepex", description="lepex_ros: hydraulic ankle force control (Song et al.)")
     sub = parser.add_subparsers(dest="command", required=True)
-    sim = sub.add_parser("sim", help="run the closed loop offline (no ROS)")
+    sim = sub.add_parser("sim", help="run the closed loop offline (no ROS)",
+                         description="The sampled-data closed loop in one process, no ROS: the plant of the scenario "
+                                     "(eq. (1) or the two-chamber plant), the RBF-NN observer (eq. (8), (11)) and the "
+                                     "controller at 1 kHz with a zero-order hold and one sample of computation delay. "
+                                     "Prints the metrics (max/rms |F_L - r| over t >= 1 s, observer errors, compute); "
+                                     "--json and --plot write them and Figs. 4-7.")
     _add_run_options(sim, duration_help="seconds (default: the scenario's)",
                      plot_help="write figures like the paper's Figs. 4-7 into this folder")
     sim.set_defaults(func=cmd_sim)
-    run = sub.add_parser("run", help="run the ROS 2 node stack (each node its own process) and record it")
+    run = sub.add_parser("run", help="run the ROS 2 node stack (each node its own process) and record it",
+                         description="Start the node stack (hydraulic_driver, rbf_observer, force_reference, "
+                                     "force_controller, bag_recorder; each its own process unless --composed or "
+                                     "--in-process) on its own ROS_DOMAIN_ID with localhost discovery, record every "
+                                     "topic into --record (rosbag2 layout, MCAP), stop every process by PID, and "
+                                     "print the metrics from the bag. lockstep: sim time, deterministic, equals "
+                                     "lepex sim; realtime: wall-clock 1 kHz.")
     _add_run_options(run, duration_help="seconds of (sim or wall) time (default: the scenario's)",
                      plot_help="write figures (Figs. 4-7, latency and period histograms)")
     run.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
@@ -253,7 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--network-discovery", action="store_true", help="allow discovery beyond localhost")
     run.add_argument("--timeout", type=float, default=None, help="give up after this many wall seconds")
     run.set_defaults(func=cmd_run)
-    params = sub.add_parser("params", help="print the parameter schema (Markdown)")
+    params = sub.add_parser("params", help="print the parameter schema (Markdown)",
+                            description="Print every parameter of the schema (group.key, default, unit, allowed "
+                                        "range, meaning, paper source) as the Markdown table of docs/parameters.md.")
     params.set_defaults(func=cmd_params)
     __import__("lepex_ros.replay", fromlist=["register"]).register(sub)   # lepex replay (rclpy imported lazily)
     __import__("lepex_ros.analysis.commands", fromlist=["register"]).register(sub)   # lepex analyze, lepex export
@@ -297,15 +314,16 @@ def parse_sched(entries: list[str]) -> dict:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "duration", None) is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        print(f"lepex: error: --duration: got {args.duration}; allowed: finite number > 0 s", file=sys.stderr)
+        print(f"lepex {args.command}: error: --duration: got {args.duration}; allowed: finite number > 0 s",
+              file=sys.stderr)
         return 2
     try:
         return args.func(args)
     except (ParameterError, ReferenceSpecError, ValueError) as exc:
-        print(f"lepex: error: {exc}", file=sys.stderr)
+        print(f"lepex {args.command}: error: {exc}", file=sys.stderr)     # argparse's prefix, too
         return 2
     except (RuntimeError, OSError) as exc:      # a run that could not start or finish (named in the message)
-        print(f"lepex: error: {exc}", file=sys.stderr)
+        print(f"lepex {args.command}: error: {exc}", file=sys.stderr)
         return 1
 
 

@@ -9,9 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_paper_figures", "plot_histograms", "default_zoom_window_s"]
+__all__ = ["plot_paper_figures", "plot_histograms", "default_zoom_window_s", "error_axis_limits_N"]
 
 _FIGSIZE_IN = (8, 4)
+LATENCY_LABELS = {"stamp": "sample stamp -> command received by the recorder",
+                  "log": "measurement -> command, both as received by the recorder"}
 _DPI = 120
 
 
@@ -66,6 +68,17 @@ def default_zoom_window_s(t_s, reference_N, eval_start_s=1.0, width_s=0.2):
     t0_s = max(float(t[k]) - half_s, float(t[0]))
     t1_s = min(t0_s + width_s, float(t[-1]))
     return t0_s, t1_s
+
+
+def error_axis_limits_N(error_N, pad=0.15):
+    """y-limits (N) that show ``error_N`` (the evaluation window's errors) with ``pad`` margin."""
+    e = np.asarray(error_N, dtype=float)
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        return -1.0, 1.0
+    lo, hi = float(e.min()), float(e.max())
+    span = max(hi - lo, 1e-6)
+    return lo - pad * span, hi + pad * span
 
 
 def plot_paper_figures(out_dir, t_s, force_N, reference_N, u_V, *,
@@ -125,8 +138,10 @@ def plot_paper_figures(out_dir, t_s, force_N, reference_N, u_V, *,
 
     # Fig. 4: reference and actual force, zoom window marked
     fig, ax = plt.subplots(figsize=_FIGSIZE_IN)
-    ax.plot(t, r, "--", color="tab:red", lw=1.2, label="reference $F_d$")
-    ax.plot(t, f, color="tab:blue", lw=1.0, label="actual $F$")
+    # the measurement first, the reference dashed over it: at 0.03 N error the two coincide, and
+    # the reference drawn first would be hidden under the force
+    ax.plot(t, f, color="tab:blue", lw=1.4, label="actual $F$ [N]", zorder=2)
+    ax.plot(t, r, "--", color="tab:red", lw=1.0, label="reference $F_d$ [N]", zorder=3)
     zvals = np.concatenate([f[zmask], r[zmask]])
     zpad_N = 0.08 * max(np.ptp(zvals), 1e-9)
     y0_N, y1_N = zvals.min() - zpad_N, zvals.max() + zpad_N
@@ -142,12 +157,12 @@ def plot_paper_figures(out_dir, t_s, force_N, reference_N, u_V, *,
 
     # Fig. 5: zoom window (with observer estimate if given)
     fig, ax = plt.subplots(figsize=_FIGSIZE_IN)
-    ax.plot(t[zmask], r[zmask], "--", color="tab:red", lw=1.5,
-            label="reference $F_d$")
-    ax.plot(t[zmask], f[zmask], color="tab:blue", lw=1.2, label="actual $F$")
+    ax.plot(t[zmask], f[zmask], color="tab:blue", lw=1.8, label="actual $F$ [N]", zorder=2)
     if est is not None:
         ax.plot(t[zmask], est[zmask], ":", color="tab:green", lw=1.5,
-                label=r"observer estimate $\hat{F}_L$")
+                label=r"observer estimate $\hat{F}_L$ [N]", zorder=3)
+    ax.plot(t[zmask], r[zmask], "--", color="tab:red", lw=1.2,
+            label="reference $F_d$ [N]", zorder=4)
     ax.set_xlim(z0_s, z1_s)
     ax.set_xlabel("time $t$ [s]")
     ax.set_ylabel("force [N]")
@@ -159,8 +174,18 @@ def plot_paper_figures(out_dir, t_s, force_N, reference_N, u_V, *,
     # Fig. 6: tracking error, max |e| over the evaluation window annotated
     e_N = f - r
     fig, ax = plt.subplots(figsize=_FIGSIZE_IN)
-    ax.plot(t, e_N, color="tab:blue", lw=1.0, label="error $F - F_d$")
+    ax.plot(t, e_N, color="tab:blue", lw=1.0, label="error $F - F_d$ [N]")
     wmask = t >= eval_start_s
+    if wmask.any() and not wmask.all():
+        # the y-axis is the evaluation window's: a start-up transient of several N would
+        # otherwise flatten the +-0.03 N that the window holds into a line
+        lo_N, hi_N = error_axis_limits_N(e_N[wmask])
+        ax.set_ylim(lo_N, hi_N)
+        start = ~wmask
+        peak_N = float(np.max(np.abs(e_N[start]))) if start.any() else 0.0
+        clipped = " (clipped)" if np.any((e_N[start] < lo_N) | (e_N[start] > hi_N)) else ""
+        ax.axvspan(t[0], eval_start_s, color="0.85", alpha=0.6,
+                   label=f"start-up, not evaluated\n(|e| up to {peak_N:.3g} N){clipped}")
     if wmask.any():
         ax.axvspan(eval_start_s, t[-1], color="tab:orange", alpha=0.12,
                    label=f"evaluation window ($t \\geq {eval_start_s:g}$ s)")
@@ -198,7 +223,7 @@ def plot_paper_figures(out_dir, t_s, force_N, reference_N, u_V, *,
 
 
 def plot_histograms(out_dir, latency_ms=None, period_ms=None,
-                    nominal_period_ms=1.0):
+                    nominal_period_ms=1.0, latency_label="sample-to-command latency"):
     """Write latency and/or loop-period histograms as PNG.
 
     Parameters
@@ -208,8 +233,12 @@ def plot_histograms(out_dir, latency_ms=None, period_ms=None,
     latency_ms : array_like, optional
         Latency samples [ms]; writes ``latency_hist.png`` if non-empty.
     period_ms : array_like, optional
-        Loop periods [ms]; writes ``period_hist.png`` if non-empty, with the
-        nominal period marked.
+        Loop periods [ms]; writes ``period_hist.png`` if non-empty and the
+        periods vary (a lockstep run's are all the nominal one: one bar says
+        nothing), with the nominal period marked.
+    latency_label : str
+        What the latency measures (axis and title), e.g. "sample stamp ->
+        command received by the recorder".
     nominal_period_ms : float
         Nominal loop period [ms].
 
@@ -230,23 +259,23 @@ def plot_histograms(out_dir, latency_ms=None, period_ms=None,
                 color="tab:blue", alpha=0.8)
         ax.axvline(p50, color="tab:green", ls="--", label=f"p50 {p50:.3f} ms")
         ax.axvline(p99, color="tab:red", ls="--", label=f"p99 {p99:.3f} ms")
-        ax.set_xlabel("latency [ms]")
-        ax.set_ylabel("count")
-        ax.set_title(f"latency (n = {lat.size})")
+        ax.set_xlabel(f"{latency_label} [ms]")
+        ax.set_ylabel("samples")
+        ax.set_title(f"{latency_label} (n = {lat.size})")
         ax.grid(True, alpha=0.4)
         ax.legend(fontsize=8)
         paths.append(_save(plt, fig, out / "latency_hist.png"))
-    if period_ms is not None and np.size(period_ms) > 0:
-        per = np.asarray(period_ms, dtype=float).reshape(-1)
+    per = np.asarray(period_ms if period_ms is not None else [], dtype=float).reshape(-1)
+    if per.size > 0 and np.ptp(per) > 1e-6 * max(nominal_period_ms, 1e-9):
         fig, ax = plt.subplots(figsize=_FIGSIZE_IN)
         ax.hist(per, bins=min(100, max(10, per.size // 20)),
                 color="tab:blue", alpha=0.8)
         ax.axvline(nominal_period_ms, color="black", ls="--",
                    label=f"nominal {nominal_period_ms:g} ms")
         ax.set_yscale("log")
-        ax.set_xlabel("loop period [ms]")
-        ax.set_ylabel("count (log)")
-        ax.set_title(f"loop period (n = {per.size})")
+        ax.set_xlabel("loop period: stamp[k] - stamp[k-1] [ms]")
+        ax.set_ylabel("samples (log)")
+        ax.set_title(f"driver loop period (n = {per.size})")
         ax.grid(True, alpha=0.4)
         ax.legend(fontsize=8)
         paths.append(_save(plt, fig, out / "period_hist.png"))

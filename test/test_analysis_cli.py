@@ -181,9 +181,11 @@ def test_analyze_reproduces_the_run_json_and_writes_figures(stack, tmp_path):
         assert got[key] == run[key], key
     assert got["scenario"] == "paper" and got["controller"] == "adaptive" and got["bag_complete"] is True
     assert got["saturation_time_s"] == 0.0 and got["n_deadline_misses"] == 0
-    for name in ("fig4_tracking", "fig5_zoom", "fig6_error", "fig7_control", "latency_hist", "period_hist"):
+    for name in ("fig4_tracking", "fig5_zoom", "fig6_error", "fig7_control", "latency_hist"):
         png = tmp_path / "figs" / f"{name}.png"
         assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    # lockstep: every period is T exactly, a one-bar histogram says nothing and is not drawn
+    assert not (tmp_path / "figs" / "period_hist.png").exists()
 
 
 def test_stack_bag_records_previews_and_gives_lepex_sims_reference(stack, repo_root):
@@ -398,9 +400,13 @@ def test_two_bags_give_a_side_by_side_table(stack, syn, tmp_path, capsys):
         assert float(row["max_abs_error_N"]) == m["max_abs_error_N"]
         assert float(row["latency_p99_ms"]) == m["sample_to_command_latency_ms"]["p99"]
         assert row["mode"] == m["mode"] == "lockstep"
-    for label in ("bag", "synthetic"):
+    for label, bag in (("bag", stack / "bag"), ("synthetic", syn[1])):
         assert (tmp_path / "figs" / label / "fig4_tracking.png").is_file()
-        assert (tmp_path / "figs" / label / "period_hist.png").is_file()
+        # a period histogram only where the periods vary (the stack's lockstep bag: all T, one bar)
+        periods = analysis.load(bag).period_s
+        varies = bool(np.ptp(periods[np.isfinite(periods)]) > 0)
+        assert (tmp_path / "figs" / label / "period_hist.png").exists() == varies, label
+    assert not (tmp_path / "figs" / "bag" / "period_hist.png").exists()
 
 
 # --------------------------------------------------------------------------- export and the Python API

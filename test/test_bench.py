@@ -225,6 +225,33 @@ def test_sampling_options_reach_the_driver(tmp_path, cfg, monkeypatch, kind):
         assert seen["names"] == ["bag_recorder", "hydraulic_driver"] and drv["in_process_loop"] is True
 
 
+def test_sched_option_reaches_the_nodes(tmp_path, cfg, monkeypatch):
+    import yaml
+
+    import lepex_ros.run as run_mod
+
+    seen = {}
+
+    def fake_run_stack(spec, params, env, logs, timeout, during=None):
+        seen["doc"] = yaml.safe_load(params.read_text())
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(run_mod, "run_stack", fake_run_stack)
+    sched = {"bag_recorder": {"nice": 19}, "force_controller": {"cpu_affinity": "1"}}
+    with pytest.raises(RuntimeError, match="stop here"):
+        bench.bench_stack(cfg, tmp_path / "c.yaml", get_scenario("paper"), 1.0, {}, tmp_path, scheduling=sched)
+    assert seen["doc"]["bag_recorder"]["ros__parameters"]["nice"] == 19
+    assert seen["doc"]["force_controller"]["ros__parameters"]["cpu_affinity"] == "1"
+    args = build_parser().parse_args(["bench", "--duration", "3", "--sched", "bag_recorder.nice=19"])
+    assert bench.reproduce_command(args) == ".venv/bin/lepex bench --duration 3 --sched bag_recorder.nice=19"
+
+
+def test_bad_sched_option_is_refused_naming_it(capsys):
+    assert main(["bench", "--duration", "1", "--sched", "bag_recorder.nice=40", "--no-markdown"]) == 2
+    err = capsys.readouterr().err
+    assert "--sched 'bag_recorder.nice=40'" in err and "[-20, 19]" in err
+
+
 def test_reproduce_command_names_the_new_options():
     args = build_parser().parse_args(["bench", "--in-process", "--sampling-priority", "7", "--sampling-cpu", "1",
                                       "--duration", "3"])

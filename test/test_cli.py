@@ -3,6 +3,7 @@
 The simulations are short (about 0.2 s of wall time per simulated second).
 """
 
+import argparse
 import json
 import math
 import subprocess
@@ -12,7 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from lepex_ros.cli import _parse_set, main
+from lepex_ros.cli import _parse_set, build_parser, main
 from lepex_ros.core.params import dump_config, load_config
 from lepex_ros.core.references import REFERENCE_KINDS
 
@@ -167,7 +168,7 @@ def test_bad_config_file_exits_2_naming_file_and_key(tmp_path, paper_path, capsy
     out = tmp_path / "m.json"
     assert main(_sim(bad, "--duration", "0.5", "--json", str(out))) == 2
     err = capsys.readouterr().err
-    assert err.startswith("lepex: error: ")
+    assert err.startswith("lepex sim: error: ")     # the subcommand named, as argparse's own errors do
     assert str(bad) in err
     assert f"{group}.{key}" in err
     assert str(value) in err
@@ -279,3 +280,19 @@ def test_parameters_doc_is_generated_from_the_schema(repo_root):
     from lepex_ros.cli import schema_markdown
     assert (repo_root / "docs" / "parameters.md").read_text() == schema_markdown(), \
         "docs/parameters.md is stale: regenerate with `.venv/bin/lepex params > docs/parameters.md`"
+
+
+def test_missing_config_file_is_named_without_a_bogus_value(tmp_path, capsys):
+    missing = tmp_path / "nope.yaml"
+    assert main(_sim(missing, "--duration", "0.5")) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"lepex sim: error: {missing}: cannot read (No such file or directory); expected: a readable YAML file"
+
+
+def test_every_subcommand_has_a_description():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    missing = [name for name, p in sub.choices.items() if not (p.description or "").strip()]
+    assert not missing, f"subcommands without a description (--help): {missing}"
+    helps = {name: p.format_help() for name, p in sub.choices.items()}
+    assert not [n for n, h in helps.items() if "[5/6]" in h]

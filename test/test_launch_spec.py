@@ -63,3 +63,56 @@ def test_params_file_is_valid_for_rcl(tmp_path, repo_root):
             assert type(value) is SCHEMA[f"{group}.{key}"].type, (group, key, value)
     drv = doc["hydraulic_driver"]["ros__parameters"]
     assert drv["autostart"] is True and isinstance(drv["duration_s"], float)
+
+
+def _fake_launch(monkeypatch):
+    """Minimal stand-ins for launch / launch_ros (not installed here) that record what is built."""
+    import sys
+    import types
+
+    class Rec:
+        def __init__(self, *args, **kwargs):
+            self.args, self.kwargs = args, kwargs
+
+    class LaunchConfiguration(Rec):
+        def perform(self, context):
+            return context[self.args[0]]
+
+    mods = {}
+    for name, attrs in {
+            "launch": {"LaunchDescription": Rec},
+            "launch.actions": {n: type(n, (Rec,), {}) for n in ("EmitEvent", "OpaqueFunction", "RegisterEventHandler",
+                                                               "DeclareLaunchArgument")},
+            "launch.event_handlers": {n: type(n, (Rec,), {}) for n in ("OnProcessExit", "OnShutdown")},
+            "launch.events": {"Shutdown": type("Shutdown", (Rec,), {})},
+            "launch.substitutions": {"LaunchConfiguration": LaunchConfiguration},
+            "launch_ros": {}, "launch_ros.actions": {"Node": type("Node", (Rec,), {})}}.items():
+        mod = types.ModuleType(name)
+        for k, v in attrs.items():
+            setattr(mod, k, v)
+        mods[name] = mod
+        monkeypatch.setitem(sys.modules, name, mod)
+    return mods
+
+
+def test_driver_exit_shuts_the_launch_down_and_the_params_file_is_removed(launch_module, repo_root, tmp_path,
+                                                                          monkeypatch):
+    _fake_launch(monkeypatch)
+    context = {**launch_module.ARGUMENTS, "config": str(repo_root / "config" / "paper_rig.yaml"),
+               "record": str(tmp_path / "bag")}
+    actions = launch_module._launch_setup(context)
+    nodes = [a for a in actions if type(a).__name__ == "Node"]
+    handlers = [a.args[0] for a in actions if type(a).__name__ == "RegisterEventHandler"]
+    assert [n.kwargs["executable"] for n in nodes] == ["bag_recorder", "rbf_observer", "force_reference",
+                                                       "force_controller", "hydraulic_driver"]
+    on_exit = next(h for h in handlers if type(h).__name__ == "OnProcessExit")
+    assert on_exit.kwargs["target_action"] is nodes[-1]          # the driver's process
+    (emit,) = on_exit.kwargs["on_exit"]
+    assert type(emit.kwargs["event"]).__name__ == "Shutdown"
+    on_shutdown = next(h for h in handlers if type(h).__name__ == "OnShutdown")
+    params = nodes[0].kwargs["parameters"][0]
+    from pathlib import Path
+    assert Path(params).is_file()
+    (cleanup,) = on_shutdown.kwargs["on_shutdown"]
+    cleanup.kwargs["function"](None)
+    assert not Path(params).exists() and not Path(params).parent.exists()

@@ -268,3 +268,15 @@ def test_plot_histograms_smoke(tmp_path):
     only = plot_histograms(tmp_path / "p", period_ms=[1.0, 1.1, 0.9])
     _assert_pngs(only, ["period_hist.png"])
     assert plot_histograms(tmp_path / "none") == []
+    # a lockstep run's periods are all T: no period histogram; the latency's axis names the measure
+    assert plot_histograms(tmp_path / "lock", period_ms=[1.0] * 50) == []
+    lab = plot_histograms(tmp_path / "l", latency_ms=[0.5, 0.6, 0.7], latency_label="sample stamp -> command")
+    _assert_pngs(lab, ["latency_hist.png"])
+
+
+def test_error_axis_is_the_evaluation_windows():
+    from lepex_ros.plots import error_axis_limits_N
+
+    lo, hi = error_axis_limits_N(np.array([-0.03, 0.01, 0.028, np.nan]))
+    assert lo < -0.03 and hi > 0.028 and hi - lo < 0.1      # +-0.03 N visible, not a -2..0.5 N axis
+    assert error_axis_limits_N(np.array([np.nan])) == (-1.0, 1.0)

@@ -295,3 +295,38 @@ def test_holding_spool_zeroes_force_rate(p, c, force):
     assert abs(r[2]) < 1e-6
     assert abs(r[3]) < 1e-15
     assert r[0] == 0.0
+
+
+# ----------------------------------------------------------------- the plants' fast stepping
+def test_inlined_joint_terms_equal_the_model_functions(p, geom):
+    # plants.joint_terms is an inlined copy of Geometry.kinematics + joint_acceleration (plus the
+    # end stops, zero inside the stroke): equal at random states inside the stroke
+    from lepex_ros.core.plants import joint_terms
+    joint = joint_terms(p, geom)
+    rng = np.random.default_rng(7)
+    for phi, w, force in zip(rng.uniform(-0.3, 0.3, 200), rng.uniform(-3.0, 3.0, 200), rng.uniform(-2e3, 2e3, 200)):
+        xc, arm, _, _ = geom.kinematics(phi, w)
+        got = joint(phi, w, force)
+        assert_allclose(got, (xc, arm * w, joint_acceleration(p, arm, force, arm * w, phi)), rtol=1e-12, atol=1e-12)
+
+
+def test_end_stop_pushes_back_past_the_stroke(p, geom):
+    from lepex_ros.core.plants import END_STOP_STIFFNESS_N_PER_M, joint_terms
+    joint = joint_terms(p, geom)
+    hi = p.dead_length_m - p.neutral_length_m + p.stroke_m   # x_c of the long end (the short one is
+    phi = brentq(lambda a: geom.kinematics(a, 0.0)[0] - (hi + 1e-3), 1.0, 1.5)   # beyond the lever's reach)
+    xc, arm, _, _ = geom.kinematics(phi, 0.0)
+    _, _, acc = joint(phi, 0.0, 0.0)
+    # 1 mm into the stop: 2e4 N on the piston toward shorter x_c
+    assert_allclose(acc, joint_acceleration(p, arm, -END_STOP_STIFFNESS_N_PER_M * (xc - hi), 0.0, phi), rtol=1e-9)
+    assert acc * arm < 0
+
+
+@pytest.mark.parametrize("kind, tol_N", [("eq1", 1e-3), ("two_chamber", 5e-3)])
+def test_default_substeps_converged(cfg, kind, tol_N):
+    # the configured sub-steps against 200, over 2 s of a random-walk voltage (range ~700-1100 N):
+    # measured 1.0e-4 N (eq1), 5.4e-4 N (two_chamber) at 10; 5 sub-steps would give 2.1e-3 / 1.2e-2 N
+    from lepex_ros.bench.plant import substep_error_N
+    assert cfg.loop.plant_substeps == 10
+    assert substep_error_N(kind, cfg.plant, cfg.loop.plant_substeps) < tol_N
+    assert substep_error_N(kind, cfg.plant, 3) > tol_N     # the check can fail: too few sub-steps do

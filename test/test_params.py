@@ -90,7 +90,7 @@ PAPER_REFERENCE = {
     "observer.disturbance_order": 1,
     "loop.sample_period_s": 1e-3,
     "loop.delay_samples": 1,
-    "loop.plant_substeps": 20,
+    "loop.plant_substeps": 10,
 }
 
 

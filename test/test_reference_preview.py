@@ -9,7 +9,8 @@
 - force_reference in-process: points, spacing, horizon, refresh only when the stamps moved, the
   first preview at once after the first measurement (its own thread, not the poll timer), a switch
   2 samples after the newest stamp, rate limiting across previews and from the first measured
-  force, clipping, parameter checks;
+  force, clipping, parameter checks; a 1 kHz wall-clock stream with "now" from the measurement
+  stamps and from the wall clock (``now_source``; the rest of that in test_reference_clock.py);
 - force_controller in-process: the reference it computes with (recorded from ``ForceLoop.compute``)
   is the rule's value; a sample before any preview waits; a sample past the newest preview's end is
   answered 0 V with ERROR ``reference preview ran out`` (realtime, wall-clock stamps) and recovers
@@ -521,13 +522,16 @@ def test_clipping_over_the_preview_never_beyond_the_force_limit(harness):
     assert values["clipped_force"] == int(clipped.sum()) and values["force_limit_N"] == f"{limit:.6g}"
 
 
-def test_refresh_keeps_the_preview_ahead_of_a_1khz_stream(harness):
-    """Realtime-like: measurements at ~1 kHz wall (stamps = wall clock) for 1 s. Every preview starts
-    on a stamp that was sampled, in order, and the refresh follows the stream (~50 Hz); the coverage
-    left at each poll, horizon - period (80 ms) less the poll's lateness, is printed (measured here
-    80-97 ms; a timing figure, not asserted)."""
+@pytest.mark.parametrize("now_source", ["measurement", "auto"])
+def test_refresh_keeps_the_preview_ahead_of_a_1khz_stream(harness, now_source):
+    """Realtime-like: measurements at ~1 kHz wall (stamps = wall clock) for 1 s. ``now_source:
+    measurement``: every preview starts on a stamp that was sampled; ``auto`` (the default): the first
+    one does, the others start at the wall clock read at the poll (the measurement reader is closed
+    after the first sample; test_reference_clock.py). Either way in order, and the refresh follows the
+    stream (~50 Hz); the coverage left at each poll, horizon - period (80 ms) less the poll's lateness,
+    is printed (measured here 80-97 ms; a timing figure, not asserted)."""
     h = harness
-    node = _reference_node(h)
+    node = _reference_node(h, now_source=now_source)
     sent = []
     stop = threading.Event()
 
@@ -550,11 +554,18 @@ def test_refresh_keeps_the_preview_ahead_of_a_1khz_stream(harness):
     h.spin(0.1)
     _, _, values = node._diagnostics()
     starts = [p.start_ns for p in h.previews]
-    assert set(starts) <= set(sent) and starts == sorted(starts) and starts[0] in sent[:10]
+    assert starts == sorted(starts) and starts[0] in sent[:10]
+    if now_source == "measurement":
+        assert set(starts) <= set(sent) and int(values["polls"]) >= len(starts) - 1
+        assert values["now_source"] == "measurement stamps"
+    else:       # the wall clock: read after the first sample, before the end of this test
+        assert len(set(starts)) == len(starts) and starts[-1] <= time.time_ns() and node.t0_ns in sent[:10]
+        # the last stamp used: the first preview's start (the newest held at the first poll)
+        assert values["now_source"].startswith("wall clock") and values["newest_stamp_ns"] == starts[0]
     assert len(starts) >= 10                     # ~50 in 1 s (fewer only if this process is starved)
     ahead = float(values["preview_ahead_min_ms"])   # timing: printed, judged by the benchmarks
     gaps = np.diff(starts) / 1e6
-    print(f"\n1 kHz stream, 1 s: {len(starts)} previews, start-to-start median {np.median(gaps):.1f} ms, "
+    print(f"\n1 kHz stream, 1 s, now_source {now_source}: {len(starts)} previews, start-to-start median {np.median(gaps):.1f} ms, "
           f"max {np.max(gaps):.1f} ms; least coverage left at a poll {ahead:.1f} ms (horizon 100, period 20)")
 
 

@@ -41,3 +41,16 @@ def test_fault_bag_holds_the_safe_state_after_the_estop(repo_root):
     assert first == 1001   # e-stop called when /clock reached 1.0 s
     assert (run.u_applied_V[first:] == 0.0).all()
     assert (run.u_applied_V[:first] != 0.0).all()
+
+
+def test_readme_spans_match_the_bags_metadata(repo_root):
+    # bags/README.md's "bag log span" column is each bag's metadata.yaml duration (to 0.05 s)
+    import re
+
+    import yaml
+    text = (repo_root / "bags" / "README.md").read_text()
+    rows = re.findall(r"^\| `([a-z_]+)/` \| \w+ \| [^|]+ \| ([0-9.]+) s \|", text, flags=re.M)
+    assert len(rows) >= 4
+    for name, span in rows:
+        meta = yaml.safe_load((repo_root / "bags" / name / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        assert abs(meta["duration"]["nanoseconds"] / 1e9 - float(span)) <= 0.05, (name, span)

@@ -267,7 +267,7 @@ def _summary(label: str, m: dict) -> str:
 def write_run_figures(run: RunData, m: dict, out_dir, *, title: str = "") -> list[Path]:
     """Figs. 4-7 (force, reference, applied voltage, estimate; samples where force, reference and
     voltage are all recorded) plus the latency and loop-period histograms."""
-    from ..plots import plot_histograms, plot_paper_figures
+    from ..plots import LATENCY_LABELS, plot_histograms, plot_paper_figures
 
     force = run.force_true_N if m.get("error_source") == "sim_truth" else run.force_meas_N
     ok = np.isfinite(force) & np.isfinite(run.ref_N) & np.isfinite(run.u_applied_V)
@@ -278,7 +278,8 @@ def write_run_figures(run: RunData, m: dict, out_dir, *, title: str = "") -> lis
     lat = run.latency_s
     per = run.period_s
     paths += plot_histograms(out_dir, latency_ms=1e3 * lat[np.isfinite(lat)], period_ms=1e3 * per[np.isfinite(per)],
-                             nominal_period_ms=1e3 * ac["sample_period_s"])
+                             nominal_period_ms=1e3 * ac["sample_period_s"],
+                             latency_label=LATENCY_LABELS[run.latency_source])
     return [Path(p) for p in paths]
 
 
@@ -594,7 +595,11 @@ def register(subparsers) -> None:
     _common(a)
     a.set_defaults(func=cmd_analyze)
 
-    e = subparsers.add_parser("export", help="write a recorded run's sample-aligned arrays to CSV (+ metrics.json)")
+    e = subparsers.add_parser("export", help="write a recorded run's sample-aligned arrays to CSV (+ metrics.json)",
+                              description="Load a recorded run (every topic aligned on the driver's sample stamps, "
+                                          "NaN where a sample has no message) and write samples.csv with one column "
+                                          "per field, units in the names, plus metrics.json as lepex analyze "
+                                          "computes it.")
     e.add_argument("bag", type=Path, metavar="BAG", help="rosbag2 directory (or .mcap file)")
     e.add_argument("--csv", type=Path, required=True, metavar="DIR", help="output directory (samples.csv, metrics.json)")
     _common(e)

@@ -1,4 +1,4 @@
-"""``lepex bench``: the realtime performance of the stack against the bare-rclpy floor (issue [5/6]).
+"""``lepex bench``: the realtime performance of the stack against the bare-rclpy floor (issues 6 and 11).
 
 - :mod:`lepex_ros.bench.floor`: the floor, a two-process rclpy ping-pong with the stack's message
   types, QoS, executors and sampling-thread design at 1 kHz;

@@ -291,7 +291,8 @@ def driver_view(status: dict) -> dict:
 
 def bench_stack(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
                 composed: bool = False, in_process: bool = False, sampling_priority: int = 0,
-                sampling_cpu: int = -1, progress=None, attempt: int = 0, rt_chain: bool = False) -> dict:
+                sampling_cpu: int = -1, progress=None, attempt: int = 0, rt_chain: bool = False,
+                scheduling: dict | None = None) -> dict:
     from ..analysis.bagdata import load_run
     from ..analysis.run_metrics import metrics_for_config
     from ..launch_spec import stack_spec
@@ -304,7 +305,8 @@ def bench_stack(cfg, config_path: Path, scenario, duration_s: float, env: dict, 
     record, logs = base / "bag", base / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     spec = stack_spec(cfg, scenario=scenario.name, mode="realtime", duration_s=duration_s, record_dir=record,
-                      reference=scenario.reference, composed=composed, in_process=in_process, rt_chain=rt_chain)
+                      reference=scenario.reference, composed=composed, in_process=in_process, rt_chain=rt_chain,
+                      scheduling=scheduling)
     drv = next(n for n in (*spec.nodes, *spec.composed) if n.name == "hydraulic_driver")
     drv.parameters.update({"sampling_priority": int(sampling_priority), "sampling_cpu": int(sampling_cpu)})
     params = spec.write_params_file(logs / "params.yaml")
@@ -400,7 +402,7 @@ class CpuHogs:
 
 def run_bench(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
               composed: bool = False, in_process: bool = False, sampling_priority: int = 0, sampling_cpu: int = -1,
-              progress=print, hog: int = 0, rt_chain: bool = False) -> dict:
+              progress=print, hog: int = 0, rt_chain: bool = False, scheduling: dict | None = None) -> dict:
     """All stages; the result dict (:data:`REQUIRED_KEYS` at the top, the stages under ``stages``).
 
     ``hog``: that many busy-loop processes at normal priority run through every stage (floor and
@@ -411,15 +413,16 @@ def run_bench(cfg, config_path: Path, scenario, duration_s: float, env: dict, wo
     with CpuHogs(hog):
         result = _run_stages(cfg, config_path, scenario, duration_s, env, work, composed=composed,
                              in_process=in_process, sampling_priority=sampling_priority, sampling_cpu=sampling_cpu,
-                             progress=progress, rt_chain=rt_chain)
+                             progress=progress, rt_chain=rt_chain, scheduling=scheduling)
     result["cpu_hogs"] = int(hog)
     result["rt_chain"] = bool(rt_chain)
+    result["scheduling"] = dict(scheduling or {})
     return result
 
 
 def _run_stages(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
                 composed: bool, in_process: bool, sampling_priority: int, sampling_cpu: int, progress,
-                rt_chain: bool = False) -> dict:
+                rt_chain: bool = False, scheduling: dict | None = None) -> dict:
     from .core import bench_core, numpy_vs_floats
 
     machine = machine_info()
@@ -431,7 +434,7 @@ def _run_stages(cfg, config_path: Path, scenario, duration_s: float, env: dict, 
         opts = STACK_KINDS[key][0]
         stages[key] = attempts(lambda a: bench_stack(cfg, config_path, scenario, duration_s, env, work, **opts,
                                                      sampling_priority=sampling_priority, sampling_cpu=sampling_cpu,
-                                                     rt_chain=rt_chain,
+                                                     rt_chain=rt_chain, scheduling=scheduling,
                                                      progress=progress, attempt=a), key, progress)
     core_s = min(duration_s, CORE_MAX_DURATION_S)
     _note(progress, f"lepex bench: (c) core compute, {core_s:g} s of {scenario.name} offline ...")
@@ -816,6 +819,8 @@ def reproduce_command(args: argparse.Namespace) -> str:
         parts.append(f"--sampling-cpu {args.sampling_cpu}")
     if getattr(args, "rt_chain", False):
         parts.append("--rt-chain")
+    for entry in getattr(args, "sched", None) or []:
+        parts.append(f"--sched {entry}")
     if getattr(args, "hog", 0):
         parts.append(f"--hog {args.hog}")
     if args.scenario != "paper":
@@ -830,9 +835,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from ..core.scenarios import get_scenario
     from ..run import ros_env
 
+    from ..cli import parse_sched
+
     config = _existing(args.config)
     cfg = load_config(config)
     scenario = get_scenario(args.scenario)
+    try:
+        scheduling = parse_sched(args.sched)
+    except ValueError as exc:
+        print(f"lepex bench: error: {exc}", file=sys.stderr)
+        return 2
     domain = args.domain_id if args.domain_id is not None else random.randint(1, 100)
     env = ros_env(domain, localhost_only=True)
     own_work = args.work_dir is None
@@ -842,7 +854,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     try:
         result = run_bench(cfg, args.config, scenario, args.duration, env, work, composed=args.composed,
                            in_process=args.in_process, sampling_priority=args.sampling_priority,
-                           sampling_cpu=args.sampling_cpu, hog=args.hog, rt_chain=args.rt_chain)
+                           sampling_cpu=args.sampling_cpu, hog=args.hog, rt_chain=args.rt_chain,
+                           scheduling=scheduling)
     except KeyboardInterrupt:
         print(f"lepex bench: interrupted; every process started was stopped (logs in {work})", file=sys.stderr)
         return 130
@@ -898,6 +911,9 @@ def register(sub) -> None:
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a random one per run)")
     p.add_argument("--rt-chain", action="store_true",
                    help="stacks and floor at SCHED_FIFO in chain order (lepex run --rt-chain)")
+    p.add_argument("--sched", action="append", default=[], metavar="NODE.KEY=VALUE",
+                   help="a stack node's scheduling, as lepex run --sched (repeatable, over --rt-chain; the floor "
+                        "is not affected)")
     p.add_argument("--hog", type=int, default=0, metavar="N",
                    help="run N busy-loop processes at normal priority beside every stage (what the priorities buy)")
     p.add_argument("--note", default="", help="a remark printed with the results (e.g. 'measured while other work ran')")

@@ -41,6 +41,9 @@ def yaml_load(text: str):
     return yaml.load(text, Loader=_Loader)
 
 
+FILE_KEY = "<file>"      # ParameterError.key when the problem is the file, not one of its keys
+
+
 class ParameterError(ValueError):
     """A parameter value, key or file is invalid.
 
@@ -49,7 +52,10 @@ class ParameterError(ValueError):
 
     def __init__(self, source: str, key: str, value: Any, allowed: str, problem: str = "invalid value"):
         self.source, self.key, self.value, self.allowed, self.problem = source, key, value, allowed, problem
-        super().__init__(f"{source}: {key}: {problem}: got {value!r}; allowed: {allowed}")
+        if key == FILE_KEY and value is None:     # the file itself: there is no value to show
+            super().__init__(f"{source}: {problem}; expected: {allowed}")
+        else:
+            super().__init__(f"{source}: {key}: {problem}: got {value!r}; allowed: {allowed}")
 
 
 def P(default, unit: str, lo: float | None = None, hi: float | None = None, doc: str = "",
@@ -147,7 +153,7 @@ class LoopParams:
 
     sample_period_s: float = P(1e-3, "s", 1e-5, 0.1, "sample period T (1 kHz in the paper)", "Sec. 4.1", lo_open=True)
     delay_samples: int = P(1, "", 1, 5, "computation delay: the command computed at t_k acts from t_{k+delay} (>= 1: it cannot act at the sample it answers)", "sampled-data design")
-    plant_substeps: int = P(20, "", 1, 10000, "RK4 sub-steps per sample for the plant (n3 T / substeps must stay below RK4's 2.78 stability limit)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2)")
+    plant_substeps: int = P(10, "", 1, 10000, "RK4 sub-steps per sample for the plant (n3 T / substeps must stay below RK4's 2.78 stability limit)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2); 10: <= 6e-4 N from 200 sub-steps (python -m lepex_ros.bench.plant)")
     eval_start_s: float = P(1.0, "s", 0.0, 1e6, "metrics window start")
 
 
@@ -357,7 +363,7 @@ def read_yaml_file(path: str | Path, what: str = "a readable YAML file") -> tupl
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ParameterError(source, "<file>", None, what, f"cannot read ({exc.strerror})") from None
+        raise ParameterError(source, FILE_KEY, None, what, f"cannot read ({exc.strerror})") from None
     try:
         return yaml_load(text), source
     except yaml.YAMLError as exc:

@@ -1,15 +1,22 @@
 """Plant models of the hydraulic ankle: eq. (1) exactly, and a two-chamber higher-fidelity plant.
 
 Both integrate with classical RK4 at ``substeps`` sub-steps of the sample with the valve voltage
-held (zero-order hold). Explicit Euler at 1 ms is unstable here (n3 T = 3.0 > 2). State is kept in
-plain floats: these models are stepped 20 times per millisecond in pure Python.
+held (zero-order hold). Explicit Euler at 1 ms is unstable here (n3 T = 3.0 > 2).
+
+Cost: the sim driver steps the truth plant inside its 1 kHz sampling thread, so each plant builds,
+once, a right-hand side over plain float arguments with every constant bound in a closure, and its
+step unrolls RK4 over the state's scalars (no lists, no attribute lookups in the inner loop). The
+joint terms are an inlined copy of :meth:`model.Geometry.kinematics` and
+:func:`model.joint_acceleration` (test/test_model_plants.py checks them equal at random states).
+Measured (``python -m lepex_ros.bench.plant``): the eq. (1) step at 20 sub-steps went from ~500 us
+to ~130 us.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
-from .model import Geometry, coefficients, joint_acceleration
+from .model import Geometry, coefficients
 from .params import PlantParams
 
 END_STOP_STIFFNESS_N_PER_M = 2.0e7   # why: keeps the stroke ends from being crossed in fault runs
@@ -31,8 +38,38 @@ class PlantOutput:
     spool_A: float = 0.0  # truth only: x_v is not measured on the rig
 
 
+def joint_terms(p: PlantParams, geom: Geometry):
+    """``joint(phi, phi', force_N) -> (x_c m, x_c' m/s, phi'' rad/s^2)``: eq. (1) line 1 with the end stops.
+
+    The same arithmetic as ``Geometry.kinematics`` + ``joint_acceleration`` (J = m r^2, tanh-smoothed
+    Coulomb friction), plus a stiff spring-damper past either stroke end, with the constants bound.
+    """
+    ab, a2b2 = geom.a_m * geom.b_m, geom.a_m**2 + geom.b_m**2
+    g0, l0 = geom.gamma0_rad, geom.l0_m
+    fv, fc, inv_vs = p.viscous_friction_N_s_per_m, p.coulomb_friction_N, 1.0 / p.coulomb_smoothing_m_per_s
+    inertia, mgr = p.mass_kg * p.mass_center_m**2, p.mass_kg * p.gravity_m_s2 * p.mass_center_m
+    lo = p.dead_length_m - p.neutral_length_m   # x_c limits, m
+    hi = lo + p.stroke_m
+    k_es, d_es = END_STOP_STIFFNESS_N_PER_M, END_STOP_DAMPING_N_S_PER_M
+    sin, cos, sqrt, tanh = math.sin, math.cos, math.sqrt, math.tanh
+
+    def joint(phi, w, force):
+        g = g0 + phi
+        length = sqrt(a2b2 - 2.0 * ab * cos(g))
+        arm = ab * sin(g) / length
+        xc = length - l0
+        dxc = arm * w
+        if xc < lo:
+            force += -k_es * (xc - lo) - d_es * min(dxc, 0.0)
+        elif xc > hi:
+            force += -k_es * (xc - hi) - d_es * max(dxc, 0.0)
+        return xc, dxc, (arm * (force - fv * dxc - fc * tanh(dxc * inv_vs)) - mgr * sin(phi)) / inertia
+
+    return joint
+
+
 class _Plant:
-    """Shared stepping code; subclasses give ``_rhs`` and ``_fill``."""
+    """Shared state and output code; subclasses give ``_rhs``, ``step`` and ``_fill``."""
 
     def __init__(self, p: PlantParams):
         self.p = p
@@ -41,37 +78,14 @@ class _Plant:
         self.u_limit_V = p.valve_voltage_limit_V
         self.out = PlantOutput()
         self.time_s = 0.0
-        lo = p.dead_length_m - p.neutral_length_m
-        self._stroke = (lo, lo + p.stroke_m)  # x_c limits, m
+        self._joint = joint_terms(p, self.geom)
 
-    def _end_stop_N(self, xc: float, dxc: float) -> float:
-        lo, hi = self._stroke
-        if xc < lo:
-            return -END_STOP_STIFFNESS_N_PER_M * (xc - lo) - END_STOP_DAMPING_N_S_PER_M * min(dxc, 0.0)
-        if xc > hi:
-            return -END_STOP_STIFFNESS_N_PER_M * (xc - hi) - END_STOP_DAMPING_N_S_PER_M * max(dxc, 0.0)
-        return 0.0
+    def _rhs(self, x, u):
+        """State derivative at ``x`` (sequence) and held voltage ``u`` (list; for tests and analysis)."""
+        return list(self._f(*x, u))
 
-    def step(self, u_V: float, dt_s: float, substeps: int) -> PlantOutput:
-        """Advance ``dt_s`` with ``u_V`` held (saturated at the valve limit); return the new output."""
-        u = min(max(u_V, -self.u_limit_V), self.u_limit_V)
-        h = dt_s / substeps
-        x = self.x
-        rhs = self._rhs
-        for _ in range(substeps):
-            k1 = rhs(x, u)
-            k2 = rhs([xi + 0.5 * h * ki for xi, ki in zip(x, k1)], u)
-            k3 = rhs([xi + 0.5 * h * ki for xi, ki in zip(x, k2)], u)
-            k4 = rhs([xi + h * ki for xi, ki in zip(x, k3)], u)
-            x = [xi + h / 6.0 * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)]
-            self._project(x)
-        self.x = x
-        self.time_s += dt_s
-        self._fill()
-        return self.out
-
-    def _project(self, x: list) -> None:
-        """Clamp states that leave their physical domain (pressures below zero)."""
+    def _saturate(self, u_V: float) -> float:
+        return min(max(u_V, -self.u_limit_V), self.u_limit_V)
 
     def _fill_kinematics(self, phi: float, dphi: float) -> None:
         xc, arm, _, _ = self.geom.kinematics(phi, dphi)
@@ -90,17 +104,36 @@ class Eq1Plant(_Plant):
     def __init__(self, p: PlantParams, force_N: float = 0.0, phi_rad: float = 0.0, spool_A: float = 0.0):
         super().__init__(p)
         self.x = [phi_rad, 0.0, force_N, spool_A]
+        c, joint = self.c, self._joint
+        n1, n2, n3, n4, ks, tau = c.n1, c.n2, c.n3, c.n4, c.ks, c.tau
+
+        def f(phi, w, force, xv, u):
+            _, dxc, dw = joint(phi, w, force)
+            return (w, dw,
+                    n1 * xv - n2 * dxc - n3 * force + n4,     # eq. (1), line 2
+                    (ks * u - xv) / tau)                       # eq. (1), line 3
+        self._f = f
         self._fill()
 
-    def _rhs(self, x, u):
-        phi, w, f, xv = x
-        c = self.c
-        xc, arm, darm, _ = self.geom.kinematics(phi, w)
-        dxc = arm * w
-        dw = joint_acceleration(self.p, arm, f + self._end_stop_N(xc, dxc), dxc, phi)
-        df = c.n1 * xv - c.n2 * dxc - c.n3 * f + c.n4           # eq. (1), line 2
-        dxv = (c.ks * u - xv) / c.tau                            # eq. (1), line 3
-        return [w, dw, df, dxv]
+    def step(self, u_V: float, dt_s: float, substeps: int) -> PlantOutput:
+        """Advance ``dt_s`` with ``u_V`` held (saturated at the valve limit); return the new output."""
+        u, f = self._saturate(u_V), self._f
+        h = dt_s / substeps
+        hh, h6 = 0.5 * h, h / 6.0
+        x0, x1, x2, x3 = self.x
+        for _ in range(substeps):
+            a0, a1, a2, a3 = f(x0, x1, x2, x3, u)
+            b0, b1, b2, b3 = f(x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3, u)
+            c0, c1, c2, c3 = f(x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3, u)
+            d0, d1, d2, d3 = f(x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, u)
+            x0 += h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+            x1 += h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+            x2 += h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+            x3 += h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
+        self.x = [x0, x1, x2, x3]
+        self.time_s += dt_s
+        self._fill()
+        return self.out
 
     def _fill(self):
         phi, w, f, xv = self.x
@@ -124,6 +157,7 @@ class TwoChamberPlant(_Plant):
     - Leakage: each chamber relaxes toward p_s/2 through C_i = 2 A_i (2 Kc + Cin + Cec)/(A1 + A2)
       (valve null leakage dominates Cin + Cec by 1000x on this rig, so the paths are lumped).
     - Saturated valve input, Coulomb + viscous friction, the lever geometry, stroke end stops.
+    - Pressures are clamped at zero after each sub-step (no cavitation model).
     With these choices its linearisation at (x_c = 0, p_A = p_B = p_s/2, x_v = 0) has exactly
     eq. (1)'s n1, n2, n3 (tested in test/test_model_plants.py).
     """
@@ -136,7 +170,32 @@ class TwoChamberPlant(_Plant):
         ctot = 2 * p.flow_pressure_coeff_m3_per_s_Pa + p.leakage_m3_per_s_Pa
         self.cleak = (2 * a1 * ctot / (a1 + a2), 2 * a2 * ctot / (a1 + a2))
         self.x = [phi_rad, 0.0, *self.pressures_for_force(force_N), spool_A]
+        self._f = self._make_rhs()
         self._fill()
+
+    def _make_rhs(self):
+        p, joint = self.p, self._joint
+        ps, half, beta = p.supply_pressure_Pa, 0.5 * p.supply_pressure_Pa, p.bulk_modulus_Pa
+        a1, a2 = p.area_A_m2, p.area_B_m2
+        kqa, kqb = self.kq[0] / math.sqrt(half), self.kq[1] / math.sqrt(half)
+        ca, cb = self.cleak
+        va0, vb0 = a1 * self.h0, a2 * self.h0
+        ks, tau = self.c.ks, self.c.tau
+        sqrt = math.sqrt
+
+        def f(phi, w, pa, pb, xv, u):
+            xc, dxc, dw = joint(phi, w, a1 * pa - a2 * pb)
+            if xv >= 0.0:   # P -> A, B -> T
+                qa = kqa * xv * sqrt(max(ps - pa, 0.0))
+                qb = kqb * xv * sqrt(max(pb, 0.0))
+            else:           # P -> B, A -> T (qa, qb negative: A empties, B fills)
+                qa = kqa * xv * sqrt(max(pa, 0.0))
+                qb = kqb * xv * sqrt(max(ps - pb, 0.0))
+            return (w, dw,
+                    beta / (va0 + a1 * xc) * (qa - ca * (pa - half) - a1 * dxc),
+                    beta / (vb0 - a2 * xc) * (-qb - cb * (pb - half) + a2 * dxc),
+                    (ks * u - xv) / tau)
+        return f
 
     def pressures_for_force(self, force_N: float) -> tuple[float, float]:
         """Chamber pressures giving ``force_N``, split symmetrically about the null (as Eq1Plant reports)."""
@@ -144,35 +203,26 @@ class TwoChamberPlant(_Plant):
         d = force_N - self.c.null_force_N
         return p.supply_pressure_Pa / 2 + d / (2 * p.area_A_m2), p.supply_pressure_Pa / 2 - d / (2 * p.area_B_m2)
 
-    def _rhs(self, x, u):
-        phi, w, pa, pb, xv = x
-        p = self.p
-        ps, half = p.supply_pressure_Pa, 0.5 * p.supply_pressure_Pa
-        a1, a2 = p.area_A_m2, p.area_B_m2
-        xc, arm, darm, _ = self.geom.kinematics(phi, w)
-        dxc = arm * w
-        force = a1 * pa - a2 * pb
-        dw = joint_acceleration(p, arm, force + self._end_stop_N(xc, dxc), dxc, phi)
-        kqa, kqb = self.kq
-        if xv >= 0.0:   # P -> A, B -> T
-            qa = kqa * xv * math.sqrt(max(ps - pa, 0.0) / half)
-            qb = kqb * xv * math.sqrt(max(pb, 0.0) / half)
-        else:           # P -> B, A -> T (qa, qb negative: A empties, B fills)
-            qa = kqa * xv * math.sqrt(max(pa, 0.0) / half)
-            qb = kqb * xv * math.sqrt(max(ps - pb, 0.0) / half)
-        beta = p.bulk_modulus_Pa
-        va = a1 * (self.h0 + xc)
-        vb = a2 * (self.h0 - xc)
-        dpa = beta / va * (qa - self.cleak[0] * (pa - half) - a1 * dxc)
-        dpb = beta / vb * (-qb - self.cleak[1] * (pb - half) + a2 * dxc)
-        dxv = (self.c.ks * u - xv) / self.c.tau
-        return [w, dw, dpa, dpb, dxv]
-
-    def _project(self, x):
-        if x[2] < 0.0:
-            x[2] = 0.0
-        if x[3] < 0.0:
-            x[3] = 0.0
+    def step(self, u_V: float, dt_s: float, substeps: int) -> PlantOutput:
+        """Advance ``dt_s`` with ``u_V`` held (saturated at the valve limit); return the new output."""
+        u, f = self._saturate(u_V), self._f
+        h = dt_s / substeps
+        hh, h6 = 0.5 * h, h / 6.0
+        x0, x1, x2, x3, x4 = self.x
+        for _ in range(substeps):
+            a0, a1, a2, a3, a4 = f(x0, x1, x2, x3, x4, u)
+            b0, b1, b2, b3, b4 = f(x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3, x4 + hh * a4, u)
+            c0, c1, c2, c3, c4 = f(x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3, x4 + hh * b4, u)
+            d0, d1, d2, d3, d4 = f(x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4, u)
+            x0 += h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+            x1 += h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+            x2 = max(x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2), 0.0)
+            x3 = max(x3 + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3), 0.0)
+            x4 += h6 * (a4 + 2.0 * b4 + 2.0 * c4 + d4)
+        self.x = [x0, x1, x2, x3, x4]
+        self.time_s += dt_s
+        self._fill()
+        return self.out
 
     def _fill(self):
         phi, w, pa, pb, xv = self.x

@@ -551,7 +551,11 @@ def cmd_rig_emulator(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("rig-emulator", help="run the rig emulator (the plant behind the DAQ device interface)")
+    p = sub.add_parser("rig-emulator", help="run the rig emulator (the plant behind the DAQ device interface)",
+                       description="Serve the scenario's plant behind the DAQ device interface on an AF_UNIX socket: "
+                                   "analog inputs in raw counts through the calibration of rig_daq.yaml, the valve "
+                                   "output, the enables; what hydraulic_driver's daq backend talks to when no "
+                                   "Comedi device is present (lepex run --backend daq --device emulated starts it).")
     p.add_argument("--config", type=Path, default=Path("config/paper_rig.yaml"), help="rig YAML (plant, loop)")
     p.add_argument("--daq-config", type=Path, default=None, help="channel map and calibration (default config/rig_daq.yaml)")
     p.add_argument("--scenario", default=None, choices=("paper", "robust"), help="plant (default: rig_daq.yaml emulator.scenario)")

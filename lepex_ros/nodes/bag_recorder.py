@@ -128,6 +128,7 @@ from rclpy.task import Future
 from ..core.params import ParameterError
 from ..interfaces import RECORDED_TOPICS
 from ..ros.bag import BagError, BagSummary, BagWriteError, BagWriter
+from ..ros.gc_pauses import freeze_heap
 from ..ros.node_utils import ERROR, OK, WARN, DiagnosticsPublisher, make_executor
 from ..ros.node_utils import message_class as _message_class
 from ..ros.scheduling import declare_scheduling
@@ -568,6 +569,7 @@ def main(args: list[str] | None = None) -> int:
             return 2
         # The EventsExecutor (make_executor; LEPEX_EXECUTOR=single forces the other): see the
         # module docstring, "Executor", for why and for the figures.
+        freeze_heap()                # ros.gc_pauses: no full collection walks the start-up heap
         executor = make_executor()
         executor.add_node(node)
         try:

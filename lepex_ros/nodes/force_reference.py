@@ -17,19 +17,43 @@ it at k T exactly: the run equals ``lepex sim``). Published as raw CDR bytes fro
 template (:func:`~lepex_ros.ros.conversions.new_preview_encoder`; deserializing a 101-point
 JointTrajectory costs ~2 ms in rclpy, the controller reads the bytes with numpy in ~0.1 ms).
 
-How the node knows "now": a raw reader of /lepex/measurement (best effort, keep last 10) on a private
-node that no executor spins (like hydraulic_driver's command reader), polled by a steady-clock
-timer every ``preview_period_s``: the held messages are taken as bytes and only the newest stamp is
-read (a few struct reads, no per-sample callback; the first time, the oldest held one is the time
-base t0, so the first preview covers from the first sample this node could see).
-The very first measurement is waited for by a short-lived thread blocked in an rcl wait set on that
-reader (no executor involved), so the first preview goes out right after the first sample instead
-of up to one poll period later (realtime: every sample before it waits in the controller, which the
-driver counts as late). At each poll, when the newest stamp has moved since the last preview's
-start, a new preview starting at that stamp is published: the coverage left at the next poll would
-otherwise fall below ``horizon - period``. So while this node runs, the controller's newest preview
-reaches 80-100 ms (horizon - period .. horizon) past the newest sample, less the poll's lateness; a
-dead node leaves it that much to run before the controller's safe hold (docs/safety.md).
+How the node knows "now" (``now_source``, below). The first measurement, always: a raw reader of
+/lepex/measurement (best effort, keep last 10) on a private node that no executor spins (like
+hydraulic_driver's command reader). The very first measurement is waited for by a short-lived
+thread blocked in an rcl wait set on that reader (no executor involved), so the first preview goes
+out right after the first sample instead of up to one poll period later (realtime: every sample
+before it waits in the controller, which the driver counts as late). Its stamp (the oldest held
+one, so the first preview covers from the first sample this node could see) passes the stamp
+checks and becomes the time base t0; its measured force seeds the rate limiter.
+
+After that, every ``preview_period_s`` (a steady-clock timer) "now" is read from one of two sources:
+
+- **the wall clock** (realtime, the default there): the driver stamps each sample with
+  ``time.time_ns()`` at its tick, on this machine, so this node's ``time.time_ns()`` *is* "now"
+  on the stamps' clock, and the measurement reader is destroyed right after the first sample
+  (``now_source`` diagnostics: ``wall clock (measurement reader closed after the first sample)``).
+  Why: the reader was there only to learn "now", yet every 1 kHz sample the driver publishes is
+  delivered to it whether it is taken or not: ~35 us in the driver's publish per matched reader
+  and ~20-60 us in this process per delivery, on a 2-core machine that the 1 kHz stack keeps
+  CPU-bound. Measured: this process ~10 % CPU with the reader, ~5 % without, and the driver's
+  publish cheaper. What it means for safety: if the driver stops, this node keeps publishing
+  previews that start at the wall clock; harmless, the controller has no samples to answer with
+  them (and a new sample is covered as before). If this node dies, the controller's newest preview
+  runs out exactly as before (below). A clock step back is not followed: "now" stays where it was
+  until the wall clock passes it again (the previews stop meanwhile, as they did when the stamps,
+  checked against the previous one, went back).
+- **the measurement stamps** (lockstep: sim-time stamps k T, decades before the wall clock; or
+  ``now_source: measurement``): the reader stays and is polled: the held messages are taken as
+  bytes and only the newest stamp is read (a few struct reads, no per-sample callback) and checked.
+
+At each poll, when "now" has moved since the last preview's start, a new preview starting at "now"
+is published: the coverage left at the next poll would otherwise fall below ``horizon - period``.
+So while this node runs, the controller's newest preview reaches 80-100 ms (horizon - period ..
+horizon) past the newest sample, less the poll's lateness (with the wall clock a little more: the
+sample newest at the controller was stamped before "now" was read); a dead node leaves it that much
+to run before the controller's safe hold (docs/safety.md). A preview starting at the wall clock is
+off the samples' grid by up to T/2, which the controller's second-order Taylor step absorbs (realtime
+stamps are off the grid anyway: jitter of the tick).
 Lockstep: the sim advances ~300 samples/s here, i.e. ~6 samples per 20 ms poll, far inside the
 100-sample horizon; if a preview did run out (a lockstep loop faster than horizon / period =
 5000 samples/s), the controller waits for the next one (sim-time stamps), so lockstep stays exact.
@@ -68,6 +92,20 @@ Parameters:
   plant change lowering the derived force limit. Unclipped points are published exactly as the
   profile gives them. Counters count each stamp once per profile (the points beyond the previous
   preview's end, or from the start of a preview published for a change).
+- ``now_source`` (string, default ``auto``): where "now" comes from once the time base is known.
+  ``auto``: the wall clock when the first stamp is a wall-clock stamp (>= WALL_CLOCK_MIN_NS:
+  realtime) of this machine's clock (at most SAME_CLOCK_TOLERANCE_S = 50 ms from it when polled;
+  a driver on another host whose clock is off by more keeps the reader, logged once), the
+  measurement reader being closed then; the measurement stamps otherwise (lockstep).
+  ``measurement``: always the polled measurement stamps (the reader stays; the behaviour before
+  ``now_source`` existed; the choice for a driver on another host). ``wall_clock``: the wall clock
+  for any wall-clock stamps, without the 50 ms check (the driver's clock is this one, e.g. a first
+  sample polled late); with sim-time stamps (lockstep) the wall clock would put every preview
+  decades past the samples, so the measurement stamps are used and WARN says so.
+  ``set_parameters`` may change it at any time: to ``measurement`` re-opens the reader (the
+  previews then wait until the stamps pass the last preview's start), to ``auto`` /
+  ``wall_clock`` closes it (realtime). Anything else is refused naming the parameter, the value
+  and the allowed values (start-up: exit code 2), the old value kept.
 - ``max_consecutive_rejects``, ``input_check.max_stamp_jump_samples``,
   ``input_check.max_clock_lead_s``: stamp checks (:class:`~lepex_ros.ros.node_utils.StampGate`) of
   the polled stamps: malformed, older than the last used (``stamp_past``) or too far ahead
@@ -75,9 +113,17 @@ Parameters:
   have moved since the last accepted poll: up to the wall clock for wall-clock stamps, 2x the wall
   time elapsed for sim time; consecutive polls are ~20 samples apart) are not used, counted
   (``rejected_<reason>``, ``last_rejection``) and reported as WARN, ERROR while more than
-  ``max_consecutive_rejects`` were in a row. Only the polled (newest) stamps are judged.
+  ``max_consecutive_rejects`` were in a row. Only the polled (newest) stamps are judged; with the
+  wall clock as "now", only those of the first poll.
 - the whole schema (``declare_schema``), of which ``loop.sample_period_s`` (the grid) and the
   ``plant`` (the derived force limit) are used.
+
+Diagnostics (1 Hz) also name the source of "now": ``now_source`` (``measurement stamps`` or ``wall
+clock (measurement reader closed after the first sample)``), ``now_source_param`` (the parameter),
+``now_ns`` ("now" at the last poll) next to ``newest_stamp_ns`` (the newest measurement stamp used;
+with the wall clock, the last one before the reader closed), ``first_stamp_age_ms`` (this machine's
+wall clock minus the newest stamp at the poll that gave t0), ``polls`` (polls of the reader: they
+stop when it is closed) and ``reader_closes``.
 """
 from __future__ import annotations
 
@@ -110,6 +156,13 @@ NODE_NAME = "force_reference"
 DERIVED_FORCE_LIMIT_FRACTION = 0.9   # force_limit_N 0: this fraction of A1 p_s
 SWITCH_LEAD_SAMPLES = 2              # a change takes effect this many samples after the newest stamp known
 FIRST_SAMPLE_WAIT_S = 0.5            # the first-sample thread re-checks its stop flag this often
+NOW_SOURCES = ("auto", "measurement", "wall_clock")   # the now_source parameter (module docstring)
+NOW_FROM_STAMPS = "measurement stamps"
+NOW_FROM_WALL_CLOCK = "wall clock (measurement reader closed after the first sample)"
+# now_source auto: the wall clock only if the first stamps were at most this far from this machine's
+# wall clock when polled (a driver on another host, its clock off by more, keeps the reader). Below
+# horizon - period (80 ms): an offset it lets through still leaves the controller preview to spare.
+SAME_CLOCK_TOLERANCE_S = 0.05
 
 # The preview writer: reliable, 50 previews (1 s at 50 Hz) of history for a reader that stalls (the
 # recorder at nice 19); a preview is ~5.7 kB, so the loop topics' 1000-deep writer history would
@@ -117,10 +170,11 @@ FIRST_SAMPLE_WAIT_S = 0.5            # the first-sample thread re-checks its sto
 PREVIEW_WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.VOLATILE)
 
-# The "now" reader: best effort, keep last 10. Only the newest stamp matters: a reliable reader that
-# falls behind (this node is not in the loop's priority chain) is repaired in order, i.e. it would
-# get the backlog first and the newest sample last; best effort gets what is sent now and costs the
-# driver's writer no acknowledgements. A lost sample only means the next one is "now".
+# The measurement reader (the first sample; "now" unless the wall clock is): best effort, keep last
+# 10. Only the newest stamp matters: a reliable reader that falls behind (this node is not in the
+# loop's priority chain) is repaired in order, i.e. it would get the backlog first and the newest
+# sample last; best effort gets what is sent now and costs the driver's writer no acknowledgements.
+# A lost sample only means the next one is "now".
 NOW_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.BEST_EFFORT,
                             durability=DurabilityPolicy.VOLATILE)
 
@@ -140,6 +194,12 @@ PREVIEW_SPECS = (
               "poll and re-publish period of the preview (steady clock); below preview_horizon_s", lo_open=True),
 )
 SPECS = LIMIT_SPECS + PREVIEW_SPECS + (MAX_REJECTS_SPEC,) + STAMP_CHECK_SPECS
+
+
+def _now_source(value: str) -> str:
+    if value not in NOW_SOURCES:
+        raise ValueError(f"unknown now_source {value!r}; allowed: {', '.join(NOW_SOURCES)}")
+    return value
 
 
 def derived_force_limit_N(plant: PlantParams) -> float:
@@ -198,16 +258,28 @@ class ForceReferenceNode(Node):
             "once and takes effect 2 samples after the newest one, keeping the time base; refused when its peak "
             "or steepest rate exceeds force_limit_N / rate_limit_N_s", self._parse_reference,
             self._set_reference, allowed=describe_reference_kinds())
+        self.now_mode: str = declare_checked_parameter(
+            self, "now_source", "auto",
+            "where \"now\" (the start of each preview) comes from once the first measurement gave the time base: "
+            "auto (the wall clock when the stamps are wall-clock stamps, i.e. realtime: the measurement reader "
+            "is then closed, saving its per-sample delivery cost; the measurement stamps otherwise, i.e. "
+            "lockstep; and the first stamp within 50 ms of this machine's wall clock), measurement (always poll "
+            "the measurement reader: a driver on another host), wall_clock (as auto without the 50 ms check; "
+            "WARN when the stamps are sim time)", _now_source, self._set_now_source,
+            allowed="one of " + ", ".join(NOW_SOURCES))
         self.params.on_change.append(lambda cfg, changes: self._on_schema_change())
         self.rejects = RejectStats(self.limits["max_consecutive_rejects"])
         self.switches = 0
         self.previews = 0               # previews published
         self.change_previews = 0        # of them published at once for a change
-        self.polls = 0
+        self.polls = 0                  # polls of the measurement reader
+        self.reader_closes = 0          # times the reader was closed for the wall clock
         self.clipped_force = 0
         self.rate_limited = 0
         self.t0_ns: int | None = None   # the time base: stamp of the first measurement seen
-        self.newest_ns: int | None = None
+        self.newest_ns: int | None = None          # "now": the newest stamp, or the wall clock (now_source)
+        self.newest_stamp_ns: int | None = None    # the newest measurement stamp used
+        self.first_stamp_age_ns: int | None = None  # wall clock - newest stamp at the poll that gave t0
         self._first_force: float = math.nan
         self._accepted_mono = 0         # monotonic ns of the last accepted poll
         self._counted_to_ns = -1        # limit counters: stamps up to here are counted
@@ -220,12 +292,14 @@ class ForceReferenceNode(Node):
         self._build_preview()
         self._pub = self.create_publisher(JointTrajectory, REFERENCE_TOPIC, PREVIEW_WRITER_QOS)
         # a private node of the same context that no executor spins: the measurement reader
-        # (best effort, keep last 10, raw: only the stamp of the newest is read, when polled)
+        # (best effort, keep last 10, raw: only the stamp of the newest is read, when polled); it
+        # stays for the first sample whatever now_source says, and may be closed after it
         self._poll_node = rclpy.create_node(f"_{self.get_name()}_poll", context=self.context,
                                             namespace=self.get_namespace(), use_global_arguments=False,
                                             enable_rosout=False, start_parameter_services=False)
-        self._meas_sub = self._poll_node.create_subscription(
-            JointState, self.resolve_topic_name(MEASUREMENT_TOPIC), lambda msg: None, NOW_READER_QOS, raw=True)
+        self._meas_sub = None
+        self._note = ""                 # what the reader's opening or closing has to log (outside the lock)
+        self._open_reader()
         self._make_timer()
         self._stop_waiting = threading.Event()
         self._wake = _rclpy.GuardCondition(self.context.handle)
@@ -320,6 +394,73 @@ class ForceReferenceNode(Node):
             self.switches += 1
             self._publish_change()
 
+    def _set_now_source(self, mode: str) -> None:
+        with self._lock:
+            self.now_mode = mode
+            self._apply_now_source()
+        self._log_note()
+
+    # ------------------------------------------------------------ where "now" comes from
+    def _wall_clock_now(self) -> bool:
+        """True once "now" is to be the wall clock: the time base is known, it is a wall-clock stamp
+        (realtime: the driver stamps with time.time_ns()) and now_source allows it; ``auto`` also wants
+        the first stamps within SAME_CLOCK_TOLERANCE_S of this machine's wall clock (the driver on
+        this machine: their age when polled is the delivery's and the wake-up's, a few ms)."""
+        if self.t0_ns is None or self.t0_ns < WALL_CLOCK_MIN_NS or self.now_mode == "measurement":
+            return False
+        return self.now_mode == "wall_clock" or self._same_clock()
+
+    def _same_clock(self) -> bool:
+        age = self.first_stamp_age_ns
+        return age is not None and abs(age) <= SAME_CLOCK_TOLERANCE_S * 1e9
+
+    def _apply_now_source(self) -> None:
+        """Close the measurement reader when the wall clock is "now", (re-)open it when it is not
+        (caller holds the lock). Before the first sample nothing changes: the reader gives t0."""
+        if self._poll_node is None or self.t0_ns is None:
+            return
+        if self._wall_clock_now():
+            if self._meas_sub is not None:
+                self._close_reader()
+        elif self._meas_sub is None:
+            self._open_reader()
+
+    def _open_reader(self) -> None:
+        self._meas_sub = self._poll_node.create_subscription(
+            JointState, self.resolve_topic_name(MEASUREMENT_TOPIC), lambda msg: None, NOW_READER_QOS, raw=True)
+        if self.reader_closes:
+            self._note = "now_source measurement: the measurement reader is open again, \"now\" is its newest stamp"
+
+    def _close_reader(self) -> None:
+        """Destroy the measurement reader: the driver's writer unmatches it, so no sample is delivered here
+        any more (~35 us per sample in the driver's publish, ~20-60 us per delivery in this process)."""
+        sub, self._meas_sub = self._meas_sub, None
+        self._poll_node.destroy_subscription(sub)      # ~0.5 ms
+        self.reader_closes += 1
+        self._note = (f"time base t0 = {self.t0_ns} ns, a wall-clock stamp: \"now\" is the wall clock from here "
+                      "on, the measurement reader is closed")
+
+    def _log_note(self) -> None:
+        """Log what :meth:`_open_reader` / :meth:`_close_reader` did, outside the lock: an rclpy log call
+        costs ~1 ms, the first one of a process 30-130 ms, which inside the lock would hold up the
+        next preview (the first: right after the first sample) by as much."""
+        note, self._note = self._note, ""
+        if note:
+            self.get_logger().info(note)
+
+    def _update_now(self) -> bool:
+        """Move "now" on (caller holds the lock): the wall clock once the reader is closed, else a poll
+        of the measurement reader. True if "now" moved on."""
+        if self._meas_sub is None:
+            if self.t0_ns is None:
+                return False
+            ns = time.time_ns()
+            if self.newest_ns is not None and ns <= self.newest_ns:
+                return False        # the clock stood still or stepped back: "now" stays until it passes
+            self.newest_ns = ns
+            return True
+        return self._poll()
+
     # ------------------------------------------------------------ "now": the newest measurement stamp
     def _wait_first_sample(self) -> None:
         """Thread: block on the measurement reader until the first usable stamp, publish the first preview."""
@@ -327,16 +468,23 @@ class ForceReferenceNode(Node):
             ws = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, self.context.handle)
             while not self._stop_waiting.is_set():
                 ws.clear_entities()
-                ws.add_subscription(self._meas_sub.handle)
+                with self._lock:
+                    sub = self._meas_sub
+                    if sub is None or self.t0_ns is not None:
+                        return
+                    ws.add_subscription(sub.handle)
                 ws.add_guard_condition(self._wake)
                 ws.wait(int(FIRST_SAMPLE_WAIT_S * 1e9))
+                ws.clear_entities()     # the reader may be destroyed below (the wall clock is "now")
                 if self._stop_waiting.is_set():
                     return
                 with self._lock:
                     if self.t0_ns is None:
                         self._poll_and_publish()
-                    if self.t0_ns is not None:
-                        return
+                    done = self.t0_ns is not None
+                if done:
+                    self._log_note()
+                    return
         except Exception as exc:   # noqa: BLE001 - shutdown while waiting; the timer polls instead
             if not self._stop_waiting.is_set():
                 self.get_logger().warning(f"first-sample wait ended ({type(exc).__name__}: {exc}); "
@@ -345,8 +493,10 @@ class ForceReferenceNode(Node):
     def _on_timer(self) -> None:
         with self._lock:
             if self.t0_ns is None and self._waiter.is_alive():
-                return          # the first-sample thread owns the reader until the first sample
+                return          # the first-sample thread waits on the reader until the first sample
             self._poll_and_publish()
+        if self._note:
+            self._log_note()
 
     def _poll(self) -> bool:
         """Take what the measurement reader holds (caller holds the lock); True if "now" moved on.
@@ -354,7 +504,7 @@ class ForceReferenceNode(Node):
         The newest stamp is "now"; before the first one the oldest held (up to 10 samples back)
         becomes the time base t0 and "now", so the first preview covers from the first sample
         this node could see."""
-        if self._poll_node is None:      # destroyed
+        if self._poll_node is None or self._meas_sub is None:      # destroyed, closed
             return False
         sub = self._meas_sub
         first = data = None
@@ -367,6 +517,8 @@ class ForceReferenceNode(Node):
         if self.t0_ns is None:
             if self._use(first, first=True) and first is not data:
                 self._use(data)
+            if self.t0_ns is not None:     # how far the first stamps are from this machine's wall clock
+                self.first_stamp_age_ns = time.time_ns() - self.newest_stamp_ns
             return self.t0_ns is not None
         return self._use(data)
 
@@ -394,7 +546,7 @@ class ForceReferenceNode(Node):
                 self._first_force = float(msg.position[2]) if len(msg.position) > 2 else math.nan
             except Exception:   # noqa: BLE001 - the force only seeds the rate limiter
                 self._first_force = math.nan
-        self.newest_ns = ns
+        self.newest_ns = self.newest_stamp_ns = ns
         return True
 
     def _allowed_advance_ns(self, now_mono: int) -> int:
@@ -410,8 +562,10 @@ class ForceReferenceNode(Node):
         return 2 * elapsed
 
     def _poll_and_publish(self) -> None:
-        """Poll; publish a preview from the newest stamp when it moved past the last preview's start."""
-        self._poll()
+        """Move "now" on; publish a preview from it when it moved past the last preview's start. Then,
+        once the time base is known (the first time: right after the first preview went out), close
+        the measurement reader if the wall clock is to be "now" (:meth:`_apply_now_source`)."""
+        self._update_now()
         newest = self.newest_ns
         if newest is None:
             return
@@ -420,15 +574,22 @@ class ForceReferenceNode(Node):
             ahead = last.end_ns - newest
             if self._ahead_min_ns is None or ahead < self._ahead_min_ns:
                 self._ahead_min_ns = ahead
-            if newest <= last.start_ns:
-                return
-        self._publish(newest, change=False)
+        first = last is None
+        if first or newest > last.start_ns:
+            self._publish(newest, change=False)
+        self._apply_now_source()
+        if (first and self.now_mode == "auto" and self._meas_sub is not None
+                and self.t0_ns >= WALL_CLOCK_MIN_NS and not self._same_clock()):
+            self._note = (f"now_source auto: the first measurement stamp was {self.first_stamp_age_ns / 1e6:.1f} ms "
+                          f"from this machine's wall clock (more than {SAME_CLOCK_TOLERANCE_S * 1e3:g} ms: a driver "
+                          "on another host?), so \"now\" stays the measurement stamps (now_source wall_clock "
+                          "would use this machine's clock anyway)")
 
     def _publish_change(self) -> None:
         """A profile, limit or grid change: published at once, from the newest stamp + 2 samples."""
         if self.t0_ns is None:
             return            # nothing published yet: the first preview uses the new settings
-        self._poll()
+        self._update_now()
         last = self._sent.newest
         start = self.newest_ns + SWITCH_LEAD_SAMPLES * self.period_ns
         if last is not None and last.start_ns > start:
@@ -518,6 +679,10 @@ class ForceReferenceNode(Node):
                       "preview_period_s": f"{self.limits['preview_period_s']:.6g}",
                       "force_limit_N": f"{self.force_limit_N:.6g}", "rate_limit_N_s": f"{self.rate_limit_N_s:.6g}",
                       "clipped_force": self.clipped_force, "rate_limited": self.rate_limited,
+                      "now_source": NOW_FROM_STAMPS if self._meas_sub is not None else NOW_FROM_WALL_CLOCK,
+                      "now_source_param": self.now_mode, "reader_closes": self.reader_closes,
+                      "first_stamp_age_ms": (f"{self.first_stamp_age_ns / 1e6:.3f}"
+                                             if self.first_stamp_age_ns is not None else "none"),
                       **self.rejects.values()}
             new_rejections = self.rejects.new_in_window()
             new_limited = self.clipped_force + self.rate_limited - self._window_limited
@@ -527,7 +692,7 @@ class ForceReferenceNode(Node):
                     return ERROR, self._streak_text(), values
                 return OK, "waiting for the first measurement", values
             values.update(profile_time_s=f"{(self.newest_ns - self.t0_ns) / 1e9:.6f}",
-                          newest_stamp_ns=self.newest_ns,
+                          newest_stamp_ns=self.newest_stamp_ns, now_ns=self.newest_ns,
                           preview_start_ns=last.start_ns if last else "none",
                           preview_ahead_ms=f"{(last.end_ns - self.newest_ns) / 1e6:.3f}" if last else "none",
                           preview_ahead_min_ms=f"{ahead_min / 1e6:.3f}" if ahead_min is not None else "none")
@@ -537,6 +702,9 @@ class ForceReferenceNode(Node):
                 return WARN, f"{new_rejections} measurement stamp(s) rejected in the last period", values
             if new_limited > 0:
                 return WARN, f"{new_limited} reference point(s) clipped or rate-limited in the last period", values
+            if self.now_mode == "wall_clock" and self._meas_sub is not None:
+                return WARN, ("now_source wall_clock, but the stamps are sim time (lockstep), not this machine's "
+                              "wall clock: \"now\" is the measurement stamps"), values
             return OK, "ok", values
 
 

@@ -139,6 +139,7 @@ from lepex_ros.core.scenarios import SCENARIOS, get_scenario
 from lepex_ros.ros import codecs, conversions as conv
 from lepex_ros.core.watchdog import DEFAULT_HOLD_S, DEFAULT_RAMP_S, StallPolicy
 from lepex_ros.ros import scheduling
+from lepex_ros.ros.gc_pauses import freeze_heap, monitor as gc_monitor
 from lepex_ros.ros.node_utils import CLOCK_QOS, COMMAND_QOS, COMMAND_WRITER_QOS, DIAGNOSTICS_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor, spin_until_stopped, take_all
 from lepex_ros.ros.params import declare_schema
 
@@ -1109,6 +1110,9 @@ class HydraulicDriver(LifecycleNode):
             "applied_voltage_V": f"{applied:.6g}",
             "finished": str(self._finished).lower(),
         }
+        gcm = gc_monitor()
+        if gcm is not None:
+            values.update(gcm.values())
         level, message = self._summary(state, watchdog, window_misses)
         if realtime and self._sampling and level == DiagnosticStatus.OK:
             stats_level, stats_msg = judge(self._thresholds, samples, late_window, window_misses, lat_p99)
@@ -1159,6 +1163,7 @@ def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = 
     stop (no lock taken in the handler), the loop ends within one 0.1 s spin, then make_safe,
     the lifecycle shutdown transition, and the nodes are destroyed. Autostart failure exits 1.
     """
+    freeze_heap()                    # ros.gc_pauses: no full collection walks the start-up heap
     executor = make_executor(prefer=executor_kind)
     for n in (*others, driver):
         executor.add_node(n)

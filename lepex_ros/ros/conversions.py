@@ -43,26 +43,10 @@ from ..interfaces import (PREVIEW_MAX_POINTS, Preview, PreviewEncoder, PreviewEr
 NAN = float("nan")
 _BIG = sys.float_info.max
 
-# BadMessage.reason values, in the order diagnostics list them
-LAYOUT = "layout"                  # names, array sizes, a malformed stamp
-NON_FINITE = "non_finite"          # NaN or +-inf where the contract has a value
-OUT_OF_RANGE = "out_of_range"      # finite but beyond the plausibility bounds
-STAMP_PAST = "stamp_past"          # older than the last accepted stamp
-STAMP_FUTURE = "stamp_future"      # too far ahead of the wall clock or of the previous stamp
-OBSERVER_FAULT = "observer_fault"  # the observer's fault flag (all-NaN estimate)
-REASONS = (LAYOUT, NON_FINITE, OUT_OF_RANGE, STAMP_PAST, STAMP_FUTURE, OBSERVER_FAULT)
-
-
-class BadMessage(ValueError):
-    """A message with the wrong layout, a non-finite or implausible value, or a bad stamp.
-
-    The text names the field (and the value and bound); ``reason`` is its category, one of
-    :data:`REASONS`.
-    """
-
-    def __init__(self, message: str, reason: str = LAYOUT):
-        super().__init__(message)
-        self.reason = reason
+# BadMessage and its reasons are ROS-free (core.checks, where the components raise and count them):
+# one class for the nodes' parse functions and the components' stamp gate
+from ..core.checks import (LAYOUT, NON_FINITE, OBSERVER_FAULT, OUT_OF_RANGE, REASONS, STAMP_FUTURE,  # noqa: F401,E402
+                           STAMP_PAST, BadMessage)
 
 
 class InputBounds:

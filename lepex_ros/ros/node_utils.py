@@ -39,12 +39,14 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy_impl
 RCLError = _rclpy_impl.RCLError
 
+from lepex_ros.core import checks as _checks
 from lepex_ros.core.params import ParameterError, PlantParams, Spec, check_spec_value
 from lepex_ros.core.scenarios import SCENARIOS, Scenario, get_scenario
 
 from .conversions import (LAYOUT, REASONS, STAMP_FUTURE, STAMP_PAST, BadMessage, InputBounds,
                           stamp_to_ns)
 from .params import descriptor
+from .gc_pauses import freeze_heap, monitor as gc_monitor
 from .scheduling import declare_scheduling
 
 __all__ = [
@@ -245,6 +247,7 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None) ->
     try:
         node = node_factory()
         declare_scheduling(node)
+        freeze_heap()                    # ros.gc_pauses: no full collection walks the start-up heap
         executor = make_executor()
         executor.add_node(node)
         spin_until_stopped(executor, node, stop)
@@ -357,6 +360,9 @@ class DiagnosticsPublisher:
         sched = getattr(self._node, "scheduling_text", None)     # ros.scheduling: what the process got
         if sched is not None and "scheduling" not in values:
             status.values.append(KeyValue(key="scheduling", value=sched))
+        gcm = gc_monitor()                                        # ros.gc_pauses: collector pauses
+        if gcm is not None and "gc_pause_max_ms" not in values:
+            status.values.extend(KeyValue(key=k, value=v) for k, v in gcm.values().items())
         self._msg.header.stamp = self._node.get_clock().now().to_msg()
         self._msg.status = [status]
         self._pub.publish(self._msg)
@@ -506,120 +512,13 @@ def input_bounds(plant: PlantParams, values: Mapping[str, Any]) -> InputBounds:
         max_cylinder_velocity_m_s=values[p + "max_cylinder_velocity_m_s"])
 
 
-class StampGate:
-    """Judges the stamps of one node's per-sample inputs; a few integer comparisons per message.
-
-    :meth:`check` raises :class:`BadMessage` for
-
-    - a malformed stamp (negative ``sec``, ``nanosec`` >= 1e9): reason ``layout``;
-    - a stamp older than the last *accepted* one (:meth:`accept`; equal is let through: the caller
-      treats it as a repeat of an answered sample): ``stamp_past``;
-    - a stamp more than ``max_lead_ns`` ahead of this host's wall clock (``time.time_ns``):
-      ``stamp_future``. Lockstep stamps k*T are decades behind it, realtime stamps (the driver's
-      wall clock) behind it by the transport latency, so neither mode is refused by it;
-    - a stamp more than ``max_jump_ns`` after the newest stamp that passed this gate:
-      ``stamp_future``, unless it continues the stream of the last stamp rejected for that reason
-      (later than it by at most ``max_jump_ns``). So one corrupted far-future stamp is rejected
-      without locking the stream out (the next good stamp is judged against the good ones), and a
-      genuine jump (a realtime driver paused and resumed) costs one sample: every message of the
-      jumped sample (all topics, re-sends) is rejected, the next sample is followed.
-    """
-
-    __slots__ = ("last_ns", "newest_ns", "jump_ns", "max_jump_ns", "max_lead_ns")
-
-    def __init__(self, max_jump_ns: int, max_lead_ns: int):
-        self.max_jump_ns, self.max_lead_ns = int(max_jump_ns), int(max_lead_ns)
-        self.last_ns: int | None = None     # last accepted (answered)
-        self.newest_ns: int | None = None   # newest that passed the gate
-        self.jump_ns: int | None = None     # the stamp just rejected for jumping ahead
-
-    def reset(self) -> None:
-        self.last_ns = self.newest_ns = self.jump_ns = None
-
-    def check(self, stamp: Time) -> int:
-        """The stamp in ns, or BadMessage (see the class docstring)."""
-        sec, nsec = stamp.sec, stamp.nanosec
-        if sec < 0 or nsec >= 1_000_000_000:
-            raise BadMessage(f"stamp: malformed ({sec} s, {nsec} ns)", LAYOUT)
-        ns = sec * 1_000_000_000 + nsec
-        last = self.last_ns
-        if last is not None and ns < last:
-            raise BadMessage(f"stamp {ns} ns is older than the last accepted {last} ns", STAMP_PAST)
-        newest = self.newest_ns
-        if newest is None or ns > newest:
-            if ns - time.time_ns() > self.max_lead_ns:
-                raise BadMessage(f"stamp {ns} ns is more than {self.max_lead_ns / 1e9:g} s ahead of the wall clock",
-                                 STAMP_FUTURE)
-            if newest is not None and ns - newest > self.max_jump_ns:
-                jumped = self.jump_ns
-                if jumped is None or not 0 < ns - jumped <= self.max_jump_ns:
-                    self.jump_ns = ns
-                    raise BadMessage(f"stamp {ns} ns jumps {(ns - newest) / 1e9:.6g} s past the previous {newest} ns "
-                                     f"(more than {self.max_jump_ns / 1e9:g} s)", STAMP_FUTURE)
-            self.newest_ns = ns
-            self.jump_ns = None
-        return ns
-
-    def accept(self, ns: int) -> None:
-        self.last_ns = ns
+# StampGate, stamp_gate, RejectStats and BadMessage are ROS-free: lepex_ros.core.checks, re-exported
+# here (the nodes import them from this module; ros.conversions raises the same BadMessage).
+RejectStats = _checks.RejectStats
+StampGate = _checks.StampGate
 
 
 def stamp_gate(values: Mapping[str, Any], period_s: float, keep: "StampGate | None" = None) -> StampGate:
     """A :class:`StampGate` from the ``input_check.*`` values of :data:`STAMP_CHECK_SPECS`; with
     ``keep``, the new bounds carry that gate's stamp history (a parameter change is no restart)."""
-    gate = StampGate(round(values["input_check.max_stamp_jump_samples"] * period_s * 1e9),
-                     round(values["input_check.max_clock_lead_s"] * 1e9))
-    if keep is not None:
-        gate.last_ns, gate.newest_ns, gate.jump_ns = keep.last_ns, keep.newest_ns, keep.jump_ns
-    return gate
-
-
-class RejectStats:
-    """Counts of rejected input messages per reason, the consecutive-reject streak and the last reason.
-
-    :meth:`reject` counts one rejected message and returns True once more than ``limit``
-    (``max_consecutive_rejects``) were rejected in a row; :meth:`accepted` ends the streak.
-    """
-
-    __slots__ = ("limit", "total", "by_reason", "streak", "longest_streak", "last", "last_reason", "_window")
-
-    def __init__(self, limit: int):
-        self.limit = int(limit)
-        self.total = 0
-        self.by_reason = dict.fromkeys(REASONS, 0)
-        self.streak = self.longest_streak = 0
-        self.last = self.last_reason = ""
-        self._window = 0
-
-    def reject(self, exc: BadMessage) -> bool:
-        self.total += 1
-        self.by_reason[exc.reason] = self.by_reason.get(exc.reason, 0) + 1
-        self.streak += 1
-        if self.streak > self.longest_streak:
-            self.longest_streak = self.streak
-        self.last, self.last_reason = str(exc), exc.reason
-        return self.streak > self.limit
-
-    def accepted(self) -> None:
-        self.streak = 0
-
-    @property
-    def persistent(self) -> bool:
-        """More than ``limit`` consecutive rejects, not yet ended by a valid input."""
-        return self.streak > self.limit
-
-    def new_in_window(self) -> int:
-        """Rejects since the previous call (one diagnostics period)."""
-        n, self._window = self.total - self._window, self.total
-        return n
-
-    def values(self) -> dict[str, Any]:
-        return {
-            "rejected": self.total,
-            **{f"rejected_{r}": n for r, n in self.by_reason.items()},
-            "last_rejection": self.last,
-            "last_rejection_reason": self.last_reason,
-            "consecutive_rejects": self.streak,
-            "longest_reject_streak": self.longest_streak,
-            "max_consecutive_rejects": self.limit,
-        }
+    return _checks.stamp_gate(values, period_s, keep, cls=StampGate)

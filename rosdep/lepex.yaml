@@ -1,0 +1,15 @@
+# rosdep keys lepex_ros needs that ros/rosdistro's rosdep/python.yaml does not have (checked against
+# rosdistro 8468e88, 2026-08-22: it has python3-rosbags-pip and mcap-ros2-support, but no key for
+# the core `mcap` package the bag recorder writes with). Add this file as a source once:
+#   echo "yaml file://$PWD/rosdep/lepex.yaml" | sudo tee /etc/ros/rosdep/sources.list.d/50-lepex.list
+#   rosdep update
+python3-mcap-pip:
+  debian:
+    pip:
+      packages: [mcap]
+  ubuntu:
+    pip:
+      packages: [mcap]
+  osx:
+    pip:
+      packages: [mcap]
