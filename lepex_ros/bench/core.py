@@ -1,9 +1,9 @@
 """The core of ``lepex bench``: observer + controller compute per tick, no ROS.
 
-:func:`bench_core` runs the offline closed loop of ``lepex sim`` (``SimDriver`` -> ``Estimator.update``
--> reference -> ``ForceLoop.compute`` -> ``SimDriver.advance``) and times the two calls the
-observer and controller nodes make per sample with ``perf_counter_ns``: p50 / p99 / max per tick
-and as a fraction of the sample period (the 1 ms budget). ``compute_fraction_of_budget`` is the
+:func:`bench_core` runs the offline closed loop of ``lepex sim`` (``core.closed_loop.ClosedLoop``:
+``SimDriver`` -> ``Estimator.update`` -> reference -> ``ForceLoop.compute`` -> ``SimDriver.advance``)
+and times the two calls the observer and controller nodes make per sample with ``perf_counter_ns``:
+p50 / p99 / max per tick and as a fraction of the sample period (the 1 ms budget). ``compute_fraction_of_budget`` is the
 median over the period, the definition ``lepex sim`` uses for its key of that name; the reference
 (its own node in the stack) is timed apart and not included.
 
@@ -20,7 +20,8 @@ from operator import mul
 
 import numpy as np
 
-from ..core.loop import Estimator, ForceLoop, SimDriver
+from ..core.closed_loop import ClosedLoop
+from ..core.loop import Estimator, ForceLoop
 from ..core.metrics import latency_stats_ms
 
 __all__ = ["bench_core", "numpy_vs_floats"]
@@ -36,28 +37,14 @@ def bench_core(cfg, scenario, controller: str = "adaptive", duration_s: float = 
     """Per-tick compute of ``Estimator.update`` + ``ForceLoop.compute`` over a simulated run."""
     T = cfg.loop.sample_period_s
     n = int(round(duration_s / T)) + 1
-    ref = reference or scenario.reference
-    model = scenario.model_params(cfg.plant)
-    driver = SimDriver(cfg, scenario)
-    estimator = Estimator(model, cfg, scenario.initial_force_N)
-    loop = ForceLoop(controller, model, cfg)
+    cl = ClosedLoop(cfg, scenario, controller, reference, clock=time.perf_counter_ns)
     obs_ns = np.empty(n, dtype=np.int64)
     ctl_ns = np.empty(n, dtype=np.int64)
     ref_ns = np.empty(n, dtype=np.int64)
-    clock = time.perf_counter_ns
     wall0 = time.perf_counter()
-    for k in range(n):
-        m = driver.sample()
-        t0 = clock()
-        e = estimator.update(m)
-        t1 = clock()
-        r = ref.sample(m.time_s)
-        t2 = clock()
-        u = loop.compute(m, e, r)
-        t3 = clock()
+    for k, tick in enumerate(cl.run(n)):
+        t0, t1, t2, t3 = tick.stamps          # around Estimator.update, reference.sample, ForceLoop.compute
         obs_ns[k], ref_ns[k], ctl_ns[k] = t1 - t0, t2 - t1, t3 - t2
-        if k < n - 1:
-            driver.advance(u)
     wall = time.perf_counter() - wall0
     total = obs_ns + ctl_ns
     budget_ns = T * 1e9

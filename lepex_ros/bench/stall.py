@@ -2,8 +2,8 @@
 
 ``python -m lepex_ros.bench.stall [--config FILE] [--scenario paper] [--at 1.6667] [--json PATH]``
 
-The offline loop of ``lepex sim`` (``core.loop`` pieces, no ROS), in which the commands of
-``n`` consecutive samples starting at ``at_s`` do not reach the driver; the driver applies its
+The offline loop of ``lepex sim`` (``core.closed_loop.ClosedLoop``, no ROS), in which the commands
+of ``n`` consecutive samples starting at ``at_s`` do not reach the driver; the driver applies its
 reaction (``core.watchdog.StallPolicy``, or 0 V after a timeout as before issue 11) and the
 controller's later commands arrive again. Reported: max |F_L - r| from the stall to 0.3 s after
 it. ``at_s`` 1.6667 s is a zero crossing of the paper's 200 sin(3 pi t) N (r' largest): the worst
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.loop import Estimator, ForceLoop, SimDriver
+from ..core.closed_loop import ClosedLoop
 from ..core.params import Config, load_config
 from ..core.scenarios import get_scenario
 from ..core.watchdog import StallPolicy
@@ -35,25 +35,22 @@ def stall_error_N(cfg: Config, scenario: str, at_s: float, n_stall: int, policy:
     T = cfg.loop.sample_period_s
     k0 = int(round(at_s / T))
     n = k0 + n_stall + int(round(after_s / T)) + 1
-    drv = SimDriver(cfg, sc)
-    model = sc.model_params(cfg.plant)
-    est, loop = Estimator(model, cfg, sc.initial_force_N), ForceLoop("adaptive", model, cfg)
-    held = drv.u_now_V
+    cl = ClosedLoop(cfg, sc, "adaptive")
+    held = cl.driver.u_now_V
     err, applied = np.zeros(n), np.zeros(n)
     if policy is not None:
         policy.reset()
     for k in range(n):
-        m = drv.sample()
-        r = sc.reference.sample(m.time_s)
-        u = loop.compute(m, est.update(m), r)
-        err[k] = m.true_force_N - r[0]
+        tick = cl.step()
+        err[k] = tick.measurement.true_force_N - tick.reference[0]
+        u = tick.command_V
         if k0 <= k < k0 + n_stall:                       # the command answering sample k is missing
             age_ns = (k - k0 + 1) * int(round(T * 1e9))   # since the last fresh command
             u = held if policy is None else policy.voltage(age_ns, held)
         elif policy is not None:
             policy.fresh()
         applied[k] = held = u
-        drv.advance(u)
+        cl.advance(u)                                    # what reaches the driver, not what was computed
     return float(np.max(np.abs(err[k0:]))), applied
 
 

@@ -198,21 +198,22 @@ class InProcessLoop:
     What the three nodes compute over topics, without the two topic hops per sample: the driver
     answers sample k itself (the command is ready ~25 us after the sample instead of several ms
     later on a loaded 2-core machine), and publishes the estimate, reference and command for the
-    recorder. The reference is sampled at the measurement's ``time_s`` (k T), as in ``lepex sim``.
+    recorder. The reference is sampled at the measurement's ``time_s`` (k T), as in ``lepex sim``:
+    :meth:`step` is :meth:`core.closed_loop.ClosedLoop.answer`, the driver sampling and advancing itself.
     """
 
     def __init__(self, kind: str, model: PlantParams, cfg: Config, reference, initial_force_N: float = 0.0):
-        self.estimator = Estimator(model, cfg, initial_force_N)
-        self.loop = ForceLoop(kind, model, cfg)
-        self.reference = reference
+        from .closed_loop import ClosedLoop   # here, not at the top: closed_loop is built on this module
+
+        self.closed = ClosedLoop.without_driver(cfg, model, kind, reference, initial_force_N)
+        self.estimator, self.loop, self.reference = self.closed.estimator, self.closed.loop, reference
         self.ref = (0.0, 0.0, 0.0)
 
     def reset(self) -> None:
-        self.estimator.reset()
-        self.loop.reset()
+        self.closed.reset()
 
     def step(self, m: Measurement) -> float:
         """The voltage answering ``m`` (for [t_k+1, t_k+2)); ``self.estimator.est`` and ``self.ref`` hold the rest."""
-        e = self.estimator.update(m)
-        self.ref = self.reference.sample(m.time_s)
-        return self.loop.compute(m, e, self.ref)
+        tick = self.closed.answer(m)
+        self.ref = tick.reference
+        return tick.command_V

@@ -2,7 +2,8 @@
 
 Per sample: the driver samples the plant at t_k, the estimator advances to t_k, the controller
 computes the voltage for [t_k+1, t_k+2), the driver integrates [t_k, t_k+1) with the voltage
-committed one sample earlier (zero-order hold, one-sample computation delay).
+committed one sample earlier (zero-order hold, one-sample computation delay). That order is
+:class:`~lepex_ros.core.closed_loop.ClosedLoop`'s; this module records its trace and metrics.
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .loop import Estimator, ForceLoop, SimDriver
+from .closed_loop import ClosedLoop
 from .metrics import observer_metrics, tracking_metrics
 from .params import Config
 from .references import Reference
@@ -38,32 +39,20 @@ def run_closed_loop(cfg: Config, scenario: Scenario, controller: str = "adaptive
     T = cfg.loop.sample_period_s
     duration = scenario.duration_s if duration_s is None else duration_s
     n = int(round(duration / T)) + 1
-    ref = reference or scenario.reference
     truth = cfg.plant
-    model = scenario.model_params(truth)
-    driver = driver if driver is not None else SimDriver(cfg, scenario)
-    driver.enable()
-    estimator = Estimator(model, cfg, scenario.initial_force_N)
-    loop = ForceLoop(controller, model, cfg)
-    ctrl = loop.ctrl
+    clock = time.perf_counter
+    cl = ClosedLoop(cfg, scenario, controller, reference, driver, clock=clock)
+    cl.driver.enable()
+    estimator, ctrl = cl.estimator, cl.loop.ctrl
 
     tr = {k: np.zeros(n) for k in TRACE_FIELDS}
     cols = [tr[k] for k in TRACE_FIELDS]
-    clock = time.perf_counter
     wall0 = clock()
-    for k in range(n):
-        m = driver.sample()
-        c0 = clock()
-        e = estimator.update(m)
-        r = ref.sample(m.time_s)
-        u_cmd = loop.compute(m, e, r)
-        c1 = clock()
+    for k, (m, e, r, u_cmd, stamps) in enumerate(cl.run(n)):
         row = (m.time_s, r[0], m.true_force_N, m.force_N, e.force_N, m.true_spool_A, e.spool_A, m.valve_command_V,
-               u_cmd, m.joint_angle_rad, m.cylinder_velocity_m_s, c1 - c0)
+               u_cmd, m.joint_angle_rad, m.cylinder_velocity_m_s, stamps[3] - stamps[0])
         for col, val in zip(cols, row):
             col[k] = val
-        if k < n - 1:
-            driver.advance(u_cmd)
     wall = clock() - wall0
 
     # a run shorter than the evaluation start is evaluated whole (the metrics say so in eval_start_s)

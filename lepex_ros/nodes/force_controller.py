@@ -11,6 +11,14 @@ At most :data:`PENDING_SAMPLES` incomplete samples are kept; the oldest is dropp
 lockstep re-send) is answered again with the same command; an estimate with it is ignored
 (``repeated_stamps``).
 
+This node is the ROS adapter around :class:`~lepex_ros.core.components.controller.ControllerComponent`,
+which holds all of the policy below and can be stepped by hand (test_controller_component.py): the
+node declares the parameters (every accepted change calls the component's ``configure``, whose
+``ValueError`` refuses it), decodes and parses the three raw subscriptions (``ros.codecs``,
+``ros.conversions.parse_*`` with the plausibility bounds), hands the component the parsed input or
+the ``BadMessage``, publishes the commands it returns, serves ``~/reset`` with its ``reset`` and
+publishes its ``status()`` (plus the ``compute_*`` times measured here) on /diagnostics.
+
 The reference: a preview, off the per-sample path
 -------------------------------------------------
 /lepex/reference carries, ~50 times a second, a preview of the next ~100 ms of the reference
@@ -97,116 +105,101 @@ if ``keep_weights_on_reset`` (default false) and they are finite and within the 
 """
 from __future__ import annotations
 
-import math
 import time
 
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from lepex_ros.core.loop import Estimate, ForceLoop, Measurement
-from lepex_ros.core.scenarios import Scenario
-from lepex_ros.interfaces import WALL_CLOCK_MIN_NS, PreviewRing
+from lepex_ros.core.components.controller import (CONTROLLER_KINDS, PENDING_SAMPLES, PREVIEW_RING,  # noqa: F401
+                                                  RUNOUT_MODES, ControllerComponent, check_controller_kind,
+                                                  check_runout_mode)
+from lepex_ros.core.params import ParameterError, check_spec_value, config_from_flat, validate_value
+from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES
 from lepex_ros.ros.codecs import JointStateCodec, encode_command
-from lepex_ros.ros.conversions import (OBSERVER_FAULT, STAMP_FUTURE, BadMessage, parse_estimate, parse_measurement,
-                                       parse_preview)
-from lepex_ros.ros.node_utils import (COMMAND_TOPIC, COMMAND_WRITER_QOS, ERROR, ESTIMATE_TOPIC, INPUT_CHECK_SPECS,
-                                      KEEP_WEIGHTS_SPEC, LOOP_QOS, MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, OK,
-                                      REFERENCE_TOPIC, WARN, DiagnosticsPublisher, RejectStats, TimingStats,
+from lepex_ros.ros.conversions import BadMessage, parse_estimate, parse_measurement, parse_preview
+from lepex_ros.ros.node_utils import (COMMAND_TOPIC, COMMAND_WRITER_QOS, ESTIMATE_TOPIC, INPUT_CHECK_SPECS,
+                                      KEEP_WEIGHTS_SPEC, LOOP_QOS, MAX_REJECTS_SPEC, MEASUREMENT_TOPIC,
+                                      REFERENCE_TOPIC, DiagnosticsPublisher, TimingStats,
                                       declare_checked_parameter, declare_node_parameters, declare_scenario,
-                                      input_bounds, node_spec, run_node, stamp_gate)
+                                      input_bounds, node_spec, run_node)
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "force_controller"
-CONTROLLER_KINDS = ("adaptive", "pid", "literal")   # lepex_ros.core.controllers.make_controller
-PENDING_SAMPLES = 8
-PREVIEW_RING = 4                 # reference previews kept (~80 ms of them at 50 Hz)
-RUNOUT_MODES = ("auto", "hold", "wait")
 
 DIVERGENCE_SPECS = (
     node_spec("divergence.max_weight_norm", 1000.0, "", 0.0, 1e12,
               "controller fault when the NN weight norm exceeds this", lo_open=True),
 )
 SAFETY_SPECS = (MAX_REJECTS_SPEC, KEEP_WEIGHTS_SPEC) + INPUT_CHECK_SPECS + DIVERGENCE_SPECS
-
-_MEAS, _EST = 1, 2
-_ALL = _MEAS | _EST
-_COVERED, _BEFORE, _BEYOND = PreviewRing.COVERED, PreviewRing.BEFORE, PreviewRing.BEYOND
+_SAFETY_BY_KEY = {spec.key: spec for spec in SAFETY_SPECS}
+_OK = SetParametersResult(successful=True)
 
 
-def _controller_kind(value: str) -> str:
-    if value not in CONTROLLER_KINDS:
-        raise ValueError(f"unknown controller kind {value!r}; allowed: {', '.join(CONTROLLER_KINDS)}")
-    return value
-
-
-def _runout_mode(value: str) -> str:
-    if value not in RUNOUT_MODES:
-        raise ValueError(f"unknown preview_runout {value!r}; allowed: {', '.join(RUNOUT_MODES)}")
-    return value
-
-
-class _Slot:
-    """The inputs of one sample, filled in place as they arrive."""
-
-    __slots__ = ("ns", "have", "meas", "est", "waiting")
-
-    def __init__(self):
-        self.ns, self.have, self.waiting = 0, 0, False
-        self.meas, self.est = Measurement(), Estimate()
+def _forwarded(name: str) -> property:
+    return property(lambda self: getattr(self.component, name), doc=f"``component.{name}``")
 
 
 class ForceControllerNode(Node):
+    # what tests and tools read of the node: the component's state
+    loop = _forwarded("loop")
+    scenario = _forwarded("scenario")
+    kind = _forwarded("kind")
+    runout_mode = _forwarded("runout_mode")
+    gate = _forwarded("gate")
+    rejects = _forwarded("rejects")
+    rejected = _forwarded("rejected")
+    fault = _forwarded("fault")
+    faults = _forwarded("faults")
+    resets = _forwarded("resets")
+    restarts = _forwarded("restarts")
+    rebuilds = _forwarded("rebuilds")
+    commands = _forwarded("commands")
+    safe_commands = _forwarded("safe_commands")
+    last_u_V = _forwarded("last_u_V")
+    repeated = _forwarded("repeated")
+    incomplete = _forwarded("incomplete")
+    previews_received = _forwarded("previews_received")
+    preview_runouts = _forwarded("preview_runouts")
+    runout_episodes = _forwarded("runout_episodes")
+    waited_for_preview = _forwarded("waited_for_preview")
+    last_ns = _forwarded("last_ns")
+
     def __init__(self, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
+        self.component = ControllerComponent(log=self._log)
+        self._live = False
+        # registered before every other parameter callback, so rclpy calls it last: once each declared
+        # check agreed, the component is configured with the candidate values or refuses them
+        self.add_on_set_parameters_callback(self._configure_on_set)
         self.params = declare_schema(self)
-        self.scenario = declare_scenario(self, self._set_scenario)
-        self.kind = declare_checked_parameter(
+        scenario = declare_scenario(self)
+        kind = declare_checked_parameter(
             self, "controller_kind", "adaptive",
             "control law: adaptive (eq. 14, 18, 20 sampled), pid (PID + feedforward), literal; a change "
-            "rebuilds the controller", _controller_kind, self._set_kind,
-            allowed="one of " + ", ".join(CONTROLLER_KINDS))
-        self.runout_mode = declare_checked_parameter(
+            "rebuilds the controller", check_controller_kind, allowed="one of " + ", ".join(CONTROLLER_KINDS))
+        runout = declare_checked_parameter(
             self, "preview_runout", "wait",
             "a sample beyond the end of the newest reference preview: wait (keep it pending: the driver holds, then "
             "ramps to 0 V), hold (answer 0 V until a covering preview arrives), auto (hold for wall-clock stamps, "
             "wait for lockstep sim time)",
-            _runout_mode, self._set_runout, allowed="one of " + ", ".join(RUNOUT_MODES))
-        self.safety = declare_node_parameters(self, SAFETY_SPECS, self._set_safety)
-        self.params.on_change.append(lambda cfg, changes: self._build())
-        self.rejects = RejectStats(self.safety["max_consecutive_rejects"])
-        self.fault = ""                # latched divergence fault ('' = none)
-        self.faults = 0
-        self.resets = 0
-        self.safe_commands = 0         # 0 V published for rejected inputs or while faulted
-        self.restarts = 0              # law restarts after a safe hold
-        self._held_safe = False        # the last answer was the safe 0 V: restart the law's states first
-        self.rebuilds = -1
-        self._build()
-
-        self._free = [_Slot() for _ in range(PENDING_SAMPLES)]
-        self._pending: dict[int, _Slot] = {}
-        self.last_u_V = 0.0
-        self.commands = 0
-        self.rejected = {"measurement": 0, "estimate": 0, "reference": 0}
-        self.repeated = 0
-        self.incomplete = 0
+            check_runout_mode, allowed="one of " + ", ".join(RUNOUT_MODES))
+        self.safety = declare_node_parameters(self, SAFETY_SPECS)
+        cfg = self.params.config
+        try:
+            self.component.configure(cfg, scenario, kind, self.safety, runout)
+        except ValueError as exc:
+            raise ParameterError(f"{self.get_fully_qualified_name()} (start-up parameters)", "controller_kind", kind,
+                                 "a control law the configured values can build", str(exc)) from None
+        self.bounds = input_bounds(cfg.plant, self.safety)
         self.timing = TimingStats()
-        self._window = (0, 0, 0, 0)
-
-        self._previews = PreviewRing(size=PREVIEW_RING)
-        self.previews_received = 0
-        self.preview_runouts = 0       # samples answered 0 V because the newest preview had ended
-        self.runout_episodes = 0
-        self.waited_for_preview = 0    # samples that had to wait for a preview
-        self._runout = ""              # while the preview has run out: what the diagnostics say
-        self._ahead_min_ns: int | None = None
 
         # the 1 kHz topics as raw CDR (ros.codecs): ~45 us per message on the EventsExecutor instead of ~100 us
-        self._codecs = {"measurement": JointStateCodec(MEASUREMENT_NAMES, "measurement"),
-                        "estimate": JointStateCodec(ESTIMATE_NAMES, "estimate")}
+        self._meas_codec = JointStateCodec(MEASUREMENT_NAMES, "measurement")
+        self._est_codec = JointStateCodec(ESTIMATE_NAMES, "estimate")
         self._cmd_codec = JointStateCodec(COMMAND_NAMES, "valve command")
         self._cmd = encode_command(0.0, 0, self._cmd_codec)    # the last published (a lockstep re-send gets it again)
         self._pub = self.create_publisher(JointState, COMMAND_TOPIC, COMMAND_WRITER_QOS)
@@ -217,316 +210,121 @@ class ForceControllerNode(Node):
         ]
         self._reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
         self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
+        self._live = True
 
     @property
-    def last_ns(self) -> int | None:
-        """Stamp of the last answered sample."""
-        return self.gate.last_ns
+    def _answer(self):
+        """The component's answer step (test_reference_preview wraps it to record the stamp answered)."""
+        return self.component._answer
+
+    @_answer.setter
+    def _answer(self, fn) -> None:
+        self.component._answer = fn
+
+    def _log(self, level: str, text: str) -> None:
+        if level == "error":
+            self.get_logger().error(text)
+        else:
+            self.get_logger().info(text)
 
     # ------------------------------------------------------------ parameters
-    def _set_scenario(self, scenario: Scenario) -> None:
-        self.scenario = scenario
-        self._build()
-
-    def _set_kind(self, kind: str) -> None:
-        self.kind = kind
-        self._build()
-
-    def _set_runout(self, mode: str) -> None:
-        self.runout_mode = mode
-        if self._pending and not self.fault:     # samples waiting past the preview's end: judged again
-            self._retry_pending()
-
-    def _set_safety(self, changes) -> None:
-        self.safety.update(changes)
-        self.rejects.limit = self.safety["max_consecutive_rejects"]
-        self._apply_safety()
-
-    def _apply_safety(self) -> None:
-        cfg, s = self.params.config, self.safety
-        self.bounds = input_bounds(cfg.plant, s)
-        self.gate = stamp_gate(s, cfg.loop.sample_period_s, keep=getattr(self, "gate", None))
-        self.max_weight_norm = s["divergence.max_weight_norm"]
-
-    def _build(self) -> None:
-        cfg = self.params.config
-        self.period_s = cfg.loop.sample_period_s
-        self.period_ns = round(self.period_s * 1e9)
-        self._apply_safety()
-        self.loop = ForceLoop(self.kind, self.scenario.model_params(cfg.plant), cfg)
-        self._held_safe = False
-        self.rebuilds += 1
-
-    # ------------------------------------------------------------ matching by stamp
-    def _slot(self, ns: int) -> _Slot:
-        slot = self._pending.get(ns)
-        if slot is None:
-            if not self._free:
-                self._free.append(self._pending.pop(min(self._pending)))
-                self.incomplete += 1
-            slot = self._free.pop()
-            slot.ns, slot.have, slot.waiting = ns, 0, False
-            self._pending[ns] = slot
-        return slot
-
-    def _release_up_to(self, ns: int) -> None:
-        """Release the slot of ``ns`` and every older pending one (those count as incomplete)."""
-        pending = self._pending
-        if len(pending) > 1:
-            for old in [k for k in pending if k < ns]:
-                self._free.append(pending.pop(old))
-                self.incomplete += 1
-        slot = pending.pop(ns, None)
-        if slot is not None:
-            self._free.append(slot)
-
-    def _stamp(self, data: bytes, topic: str):
-        """``(decoded message, stamp)`` of a new sample's raw message, or None (rejected, or a repeat of
-        the last answered). The message is the codec's view: valid until the next decode of this topic."""
+    def _configure_on_set(self, params) -> SetParametersResult:
+        """The last on-set check: configure the component with the candidate values (refused on its ValueError)."""
+        if not self._live:                         # declarations during __init__: configured at its end
+            return _OK
+        changed = {p.name: p.value for p in params}
+        schema = [p for p in params if p.name in self.params.keys]
+        safety = [k for k in changed if k in _SAFETY_BY_KEY]
+        rebuild = bool(schema) or "scenario" in changed or "controller_kind" in changed
+        if not (rebuild or safety or "preview_runout" in changed):
+            return _OK
+        comp = self.component
+        source = f"{self.get_fully_qualified_name()} (set_parameters)"
         try:
-            msg = self._codecs[topic].decode(data)
-            ns = self.gate.check(msg.header.stamp)
-        except BadMessage as exc:
-            self._count(topic, exc)    # no usable stamp: nothing to answer
-            return None
-        if ns == self.gate.last_ns:
-            self.repeated += 1
-            if topic == "measurement":   # a lockstep re-send: answer it again
-                self._pub.publish(self._cmd)
-            return None
-        return msg, ns
-
-    def _count(self, topic: str, exc: BadMessage) -> bool:
-        self.rejected[topic] += 1
-        persistent = self.rejects.reject(exc)
-        if persistent and self.rejects.streak == self.rejects.limit + 1:
-            self.get_logger().error(f"{self.rejects.streak} input messages rejected in a row (last: {exc}); "
-                                    "valve command 0 V until valid inputs resume")
-        return persistent
-
-    def _reject(self, slot: _Slot, topic: str, exc: BadMessage) -> None:
-        if self._count(topic, exc) or exc.reason == OBSERVER_FAULT:
-            self._answer_safe(slot.ns)
-        elif not slot.have:  # nothing else arrived for this stamp: give the slot back
-            self._free.append(self._pending.pop(slot.ns))
-
-    def _answer_safe(self, ns: int) -> None:
-        """Answer sample ``ns`` with the safe 0 V."""
-        self._cmd = encode_command(0.0, ns, self._cmd_codec)
-        self._pub.publish(self._cmd)
-        self.gate.accept(ns)
-        self.last_u_V = 0.0
-        self.safe_commands += 1
-        self._held_safe = True
-        self._release_up_to(ns)
-
-    def _arrived(self, slot: _Slot, part: int) -> None:
-        slot.have |= part
-        if slot.have == _ALL:
-            self._answer(slot)
-
-    def _hold_on_runout(self, ns: int) -> bool:
-        mode = self.runout_mode
-        return mode == "hold" or (mode == "auto" and ns >= WALL_CLOCK_MIN_NS)
-
-    def _answer(self, slot: _Slot) -> None:
-        """Answer a complete sample, with the reference of the newest preview covering it (or wait, or hold)."""
-        t0 = time.perf_counter()
-        status, ref = self._previews.sample(slot.ns)
-        if status != _COVERED:
-            if status == _BEYOND and self._hold_on_runout(slot.ns):
-                self._ran_out(slot.ns)
-            elif not slot.waiting:
-                slot.waiting = True
-                self.waited_for_preview += 1
-            return
-        loop = self.loop
-        if self._held_safe:   # the valve was held at 0 V: restart the law's states from this sample
-            loop.ctrl.reset(keep_weights=True)
-            self._held_safe = False
-            self.restarts += 1
-        u = loop.compute(slot.meas, slot.est, ref)
-        fault = loop.ctrl.divergence(self.max_weight_norm)
-        if fault:
-            u = 0.0
-            self._latch(fault, slot.ns)
-        ns = slot.ns
-        self._cmd = encode_command(u, ns, self._cmd_codec)
-        self._pub.publish(self._cmd)
-        self.timing.add(time.perf_counter() - t0)
-        self.last_u_V = u
-        self.commands += 1
-        self.rejects.accepted()
-        self.gate.accept(ns)
-        self._release_up_to(ns)
-        if self._runout:
-            self._runout = ""
-            self.get_logger().info(f"reference preview resumed at stamp {ns} ns: commanding again")
-        ahead = self._previews.newest.end_ns - ns
-        if self._ahead_min_ns is None or ahead < self._ahead_min_ns:
-            self._ahead_min_ns = ahead
-
-    def _ran_out(self, ns: int) -> None:
-        """The newest preview ends before sample ``ns``: the safe 0 V for it (latch-free)."""
-        p = self._previews.newest
-        age_ms = (time.monotonic_ns() - p.received_ns) / 1e6
-        text = (f"reference preview ran out: sample {ns} ns is {(ns - p.end_ns) / 1e6:.3f} ms past the end of "
-                f"the newest preview (start {p.start_ns} ns, {p.n} points, received {age_ms:.1f} ms ago)")
-        if not self._runout:
-            self.runout_episodes += 1
-            self.get_logger().error(f"{text}; valve command 0 V until a covering preview arrives "
-                                    "(force_reference stopped?)")
-        self._runout = text
-        self.preview_runouts += 1
-        self._answer_safe(ns)
-
-    def _retry_pending(self) -> None:
-        """A new preview (or mode): answer the complete samples that were waiting, oldest first."""
-        for ns in sorted(self._pending):
-            slot = self._pending.get(ns)
-            if slot is not None and slot.have == _ALL:
-                self._answer(slot)
-
-    def _latch(self, fault: str, ns: int) -> None:
-        self.fault = fault
-        self.faults += 1
-        self._held_safe = True
-        self.get_logger().error(f"controller diverged at stamp {ns} ns: {fault}; valve command 0 V until ~/reset")
+            cfg = self.params.config
+            if schema:
+                values = {p.name: validate_value(p.name, p.value, source) for p in schema}
+                cfg = config_from_flat({**cfg.flat(), **values}, source=source, fill_defaults=False)
+            values = dict(self.safety)
+            for k in safety:
+                values[k] = check_spec_value(_SAFETY_BY_KEY[k], changed[k], source)
+            bounds = input_bounds(cfg.plant, values)
+            scenario = get_scenario(changed["scenario"]) if "scenario" in changed else comp.scenario
+            commands = comp.configure(cfg, scenario, changed.get("controller_kind", comp.kind), values,
+                                      changed.get("preview_runout", comp.runout_mode), rebuild=rebuild)
+        except (ValueError, TypeError) as exc:     # ParameterError is a ValueError
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.safety, self.bounds = values, bounds
+        self._publish(commands)
+        return _OK
 
     # ------------------------------------------------------------ callbacks
+    def _publish(self, commands) -> None:
+        for c in commands:
+            if not c.resend:           # a re-send publishes the last message again
+                self._cmd = encode_command(c.volts, c.stamp_ns, self._cmd_codec)
+            self._pub.publish(self._cmd)
+
     def _on_measurement(self, data: bytes) -> None:
-        got = self._stamp(data, "measurement")
-        if got is None:
-            return
-        msg, ns = got
-        if self.fault:
-            self._answer_safe(ns)
-            return
-        slot = self._slot(ns)
-        time_s = ns / 1e9
+        comp = self.component
         try:
-            parse_measurement(msg, round(time_s / self.period_s), time_s, slot.meas, self.bounds)
+            msg = self._meas_codec.decode(data)
         except BadMessage as exc:
-            self._reject(slot, "measurement", exc)
+            self._publish(comp.on_measurement(None, exc))   # no usable stamp: counted, nothing to answer
             return
-        self._arrived(slot, _MEAS)
+        try:   # sample index and time: the component sets them from the stamp it accepts
+            m = parse_measurement(msg, 0, 0.0, comp.measurement_in, self.bounds)
+        except BadMessage as exc:
+            m = exc
+        n = comp.commands
+        commands = comp.on_measurement(msg.header.stamp, m)
+        if commands:
+            self._publish(commands)
+            if comp.commands != n:         # a sample computed: its time, publishing included
+                self.timing.add(time.perf_counter() - comp.answer_started)
 
     def _on_estimate(self, data: bytes) -> None:
-        got = self._stamp(data, "estimate")
-        if got is None or self.fault:
-            return
-        msg, ns = got
-        slot = self._slot(ns)
+        comp = self.component
         try:
-            parse_estimate(msg, slot.est, self.bounds)
+            msg = self._est_codec.decode(data)
         except BadMessage as exc:
-            self._reject(slot, "estimate", exc)
+            self._publish(comp.on_estimate(None, exc))
             return
-        self._arrived(slot, _EST)
+        try:
+            e = parse_estimate(msg, comp.estimate_in, self.bounds)
+        except BadMessage as exc:
+            e = exc
+        n = comp.commands
+        commands = comp.on_estimate(msg.header.stamp, e)
+        if commands:
+            self._publish(commands)
+            if comp.commands != n:
+                self.timing.add(time.perf_counter() - comp.answer_started)
 
     def _on_reference(self, data: bytes) -> None:
-        """A reference preview (raw CDR): checked into the spare preview, committed if valid."""
-        ring = self._previews
-        p = ring.spare()
+        """A reference preview (raw CDR): parsed into the component's spare preview, committed there if valid."""
+        comp = self.component
+        p = comp.preview_buffer()
         try:
-            parse_preview(data, p, self.period_ns, self.bounds)
-            lead = p.start_ns - time.time_ns()
-            if lead > self.gate.max_lead_ns:
-                raise BadMessage(f"reference preview: stamp {p.start_ns} ns is more than "
-                                 f"{self.gate.max_lead_ns / 1e9:g} s ahead of the wall clock", STAMP_FUTURE)
+            parse_preview(data, p, comp.period_ns, self.bounds)
         except BadMessage as exc:
-            self._count("reference", exc)
-            return
-        p.received_ns = time.monotonic_ns()
-        ring.commit()
-        self.previews_received += 1
-        if self._pending and not self.fault:
-            self._retry_pending()
+            p = exc
+        n = comp.commands
+        commands = comp.on_preview(p)
+        if commands:
+            self._publish(commands)
+            if comp.commands != n:
+                self.timing.add(time.perf_counter() - comp.answer_started)
 
-    # ------------------------------------------------------------ ~/reset
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        was = self.fault
-        nn = getattr(self.loop.ctrl, "nn", None)
-        W = nn.W.copy() if nn is not None else None
-        cfg = self.params.config
-        self.loop = ForceLoop(self.kind, self.scenario.model_params(cfg.plant), cfg)
-        weights = "no NN weights" if W is None else "seeded initial weights"
-        if W is not None and self.safety["keep_weights_on_reset"]:
-            norm = math.sqrt(float(W @ W))
-            if norm <= self.max_weight_norm:
-                self.loop.ctrl.nn.W[:] = W
-                weights = f"weights kept (norm {norm:.6g})"
-            else:
-                weights = (f"seeded initial weights (the current ones, norm {norm:.6g}, are beyond "
-                           "divergence.max_weight_norm)")
-        self.fault = ""
-        self._held_safe = False
-        self._runout = ""
-        self.rejects.accepted()
-        self.gate.reset()
-        for ns in list(self._pending):
-            self._free.append(self._pending.pop(ns))
-        self.resets += 1
+        response.message = self.component.reset(self.safety["keep_weights_on_reset"])
         response.success = True
-        response.message = (f"controller reset ({f'fault cleared: {was}' if was else 'no fault latched'}); "
-                            f"states afresh, {weights}")
-        self.get_logger().info(response.message)
         return response
 
-    # ------------------------------------------------------------ 1 Hz
     def _diagnostics(self):
-        ctrl = self.loop.ctrl
-        rejects = self.rejects
-        window = (rejects.total, self.repeated, self.incomplete, self.preview_runouts)
-        new = [now - before for now, before in zip(window, self._window)]
-        self._window = window
-        p = self._previews.newest
-        last = self.gate.last_ns
-        ahead_min, self._ahead_min_ns = self._ahead_min_ns, None
-        preview = {
-            "preview_runout": self.runout_mode,
-            "previews_received": self.previews_received,
-            "preview_start_ns": p.start_ns if p else "none",
-            "preview_points": p.n if p else 0,
-            "preview_age_ms": f"{(last - p.start_ns) / 1e6:.3f}" if p and last is not None else "none",
-            "preview_ahead_ms": f"{(p.end_ns - last) / 1e6:.3f}" if p and last is not None else "none",
-            "preview_ahead_min_ms": f"{ahead_min / 1e6:.3f}" if ahead_min is not None else "none",
-            "preview_received_age_ms": f"{(time.monotonic_ns() - p.received_ns) / 1e6:.1f}" if p else "none",
-            "preview_runouts": self.preview_runouts,
-            "preview_runout_episodes": self.runout_episodes,
-            "waited_for_preview": self.waited_for_preview,
-        }
-        values = {
-            "controller_kind": self.kind,
-            "scenario": self.scenario.name,
-            "commands": self.commands,
-            "safe_commands": self.safe_commands,
-            "last_command_V": f"{self.last_u_V:.6g}",
-            **rejects.values(),
-            **{f"rejected_{topic}": n for topic, n in self.rejected.items()},
-            "repeated_stamps": self.repeated,
-            "incomplete": self.incomplete,
-            "pending": len(self._pending),
-            "divergence_fault": self.fault or "none",
-            "divergence_faults": self.faults,
-            "restarts_after_safe_hold": self.restarts,
-            "resets": self.resets,
-            "nn_weight_norm": f"{ctrl.nn.weight_norm():.6g}" if hasattr(ctrl, "nn") else "n/a",
-            "rebuilds": self.rebuilds,
-            **preview,
-            **self.timing.report(),
-        }
-        if self.fault:
-            return ERROR, f"controller diverged: {self.fault}; valve command 0 V until ~/reset", values
-        if rejects.persistent or (rejects.streak and rejects.last_reason == OBSERVER_FAULT):
-            return ERROR, (f"inputs rejected ({rejects.streak} in a row, last: {rejects.last}); "
-                           "valve command 0 V until valid inputs resume"), values
-        if self._runout:
-            return ERROR, f"{self._runout}; valve command 0 V until a covering preview arrives", values
-        if any(new):
-            return WARN, (f"last period: {new[0]} rejected, {new[1]} repeated, {new[2]} incomplete sample(s), "
-                          f"{new[3]} answered 0 V for a reference preview that ran out"), values
-        return OK, "ok", values
+        level, message, values = self.component.status()
+        values.update(self.timing.report())
+        return level, message, values
 
 
 def main(args=None) -> int:

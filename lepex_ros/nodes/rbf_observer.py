@@ -3,6 +3,11 @@
 Wraps :class:`lepex_ros.core.loop.Estimator` (the RBF-NN observer, eq. (8) + (11)). The sample
 index and time of a measurement come from its stamp (t = stamp seconds, k = round(t / T)).
 
+The node is a thin adapter: everything below but decoding, parsing (with the bounds), encoding and
+publishing is done by the ROS-free :class:`lepex_ros.core.components.observer.ObserverComponent`
+(stamp gate, reject counting and streak, restart, divergence latch, ``~/reset``, the status), which
+``test/test_observer_component.py`` steps by hand.
+
 Parameters: the whole schema (``declare_schema``) plus ``scenario`` (default ``paper``; the
 observer uses ``get_scenario(scenario).model_params(plant)``). Any accepted change of these
 rebuilds the Estimator from the new values: the next measurement re-initialises the observer (its
@@ -16,7 +21,7 @@ plausibility bounds (:func:`~lepex_ros.ros.node_utils.input_bounds` of the schem
 the ``input_check.*`` parameters) fails: wrong names or sizes (``layout``), a NaN/inf
 (``non_finite``), a value beyond the bounds (``out_of_range``: e.g. |F_L| > 3 A1 p_s, a pressure
 outside [-1 MPa, 2 p_s], |phi| > joint limit + 0.2 rad, |u| > the valve limit), or when its stamp
-fails the :class:`~lepex_ros.ros.node_utils.StampGate` (``stamp_past``: older than the last
+fails the :class:`~lepex_ros.core.checks.StampGate` (``stamp_past``: older than the last
 answered; ``stamp_future``: more than ``input_check.max_clock_lead_s`` ahead of the wall clock or
 ``input_check.max_stamp_jump_samples`` periods after the previous stamp). A measurement with the
 stamp of the last answered one (a lockstep re-send) is answered again with the same estimate.
@@ -53,20 +58,20 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
+from lepex_ros.core.components.observer import FAULT_FLAG, REPEAT, ObserverComponent
 from lepex_ros.core.loop import Estimator, Measurement
+from lepex_ros.core.params import ParameterError
 from lepex_ros.core.scenarios import Scenario
 from lepex_ros.interfaces import ESTIMATE_NAMES, MEASUREMENT_NAMES
 from lepex_ros.ros.codecs import JointStateCodec, encode_estimate, encode_estimate_invalid
 from lepex_ros.ros.conversions import BadMessage, parse_measurement
-from lepex_ros.ros.node_utils import (ERROR, ESTIMATE_TOPIC, INPUT_CHECK_SPECS, KEEP_WEIGHTS_SPEC, LOOP_QOS, LOOP_WRITER_QOS,
-                                      MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, OK, WARN, DiagnosticsPublisher,
-                                      RejectStats, TimingStats, declare_node_parameters, declare_scenario,
-                                      input_bounds, node_spec, run_node, stamp_gate)
+from lepex_ros.ros.node_utils import (ESTIMATE_TOPIC, INPUT_CHECK_SPECS, KEEP_WEIGHTS_SPEC, LOOP_QOS, LOOP_WRITER_QOS,
+                                      MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, DiagnosticsPublisher, TimingStats,
+                                      declare_node_parameters, declare_scenario, input_bounds, node_spec, run_node)
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "rbf_observer"
@@ -85,192 +90,107 @@ SAFETY_SPECS = (MAX_REJECTS_SPEC, KEEP_WEIGHTS_SPEC) + INPUT_CHECK_SPECS + DIVER
 class RbfObserverNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
+        self.core = ObserverComponent(log=self._log)
         self.params = declare_schema(self)
         self.scenario = declare_scenario(self, self._set_scenario)
-        self.safety = declare_node_parameters(self, SAFETY_SPECS, self._set_safety)
-        self.params.on_change.append(lambda cfg, changes: self._build())
-        self.rebuilds = -1
-        self.rejects = RejectStats(self.safety["max_consecutive_rejects"])
-        self._restore_W = None
-        self.fault = ""              # latched divergence fault ('' = none)
-        self.faults = 0
-        self.flagged = 0             # fault flags published
-        self.resets = 0
-        self.restarts = 0            # observer restarts after a reject streak
-        self._build()
+        self.safety = declare_node_parameters(self, SAFETY_SPECS, self._set_safety, check=self.core.check_safety)
+        self.params.on_change.append(lambda cfg, changes: self._configure(rebuild=True))
+        try:
+            self._configure_now(rebuild=True)
+        except ValueError as exc:
+            raise ParameterError(f"{self.get_fully_qualified_name()} (start-up parameters)", "observer",
+                                 "<schema, scenario and safety parameters>", "values the observer can use",
+                                 str(exc)) from None
 
-        self.answered = 0
         self.timing = TimingStats()
         self._meas = Measurement()
         # raw CDR both ways (ros.codecs): ~45 us per message on the EventsExecutor instead of ~100 us
         self._meas_codec = JointStateCodec(MEASUREMENT_NAMES, "measurement")
         self._est_codec = JointStateCodec(ESTIMATE_NAMES, "estimate")
-        self._msg = encode_estimate(self.estimator.est, 0, self._est_codec)   # the last published (re-sent on a repeat)
+        self._msg = encode_estimate(self.core.estimator.est, 0, self._est_codec)   # the last published (re-sent on a repeat)
         self._pub = self.create_publisher(JointState, ESTIMATE_TOPIC, LOOP_WRITER_QOS)
         self._sub = self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement, LOOP_QOS,
                                              raw=True)
         self._reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
-        self.repeated = 0
         self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
+
+    @property
+    def estimator(self) -> Estimator:
+        return self.core.estimator
+
+    def _log(self, level: str, text: str) -> None:
+        """The component's events. One call site per severity: rclpy refuses a second severity from one line."""
+        logger = self.get_logger()
+        if level == "error":
+            logger.error(text)
+        elif level == "warning":
+            logger.warning(text)
+        else:
+            logger.info(text)
 
     # ------------------------------------------------------------ parameters
     def _set_scenario(self, scenario: Scenario) -> None:
         self.scenario = scenario
-        self._build()
+        self._configure(rebuild=True)
 
     def _set_safety(self, changes) -> None:
         self.safety.update(changes)
-        self.rejects.limit = self.safety["max_consecutive_rejects"]
-        self._apply_safety()
+        self._configure(rebuild=None)     # the stamp, reject and divergence bounds; no rebuild
 
-    def _apply_safety(self) -> None:
-        cfg, s = self.params.config, self.safety
-        self.bounds = input_bounds(cfg.plant, s)
-        self.gate = stamp_gate(s, cfg.loop.sample_period_s, keep=getattr(self, "gate", None))
-        self._limits = (s["divergence.max_innovation_N"], s["divergence.max_residual_force_N_s"],
-                        s["divergence.max_weight_norm"])
-
-    def _build(self) -> None:
+    def _configure_now(self, rebuild: bool | None) -> None:
         cfg = self.params.config
-        self.period_s = cfg.loop.sample_period_s
-        self._apply_safety()
-        self.gate.reset()
-        self._make_estimator()
-        self.rebuilds += 1
+        self.core.configure(cfg, self.scenario, self.safety, rebuild=rebuild)
+        self.bounds = input_bounds(cfg.plant, self.safety)
 
-    def _make_estimator(self) -> None:
-        cfg = self.params.config
-        self.estimator = Estimator(self.scenario.model_params(cfg.plant), cfg, self.scenario.initial_force_N)
-        self._restore_W = None
-        self._restarting = False
-
-    def _restarted(self, m: Measurement, est) -> None:
-        """After the update that re-initialised the observer on a restart (not at start-up): the
-        spool estimate is the one the held voltage settles to (k_s u; at start-up that is the
-        scenario's holding spool, which a loop that held another voltage has left), and kept
-        weights are put back (the re-initialisation seeded them)."""
-        obs = self.estimator.observer
-        obs.spool_A = est.spool_A = obs.c.ks * m.valve_command_V
-        if self._restore_W is not None:
-            obs.W[:] = self._restore_W
-            self._restore_W = None
-        self._restarting = False
+    def _configure(self, rebuild: bool | None) -> None:
+        """After an accepted change (the value is stored): configure the component; if it cannot use
+        the values it keeps the previous ones, which is logged."""
+        try:
+            self._configure_now(rebuild)
+        except ValueError as exc:
+            self.get_logger().error(f"parameter change not applied, the observer keeps its previous values: {exc}")
 
     # ------------------------------------------------------------ per sample
-    def _reject(self, exc: BadMessage) -> None:
-        if self.rejects.reject(exc) and self.rejects.streak == self.rejects.limit + 1:
-            self.get_logger().error(f"{self.rejects.streak} measurements rejected in a row (last: {exc}); "
-                                    "no estimates until valid ones resume")
-
     def _on_measurement(self, data: bytes) -> None:
         t0 = time.perf_counter()
-        gate = self.gate
+        core = self.core
         try:
             msg = self._meas_codec.decode(data)
-            ns = gate.check(msg.header.stamp)
         except BadMessage as exc:
-            self._reject(exc)
+            core.step(None, exc)
             return
-        if ns == gate.last_ns:
-            # a lockstep re-send (same stamp) is answered again without integrating the sample twice
-            self.repeated += 1
-            self._pub.publish(self._msg)
-            return
+        stamp = msg.header.stamp
+        ns = stamp.sec * 1_000_000_000 + stamp.nanosec
         time_s = ns / 1e9
         try:
-            m = parse_measurement(msg, round(time_s / self.period_s), time_s, self._meas, self.bounds)
+            m = parse_measurement(msg, round(time_s / core.period_s), time_s, self._meas, self.bounds)
         except BadMessage as exc:
-            self._reject(exc)
+            m = exc
+        out = core.step(stamp, m)   # the stamp checks first: a bad stamp is rejected as such, a re-send repeated
+        if out is None:
             return
-        gate.accept(ns)
-        if self.rejects.streak:
-            if self.rejects.persistent:   # samples were missed: start again from this measurement
-                self._restart(keep_weights=True)
-                self.restarts += 1
-            self.rejects.accepted()
-        if self.fault:
-            self._flag(ns)
+        if out is REPEAT:
+            self._pub.publish(self._msg)
             return
-        est = self.estimator.update(m)
-        if self._restarting:
-            self._restarted(m, est)
-        fault = self.estimator.observer.divergence(*self._limits)
-        if fault:
-            self.fault = fault
-            self.faults += 1
-            self.get_logger().error(f"observer diverged at stamp {ns} ns: {fault}; estimates flagged invalid "
-                                    "until ~/reset")
-            self._flag(ns)
+        if out is FAULT_FLAG:
+            self._msg = encode_estimate_invalid(ns, self._est_codec)
+            self._pub.publish(self._msg)
             return
-        self._msg = encode_estimate(est, ns, self._est_codec)
+        self._msg = encode_estimate(out, ns, self._est_codec)
         self._pub.publish(self._msg)
-        self.answered += 1
         self.timing.add(time.perf_counter() - t0)
-
-    def _flag(self, ns: int) -> None:
-        self._msg = encode_estimate_invalid(ns, self._est_codec)
-        self._pub.publish(self._msg)
-        self.flagged += 1
-
-    def _restart(self, keep_weights: bool) -> str:
-        """Re-initialise the observer at the next measurement; returns what happened to the weights."""
-        W = self.estimator.observer.W.copy()
-        self._make_estimator()
-        self._restarting = True
-        if not keep_weights:
-            return "seeded initial weights"
-        norm = float(np.linalg.norm(W))
-        if not norm <= self._limits[2]:
-            return f"seeded initial weights (the current ones, norm {norm:.6g}, are beyond divergence.max_weight_norm)"
-        self._restore_W = W
-        return f"weights kept (norm {norm:.6g})"
 
     # ------------------------------------------------------------ ~/reset
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        was = self.fault
-        weights = self._restart(keep_weights=self.safety["keep_weights_on_reset"])
-        self.fault = ""
-        self.rejects.accepted()
-        self.gate.reset()
-        self.resets += 1
         response.success = True
-        response.message = (f"observer reset ({f'fault cleared: {was}' if was else 'no fault latched'}); "
-                            f"re-initialised at the next measurement with {weights}")
-        self.get_logger().info(response.message)
+        response.message = self.core.reset(keep_weights=self.safety["keep_weights_on_reset"])   # logged by the core
         return response
 
     # ------------------------------------------------------------ 1 Hz
     def _diagnostics(self):
-        est, obs = self.estimator.est, self.estimator.observer
-        new_rejections = self.rejects.new_in_window()
-        values = {
-            "scenario": self.scenario.name,
-            "answered": self.answered,
-            **self.rejects.values(),
-            "repeated_stamps": self.repeated,
-            "divergence_fault": self.fault or "none",
-            "divergence_faults": self.faults,
-            "flagged_estimates": self.flagged,
-            "restarts_after_rejects": self.restarts,
-            "resets": self.resets,
-            "last_sample": est.sample,
-            "force_hat_N": f"{est.force_N:.6g}",
-            "spool_hat_A": f"{est.spool_A:.6g}",
-            "innovation_N": f"{est.innovation_N:.6g}",
-            "residual_force_N_s": f"{est.residual_force_N_s:.6g}",
-            "residual_spool_A_s": f"{est.residual_spool_A_s:.6g}",
-            "observer_weight_norm": f"{obs.weight_norm():.6g}",
-            "rebuilds": self.rebuilds,
-            **self.timing.report(),
-        }
-        if self.fault:
-            return ERROR, f"observer diverged: {self.fault}; estimates flagged invalid until ~/reset", values
-        if self.rejects.persistent:
-            return ERROR, (f"{self.rejects.streak} measurements rejected in a row (last: {self.rejects.last}); "
-                           "no estimates"), values
-        if new_rejections:
-            return WARN, f"{new_rejections} measurement(s) rejected in the last period", values
-        return OK, "ok", values
+        level, message, values = self.core.status()
+        values.update(self.timing.report())
+        return level, message, values
 
 
 def main(args=None) -> int:

@@ -1,0 +1,111 @@
+"""The per-sample order of the sampled-data force loop, written once (no ROS).
+
+Sample k (t_k = k T):
+
+1. ``driver.sample()``: the plant at t_k; the measurement carries the voltage held over [t_k, t_k+1);
+2. ``Estimator.update(m)``: the observer advanced from t_k-1 to t_k;
+3. ``reference.sample(m.time_s)``: (r N, r' N/s, r'' N/s^2) at t_k;
+4. ``ForceLoop.compute(m, e, r)``: the voltage (V) for [t_k+1, t_k+2);
+5. ``driver.advance(u)``: integrate [t_k, t_k+1) with the voltage committed one sample earlier, then
+   commit ``u`` (zero-order hold, one-sample computation delay; ``loop.delay_samples`` d puts it on
+   the valve over [t_k+d, t_k+d+1)).
+
+:meth:`ClosedLoop.answer` is 2-4 (what a driver computing in its own sampling thread runs:
+``core.loop.InProcessLoop``), :meth:`ClosedLoop.step` 1-4 and :meth:`ClosedLoop.advance` 5, apart so
+that a caller can change the command on its way to the driver (``bench.stall`` drops it during a
+stall); :meth:`ClosedLoop.run` strings n samples together (``core.sim``, ``bench.core``).
+"""
+from __future__ import annotations
+
+from typing import Callable, Iterator, NamedTuple
+
+from .loop import Estimate, Estimator, ForceLoop, Measurement, SimDriver
+from .params import Config, PlantParams
+from .references import Reference
+from .scenarios import Scenario
+
+__all__ = ["ClosedLoop", "Tick"]
+
+
+def _no_clock() -> int:
+    """The clock of an untimed loop: one code path for timed and untimed, at ~0.1 us a sample."""
+    return 0
+
+
+class Tick(NamedTuple):
+    """What one sample produced. ``measurement`` and ``estimate`` are the driver's and the estimator's
+    reused objects: valid until the next sample."""
+
+    measurement: Measurement
+    estimate: Estimate
+    reference: tuple[float, float, float]   # (r N, r' N/s, r'' N/s^2) at t_k
+    command_V: float                          # for [t_k+1, t_k+2), as the controller returned it (the driver saturates)
+    stamps: tuple                             # clock() before the observer, the reference, the controller, and after it
+
+
+class ClosedLoop:
+    """Driver, estimator, reference and controller stepped in the order of the module docstring.
+
+    ``driver``: any backend with ``sample()`` / ``advance(u_V)`` (default a :class:`SimDriver` of
+    ``scenario``, e.g. a ``daq.driver.DaqDriver``). ``clock``: called around each of the three compute
+    stages (``time.perf_counter_ns`` to time them; default none, the stamps are 0). The pieces are
+    public: ``driver``, ``estimator``, ``loop`` (the :class:`ForceLoop`), ``reference``.
+    """
+
+    def __init__(self, cfg: Config, scenario: Scenario, controller: str = "adaptive",
+                 reference: Reference | None = None, driver=None, clock: Callable[[], float] | None = None):
+        driver = driver if driver is not None else SimDriver(cfg, scenario)
+        self._build(cfg, scenario.model_params(cfg.plant), controller, reference or scenario.reference,
+                    scenario.initial_force_N, driver, clock)
+
+    @classmethod
+    def without_driver(cls, cfg: Config, model: PlantParams, controller: str, reference: Reference,
+                       initial_force_N: float = 0.0, clock: Callable[[], float] | None = None) -> ClosedLoop:
+        """Steps 2-4 only (:meth:`answer`), for a driver that samples and advances itself; ``model``: the
+        observer's and controller's plant parameters, ``initial_force_N`` the force held at rest (N)."""
+        self = cls.__new__(cls)
+        self._build(cfg, model, controller, reference, initial_force_N, None, clock)
+        return self
+
+    def _build(self, cfg, model, controller, reference, initial_force_N, driver, clock) -> None:
+        self.driver = driver
+        self.estimator = Estimator(model, cfg, initial_force_N)
+        self.loop = ForceLoop(controller, model, cfg)
+        self.reference = reference
+        self._clock = clock or _no_clock
+
+    def reset(self) -> None:
+        """Observer and controller afresh (the driver and the reference keep their state)."""
+        self.estimator.reset()
+        self.loop.reset()
+
+    def answer(self, m: Measurement) -> Tick:
+        """Steps 2-4: the estimate, reference and command answering the sample ``m`` (taken at t_k)."""
+        clock = self._clock
+        t0 = clock()
+        e = self.estimator.update(m)
+        t1 = clock()
+        r = self.reference.sample(m.time_s)
+        t2 = clock()
+        u = self.loop.compute(m, e, r)
+        return Tick(m, e, r, u, (t0, t1, t2, clock()))
+
+    def step(self) -> Tick:
+        """Steps 1-4: sample the driver at t_k and answer it; :meth:`advance` with the command follows."""
+        return self.answer(self.driver.sample())
+
+    def advance(self, u_V: float) -> None:
+        """Step 5: the driver integrates [t_k, t_k+1) and commits ``u_V`` (V)."""
+        self.driver.advance(u_V)
+
+    def run(self, n: int) -> Iterator[Tick]:
+        """``n`` samples (t_0 .. t_n-1), each yielded before the driver advances with its command.
+
+        No advance after the last: the plant is integrated over [t_0, t_n-1] only, and a rig is sent
+        no command past the end of the run.
+        """
+        for k in range(n):
+            tick = self.step()
+            yield tick
+            if k < n - 1:
+                self.advance(tick.command_V)
