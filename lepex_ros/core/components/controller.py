@@ -282,15 +282,9 @@ class ControllerComponent:
         out = self._out
         out.clear()
         gate = self.gate
-        try:
-            ns = gate.check(stamp)
-        except BadMessage as exc:
-            self._count("measurement", exc)    # no usable stamp: nothing to answer
+        ns = self._gate(stamp, measurement, "measurement")
+        if ns is None:                     # no usable stamp: counted, nothing to answer
             return out
-        except AttributeError:                 # an int, or None
-            ns = self._check_other(stamp, measurement, "measurement")
-            if ns is None:
-                return out
         if ns == gate.last_ns:             # a lockstep re-send: answer it again
             self.repeated += 1
             self._emit(ns, self.last_u_V, True)
@@ -319,15 +313,9 @@ class ControllerComponent:
         out = self._out
         out.clear()
         gate = self.gate
-        try:
-            ns = gate.check(stamp)
-        except BadMessage as exc:
-            self._count("estimate", exc)
+        ns = self._gate(stamp, estimate, "estimate")
+        if ns is None:                     # no usable stamp: counted, nothing to answer
             return out
-        except AttributeError:                 # an int, or None
-            ns = self._check_other(stamp, estimate, "estimate")
-            if ns is None:
-                return out
         if ns == gate.last_ns:             # the estimate of an answered sample: nothing to do
             self.repeated += 1
             return out
@@ -373,6 +361,16 @@ class ControllerComponent:
         return out
 
     # ------------------------------------------------------------ matching by stamp
+    def _gate(self, stamp, item, topic: str) -> int | None:
+        """The stamp in ns if it passes the gate, else None (counted under ``topic``)."""
+        try:
+            return self.gate.check(stamp)
+        except BadMessage as exc:
+            self._count(topic, exc)
+            return None
+        except AttributeError:                 # an int, or None
+            return self._check_other(stamp, item, topic)
+
     def _check_other(self, stamp, item, topic: str) -> int | None:
         """A stamp in ns (int) or None (undecodable): the stamp if it passes the gate, else None (counted)."""
         if not isinstance(stamp, int) or isinstance(stamp, bool):   # undecodable: nothing to judge but the error
