@@ -61,7 +61,7 @@
     loop:
       sample_period_s: 0.001
       delay_samples: 1
-      plant_substeps: 20
+      plant_substeps: 10
       eval_start_s: 1.0
     sensors:
       pressure_noise_std_Pa: 0.0
@@ -101,6 +101,9 @@ hydraulic_driver:
     scenario: paper
     mode: realtime
     duration_s: 3.0
-    command_timeout_s: 0.005
+    command_timeout_s: 0.02
     autostart: true
     min_measurement_readers: 4
+    sampling_priority: 0
+    sampling_cpu: -1
+    lock_memory: false

@@ -61,7 +61,7 @@
     loop:
       sample_period_s: 0.001
       delay_samples: 1
-      plant_substeps: 20
+      plant_substeps: 10
       eval_start_s: 1.0
     sensors:
       pressure_noise_std_Pa: 0.0
@@ -85,21 +85,35 @@ bag_recorder:
     - /lepex/reference:trajectory_msgs/msg/JointTrajectory
     - /lepex/valve_command:sensor_msgs/msg/JointState
     - /diagnostics:diagnostic_msgs/msg/DiagnosticArray
+    rt_priority: 0
+    nice: 0
 rbf_observer:
   ros__parameters:
     scenario: paper
+    rt_priority: 0
+    nice: 0
 force_reference:
   ros__parameters:
     reference: step:amplitude_N=150,time_s=0.5,rise_s=0.02,offset_N=0
+    rt_priority: 0
+    nice: 0
 force_controller:
   ros__parameters:
     scenario: paper
     controller_kind: adaptive
+    rt_priority: 0
+    nice: 0
 hydraulic_driver:
   ros__parameters:
     backend: sim
     scenario: paper
     mode: lockstep
     duration_s: 2.0
-    command_timeout_s: 0.005
+    command_timeout_s: 0.02
     autostart: true
+    min_measurement_readers: 4
+    rt_priority: 0
+    nice: 0
+    sampling_priority: 0
+    sampling_cpu: -1
+    lock_memory: false

@@ -20,9 +20,13 @@ def test_shipped_bag_reproduces_its_recorded_metrics(repo_root, name):
     run = load(repo_root / "bags" / name)
     eval_start = recorded["eval_start_s"]
     got = run_metrics(run, eval_start_s=eval_start)
+    # a realtime run's JSON gives the driver's own late ratio and latency (what the bag cannot know)
+    # and the bag's, which must reproduce, under recorder_view
+    recorded = {**recorded, **recorded.get("recorder_view", {})}
+    skip = NOT_FROM_BAG | ({"latency_source"} if "recorder_view" in recorded else set())
     compared = 0
     for key, want in recorded.items():
-        if key in NOT_FROM_BAG or key not in got:
+        if key in skip or key not in got:
             continue
         have = got[key]
         if isinstance(want, float) and isinstance(have, float):
@@ -54,3 +58,37 @@ def test_readme_spans_match_the_bags_metadata(repo_root):
     for name, span in rows:
         meta = yaml.safe_load((repo_root / "bags" / name / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
         assert abs(meta["duration"]["nanoseconds"] / 1e9 - float(span)) <= 0.05, (name, span)
+
+
+def _diagnostics_keys(bag) -> dict[str, set[str]]:
+    """Status name -> every key its /diagnostics statuses carried in ``bag`` (a rosbag2 MCAP folder)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+
+    keys: dict[str, set[str]] = {}
+    for path in sorted(bag.glob("*.mcap")):
+        with open(path, "rb") as f:
+            for _schema, channel, message in make_reader(f).iter_messages(topics=["/diagnostics"]):
+                for st in deserialize_message(message.data, DiagnosticArray).status:
+                    keys.setdefault(st.name, set()).update(kv.key for kv in st.values)
+    return keys
+
+
+def test_shipped_bags_carry_the_diagnostics_keys_the_nodes_publish_now(repo_root, tmp_path):
+    # a fresh lockstep run of today's nodes against the shipped paper_lockstep bag (same command,
+    # shorter): every node's status carries the same keys, so the bags are not older than the code
+    import os
+
+    from lepex_ros.cli import main
+    argv = ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper", "--duration", "0.3",
+            "--mode", "lockstep", "--record", str(tmp_path / "bag"), "--domain-id", str(150 + os.getpid() % 10)]
+    assert main(argv) == 0
+    now = _diagnostics_keys(tmp_path / "bag")
+    assert {"rbf_observer", "force_controller", "force_reference"} <= set(now) and len(now) >= 5, sorted(now)
+    for name in BAGS:
+        shipped = _diagnostics_keys(repo_root / "bags" / name)
+        for status, keys in now.items():
+            assert status in shipped, f"bags/{name}: no /diagnostics status {status!r} (re-record: bags/make_sample_bags.py)"
+            assert shipped[status] >= keys, \
+                f"bags/{name}: {status} lacks {sorted(keys - shipped[status])} (re-record: bags/make_sample_bags.py)"
