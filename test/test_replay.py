@@ -215,11 +215,14 @@ def test_topics_filter_and_start_skip(repo_root, procs, ros_env, tmp_path):
 
     bag = repo_root / "bags" / "step_lockstep"
     src = BagSource.open(bag)
-    first_meas = next(ns for _, ns, _ in src.messages({MEASUREMENT}))
-    start_s = round((first_meas - src.start_ns) / 1e9 + 4.0, 3)     # about half of the 2 s (sim) run
+    meas = [ns for _, ns, _ in src.messages({MEASUREMENT})]
+    # the middle of the loop's stretch of the bag (its head is /diagnostics only; a lockstep loop's
+    # pace, hence the stretch's length, depends on the machine and the code that recorded it)
+    start_s = round((meas[0] + (meas[-1] - meas[0]) / 2 - src.start_ns) / 1e9, 3)
     start_ns = src.start_ns + int(round(start_s * 1e9))
     expected = {t: sum(1 for _, ns, _ in src.messages({t}) if ns >= start_ns) for t in (REFERENCE, COMMAND)}
-    assert 200 < expected[REFERENCE] < src.counts[REFERENCE] - 200      # --start does cut the run
+    total = src.counts[REFERENCE]
+    assert total / 4 < expected[REFERENCE] < 3 * total / 4 and expected[COMMAND] > 100   # --start does cut the run
 
     listener, env = ros_env(_domain(1))
     listener.listen(REFERENCE, JointTrajectory)
@@ -288,12 +291,15 @@ def test_topic_of_an_uninstalled_type_is_skipped_with_a_warning(procs, ros_env, 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_signal_stops_the_replay_promptly_with_exit_0(repo_root, procs, ros_env, tmp_path, sig):
     _, env = ros_env(_domain(3 + (sig == signal.SIGTERM)))
-    rep, out, err = _replay(procs, env, repo_root / "bags" / "paper_lockstep", "--loop", tmp_path=tmp_path)
+    bag = repo_root / "bags" / "paper_lockstep"
+    src = BagSource.open(bag)
+    head_s = (next(ns for _, ns, _ in src.messages({MEASUREMENT})) - src.start_ns) / 1e9   # /diagnostics only
+    rep, out, err = _replay(procs, env, bag, "--loop", tmp_path=tmp_path)
     deadline = time.monotonic() + 30
     while "rate 1" not in out.read_text():          # the start line: publishing has begun
         assert rep.poll() is None and time.monotonic() < deadline, err.read_text()
         time.sleep(0.05)
-    time.sleep(3.0)                                  # past the diagnostics-only head: loop topics flowing
+    time.sleep(head_s + 1.0)                         # past the diagnostics-only head: loop topics flowing
     t0 = time.monotonic()
     rep.send_signal(sig)
     assert rep.wait(timeout=5) == 0, err.read_text()
