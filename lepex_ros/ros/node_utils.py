@@ -23,7 +23,6 @@ import os
 import signal
 import sys
 import threading
-import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -43,8 +42,7 @@ from lepex_ros.core import checks as _checks
 from lepex_ros.core.params import ParameterError, PlantParams, Spec, check_spec_value
 from lepex_ros.core.scenarios import SCENARIOS, Scenario, get_scenario
 
-from .conversions import (LAYOUT, REASONS, STAMP_FUTURE, STAMP_PAST, BadMessage, InputBounds,
-                          stamp_to_ns)
+from .conversions import BadMessage, InputBounds, stamp_to_ns  # noqa: F401 (BadMessage re-exported)
 from .params import descriptor
 from .gc_pauses import freeze_heap, monitor as gc_monitor
 from .scheduling import declare_scheduling
