@@ -155,7 +155,8 @@ def test_replayed_measurements_into_a_live_observer_reproduce_the_recorded_estim
     procs.append(obs)
     assert listener.spin_until(lambda: listener.subs[ESTIMATE].get_publisher_count() >= 1, 30.0), \
         "the observer's estimate publisher never matched"
-    rep, out, err = _replay(procs, env, bag, "--topics", MEASUREMENT, "--rate", 0.5, "--start", start_s,
+    # rate 0.25: 4 ms between samples, slack for a stalled observer with its keep-last-10 reader
+    rep, out, err = _replay(procs, env, bag, "--topics", MEASUREMENT, "--rate", 0.25, "--start", start_s,
                             "--wait-for-subscribers", 1, tmp_path=tmp_path)
 
     recorded = load_run(bag)
