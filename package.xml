@@ -11,7 +11,7 @@
   <license>Apache-2.0</license>
 
   <!-- Every import of the package maps to one of these (test/test_packaging.py checks both ways).
-       Keys from ros/rosdistro; python3-mcap-pip from rosdep/lepex.yaml (README: "On a full ROS 2 install"). -->
+       Keys from ros/rosdistro; python3-mcap-pip and python3-foxglove-sdk-pip from rosdep/lepex.yaml (README: "On a full ROS 2 install"). -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
@@ -31,6 +31,8 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
+  <exec_depend>python3-foxglove-sdk-pip</exec_depend>
+  <exec_depend>python3-websockets</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>

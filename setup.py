@@ -16,6 +16,8 @@ CONSOLE_SCRIPTS = [
     'force_reference = lepex_ros.nodes.force_reference:main',
     'bag_recorder = lepex_ros.nodes.bag_recorder:main',
     'lepex_stack = lepex_ros.nodes.composed:main',
+    'foxglove_bridge = lepex_ros.nodes.foxglove_bridge:main',
+    'lepex_loop = lepex_ros.ros.loop_manager:main',
 ]
 
 INSTALL_REQUIRES = [
@@ -26,6 +28,8 @@ INSTALL_REQUIRES = [
     'mcap>=1.1',
     'rosbags>=0.10',
     'tqdm>=4.60',
+    'foxglove-sdk>=0.30,<0.31',
+    'websockets>=15',
 ]
 
 setup(
@@ -35,7 +39,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE_NAME]),
         ('share/' + PACKAGE_NAME, ['package.xml']),
-        ('share/' + PACKAGE_NAME + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE_NAME + '/config', glob('config/*.yaml') + glob('config/*.json')),
         ('share/' + PACKAGE_NAME + '/launch', glob('launch/*.py')),
     ],
     # what the package imports (ranges; requirements.txt pins the tested versions, and

@@ -36,6 +36,7 @@
       disturbance_order: 1
       nn_output_scale: 0.001
       force_range_N: 400.0
+      start_at_rest: true
     controller:
       neurons: 256
       adaptation_gain: 100.0

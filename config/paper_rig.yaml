@@ -36,6 +36,7 @@ observer:                             # Table 1, NN-observer
   pole_slow_rad_s: 4000.0
   disturbance_pole_rad_s: 4000.0
   disturbance_order: 1
+  start_at_rest: true                 # bumpless start: x_v_hat and the residual from the rig at rest (docs/interpretation.md)
 controller:                           # Table 1, adaptive controller
   neurons: 256
   adaptation_gain: 100.0              # Gamma

@@ -7,11 +7,15 @@ Arguments: ``config`` (rig YAML, default the installed paper_rig.yaml), ``scenar
 ``controller`` (adaptive), ``mode`` (lockstep|realtime), ``duration`` (s, 0 = for ever),
 ``record`` (bag directory; empty = no recorder), ``reference`` (KIND:key=value,...),
 ``backend`` (sim|daq), ``device`` (daq: comedi|emulated; empty = rig_daq.yaml's), ``daq_config``
-(daq: channel map; empty = the installed rig_daq.yaml), ``emulator_socket`` (daq, emulated).
+(daq: channel map; empty = the installed rig_daq.yaml), ``emulator_socket`` (daq, emulated), ``foxglove`` (port of the live view for the Foxglove app,
+``foxglove_bridge``; empty = off; docs/foxglove.md), ``in_process`` (true: the loop manager,
+``lepex_loop``, runs the four loop nodes in one process, observer, reference and controller stepped
+in the driver's sampling thread; realtime only; as ``lepex run --in-process``), ``composed`` (true:
+the four in one process on one executor, ``lepex_stack``).
 On the rig: ``ros2 launch lepex_ros ankle.launch.py backend:=daq mode:=realtime duration:=0``; with
 the emulator, start ``lepex rig-emulator --clock wall`` first (docs/rig.md).
 
-When ``hydraulic_driver`` exits (its ``duration`` reached, a refused start, a crash) the launch shuts
+When ``hydraulic_driver`` (or the process holding it) exits (its ``duration`` reached, a refused start, a crash) the launch shuts
 down, so no node is left running without the driver (the valve is safe: the driver puts it at 0 V
 before it exits). The parameters file written for the nodes is removed at shutdown.
 """
@@ -25,7 +29,7 @@ from lepex_ros.launch_spec import stack_spec
 
 ARGUMENTS = {"config": "", "scenario": "paper", "controller": "adaptive", "mode": "lockstep", "duration": "10.0",
              "record": "", "reference": "", "backend": "sim", "device": "", "daq_config": "", "emulator_socket": "",
-             "rt_chain": "false"}
+             "rt_chain": "false", "foxglove": "", "in_process": "false", "composed": "false"}
 
 
 def nodes_for(values: dict):
@@ -38,9 +42,29 @@ def nodes_for(values: dict):
                       record_dir=values.get("record") or None, reference=ref, backend=values.get("backend") or "sim",
                       daq=({k: values.get(k) or "" for k in ("device", "daq_config", "emulator_socket")}
                            if values.get("backend") == "daq" else None),
-                      rt_chain=(values.get("rt_chain") or "false").lower() in ("true", "1", "yes"))
+                      rt_chain=(values.get("rt_chain") or "false").lower() in ("true", "1", "yes"),
+                      foxglove_port=_foxglove_port(values.get("foxglove") or ""),
+                      in_process=_flag(values, "in_process"), composed=_flag(values, "composed"))
     params = spec.write_params_file(Path(tempfile.mkdtemp(prefix="lepex_launch_")) / "params.yaml")
     return spec, params
+
+
+def _flag(values: dict, key: str) -> bool:
+    """A true/false launch argument (ValueError names it and the allowed values)."""
+    text = (values.get(key) or "false").strip().lower()
+    if text not in ("true", "false", "1", "0", "yes", "no"):
+        raise ValueError(f"launch argument {key}:={text!r}: allowed true or false")
+    return text in ("true", "1", "yes")
+
+
+def _foxglove_port(text: str):
+    """Launch argument ``foxglove``: '' = no live view, else the port of foxglove_bridge (ValueError names it)."""
+    text = text.strip()
+    if not text:
+        return None
+    if not text.isdigit() or not 1 <= int(text) <= 65535:
+        raise ValueError(f"launch argument foxglove:={text!r}: allowed '' (off) or a port in [1, 65535]")
+    return int(text)
 
 
 def remove_params(params: Path) -> None:
@@ -69,9 +93,11 @@ def _launch_setup(context, *args, **kwargs):
 
     values = {k: LaunchConfiguration(k).perform(context) for k in ARGUMENTS}
     spec, params = nodes_for(values)
-    nodes = [Node(package="lepex_ros", executable=n.executable, name=n.name, output="screen",
-                  parameters=[str(params)]) for n in spec.nodes]
-    driver = next(node for node, n in zip(nodes, spec.nodes) if n.executable == "hydraulic_driver")
+    # a process holding several nodes (lepex_loop, lepex_stack) gets no name: a __node remap would rename them all
+    single = lambda n: n.executable not in ("lepex_loop", "lepex_stack")   # noqa: E731
+    nodes = [Node(package="lepex_ros", executable=n.executable, output="screen", parameters=[str(params)],
+                  **({"name": n.name} if single(n) else {})) for n in spec.nodes]
+    driver = next(node for node, n in zip(nodes, spec.nodes) if n.name == spec.loop_process)
     return nodes + [
         RegisterEventHandler(OnProcessExit(target_action=driver, on_exit=[
             EmitEvent(event=Shutdown(reason="hydraulic_driver exited"))])),

@@ -9,35 +9,35 @@ from pathlib import Path
 import math
 import signal
 
-import yaml
 
 from .core.metrics import format_metric_rows
-from .core.params import ParameterError, SCHEMA, load_config, validate_value, yaml_load
+from .core.params import ParameterError, load_config, parse_set_overrides as _parse_set  # noqa: F401
 from .core.references import ReferenceSpecError, parse_reference_spec
 from .core.scenarios import SCENARIOS, get_scenario
+from .ros.scheduling import parse_sched  # noqa: F401 (the --sched option; lepex bench too)
 
 CONTROLLERS = ("adaptive", "pid", "literal")
 SUMMARY_KEYS = ("max_abs_error_N", "rms_error_N", "max_abs_error_all_N", "peak_abs_u_V", "observer_rms_error_FL_N",
                 "observer_rms_error_xv_A", "compute_fraction_of_budget", "wall_s", "real_time_factor")
 
 
-def _parse_set(items: list[str]) -> dict:
-    """``group.key=value`` overrides; values are parsed as YAML scalars (``true``, ``1.5e9``)."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key not in SCHEMA:
-            raise ParameterError("--set", key, item, "KEY=VALUE with KEY a schema key (e.g. controller.K2=24)",
-                                 "unknown key" if sep else "malformed override")
-        try:
-            out[key] = validate_value(key, yaml_load(value), source="--set")
-        except yaml.YAMLError:
-            raise ParameterError("--set", key, value, SCHEMA[key].allowed(), "not a YAML scalar") from None
-    return out
-
-
 def _summary(m: dict) -> str:
     return _summary_rows("lepex sim", m, SUMMARY_KEYS)
+
+
+def _mismatch(args: argparse.Namespace, cfg, scenario):
+    """--model-scale / --truth-set applied (issue 13): the truth config and the model's scenario."""
+    from .core.mismatch import Mismatch, apply
+
+    return apply(cfg, scenario, Mismatch.parse(args.model_scale, args.truth_set))
+
+
+def _mismatch_record(mm) -> dict:
+    """The JSON's record of the mismatch: the flags, and the model's and truth's values of each field."""
+    keys = list(mm.node_overrides())
+    return {**mm.mismatch.as_dict(),
+            "mismatch_values": {"model": {k: getattr(mm.model, k) for k in keys},
+                                "truth": {k: getattr(mm.cfg.plant, k) for k in keys}}}
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -45,11 +45,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, overrides=_parse_set(args.set))
     scenario = get_scenario(args.scenario)
+    mm = _mismatch(args, cfg, scenario)
+    cfg, scenario = mm.cfg, mm.scenario      # the truth; the scenario whose model_params is the model
     reference = parse_reference_spec(args.reference) if args.reference else None
     result = run_closed_loop(cfg, scenario, args.controller, duration_s=args.duration, reference=reference)
     m = result.metrics
     m["config"] = str(args.config)
     m["reference"] = args.reference or "scenario default"
+    m.update(_mismatch_record(mm))
     print(_summary(m))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -70,6 +73,17 @@ RUN_SUMMARY_KEYS = SUMMARY_KEYS[:6] + ("deadline_miss_ratio", "late_command_rati
                                       "emulator_true_max_abs_error_N", "wall_s")
 
 
+def _port(text: str) -> int:
+    """``--foxglove PORT``: a TCP port 1..65535 (argparse reports the message)."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = None
+    if port is None or not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port {text!r}: allowed an integer in [1, 65535]")
+    return port
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """Start every node as its own process, run, stop them cleanly, and measure from the bag."""
     from .analysis.bagdata import load_run
@@ -79,6 +93,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, overrides=_parse_set(args.set))
     scenario = get_scenario(args.scenario)
+    mm = _mismatch(args, cfg, scenario)
+    if mm.mismatch.truth_set and args.backend == "daq":
+        raise ValueError("--truth-set: only with --backend sim (the rig, or its emulator, is its own truth)")
+    cfg = mm.cfg                             # the truth (/** of the params file, the driver's plant)
     reference = parse_reference_spec(args.reference) if args.reference else scenario.reference
     duration = scenario.duration_s if args.duration is None else args.duration
     record = args.record.resolve()
@@ -107,7 +125,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     spec = stack_spec(cfg, scenario=scenario.name, controller=args.controller, mode=args.mode, duration_s=duration,
                       record_dir=record, reference=reference, backend=args.backend, composed=args.composed,
                       daq=daq_params, in_process=args.in_process, scheduling=parse_sched(args.sched),
-                      rt_chain=args.rt_chain)
+                      rt_chain=args.rt_chain, foxglove_port=getattr(args, "foxglove", None))
+    from .launch_spec import with_plant_overrides
+
+    # issue 13: observer and controller get the model's plant.* values in their own sections
+    spec = with_plant_overrides(spec, mm.node_overrides(), mm.truth_overrides(), record=mm.mismatch.as_dict())
     drv = spec.node("hydraulic_driver") if any(n.name == "hydraulic_driver" for n in spec.nodes) else \
         next(n for n in spec.composed if n.name == "hydraulic_driver")
     drv.parameters.update({"sampling_priority": args.sampling_priority, "sampling_cpu": args.sampling_cpu,
@@ -117,6 +139,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     timeout = args.timeout or (60.0 + duration * (40.0 if args.mode == "lockstep" else 2.0))
     print(f"lepex run: {len(spec.nodes)} nodes, ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, mode={args.mode}, "
           f"backend {args.backend}{f' ({args.device})' if args.device else ''}, {duration:g} s, bag {record}, logs {logs}")
+    if getattr(args, "foxglove", None) is not None:     # docs/foxglove.md
+        print(f"lepex run: live view for the Foxglove app: ws://127.0.0.1:{args.foxglove} "
+              "(Open connection -> Foxglove WebSocket; layout config/foxglove_layout.json)")
     if emulator is not None:
         emulator.start()
     try:
@@ -138,19 +163,12 @@ def cmd_run(args: argparse.Namespace) -> int:
             m.update(truth_metrics(log, d["t_s"], d["ref_N"], cfg.loop.eval_start_s if duration > cfg.loop.eval_start_s else 0.0,
                                    cfg.plant.valve_voltage_limit_V))
     if args.mode == "realtime":
-        # the bag's command times are the recorder's receive times (it runs at nice 19 and lags, by
-        # design), not when the driver had the command: the driver's own accounting is the measure
-        st = driver_status
-        late, applied = int(st.get("late_commands", 0)), int(st.get("applied_commands", 0))
-        m["recorder_view"] = {k: m.get(k) for k in ("late_command_ratio", "sample_to_command_latency_ms")}
-        m["late_command_ratio"] = late / (late + applied) if late + applied else None
-        m["sample_to_command_latency_ms"] = {q: 1e3 * float(st.get(f"command_latency_run_{q}_s", "nan"))
-                                             for q in ("p50", "p99", "max")}
-        m["latency_source"] = ("driver: sample stamp -> command computed in its sampling thread" if args.in_process
-                               else "driver: sample stamp -> DDS arrival of the command at the driver")
+        from .bench.run import apply_driver_view, driver_view
+
+        apply_driver_view(m, driver_view(driver_status), args.in_process)
     m.update({"mode": args.mode, "composed": bool(args.composed), "in_process": bool(args.in_process), "controller": args.controller, "scenario": scenario.name, "duration_s": float(duration),
               "wall_s": float(wall), "bag": str(record), "config": str(args.config), "exit_codes": exit_codes,
-              "driver_diagnostics": driver_status, "warnings": list(run.warnings)})
+              "driver_diagnostics": driver_status, "warnings": list(run.warnings), **_mismatch_record(mm)})
     print(_summary_rows("lepex run", m, [k for k in RUN_SUMMARY_KEYS if k in m]))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -213,6 +231,17 @@ def _add_run_options(p: argparse.ArgumentParser, *, duration_help: str, plot_hel
     p.add_argument("--plot", type=Path, help=plot_help)
     p.add_argument("--reference", help="override the reference: KIND:key=value,... e.g. sine:amplitude_N=200,frequency_hz=1.5")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one parameter (repeatable)")
+    add_mismatch_options(p)
+
+
+def add_mismatch_options(p: argparse.ArgumentParser) -> None:
+    """--model-scale and --truth-set (issue 13; lepex sim, run, sweep, campaign's docs: docs/campaign.md)."""
+    p.add_argument("--model-scale", action="append", default=[], metavar="FIELD=FACTOR[,FIELD=FACTOR...]",
+                   help="the observer's and controller's model = configured plant x FACTOR per PlantParams FIELD, "
+                        "composed with the scenario's own model_scale; the truth is unchanged (repeatable)")
+    p.add_argument("--truth-set", action="append", default=[], metavar="FIELD=VALUE[,FIELD=VALUE...]",
+                   help="the plant truth only: FIELD = VALUE (e.g. coulomb_friction_N=300 unmodelled friction, "
+                        "mass_kg=120 a heavier limb); the model keeps the configured value (repeatable)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -264,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a node's scheduling (KEY rt_priority, cpu_affinity or nice), e.g. "
                           "hydraulic_driver.cpu_affinity=1, bag_recorder.nice=10 (repeatable, over --rt-chain); default: "
                           "normal scheduling")
+    run.add_argument("--foxglove", nargs="?", const=8765, default=None, type=_port, metavar="PORT",
+                     help="also serve the loop topics live to the Foxglove app (foxglove_bridge, WebSocket on "
+                          "127.0.0.1:PORT, default 8765; per-sample topics at 100 Hz, nice 19; docs/foxglove.md)")
     run.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random)")
     run.add_argument("--network-discovery", action="store_true", help="allow discovery beyond localhost")
     run.add_argument("--timeout", type=float, default=None, help="give up after this many wall seconds")
@@ -277,38 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
     __import__("lepex_ros.daq.emulator", fromlist=["register"]).register(sub)   # lepex rig-emulator
     __import__("lepex_ros.bench.run", fromlist=["register"]).register(sub)
     __import__("lepex_ros.sweep", fromlist=["register"]).register(sub)   # lepex sweep
+    __import__("lepex_ros.campaign", fromlist=["register"]).register(sub)   # lepex campaign (issue 13)
     return parser
-
-
-SCHED_KEYS = ("rt_priority", "cpu_affinity", "nice")
-
-
-def parse_sched(entries: list[str]) -> dict:
-    """``["hydraulic_driver.rt_priority=70", ...]`` -> ``{"hydraulic_driver": {"rt_priority": 70}}``."""
-    from .ros.scheduling import parse_cpus
-
-    out: dict = {}
-    for entry in entries:
-        key, sep, value = entry.partition("=")
-        node, dot, field = key.strip().rpartition(".")
-        if not sep or not dot or field not in SCHED_KEYS:
-            raise ValueError(f"--sched {entry!r}: expected NODE.KEY=VALUE with KEY one of {', '.join(SCHED_KEYS)}")
-        if field == "cpu_affinity":
-            try:
-                parse_cpus(value)
-            except ValueError as exc:
-                raise ValueError(f"--sched {entry!r}: {exc}") from None
-            out.setdefault(node, {})[field] = value.strip()
-            continue
-        try:
-            number = int(value)
-        except ValueError:
-            raise ValueError(f"--sched {entry!r}: {field} must be an integer") from None
-        lo, hi = (0, 99) if field == "rt_priority" else (-20, 19)
-        if not lo <= number <= hi:
-            raise ValueError(f"--sched {entry!r}: {field} {number} outside [{lo}, {hi}]")
-        out.setdefault(node, {})[field] = number
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:

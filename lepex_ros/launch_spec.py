@@ -5,7 +5,7 @@ under ``/**``, plus each node's own keys under its name.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import yaml
@@ -31,16 +31,17 @@ class NodeSpec:
 class StackSpec:
     nodes: tuple[NodeSpec, ...]   # processes, in start order
     schema: dict                  # nested schema parameters shared by every node
-    composed: tuple[NodeSpec, ...] = ()   # ROS nodes inside the lepex_stack process, if any
-    in_process: bool = False              # the driver runs observer, reference, controller itself
+    composed: tuple[NodeSpec, ...] = ()   # ROS nodes inside the lepex_stack / lepex_loop process, if any
+    in_process: bool = False              # the loop manager (lepex_loop) steps the four nodes in one thread
+    extra_sections: dict = field(default_factory=dict)   # name -> ros__parameters no node reads (a record, e.g. lepex_mismatch)
 
     def node(self, name: str) -> NodeSpec:
         return next(n for n in self.nodes if n.name == name)
 
     @property
     def loop_process(self) -> str:
-        """The process started last, once everything else is connected: the driver (or lepex_stack)."""
-        return "lepex_stack" if self.composed else "hydraulic_driver"
+        """The process started last, once everything else is connected: the driver (or lepex_stack, lepex_loop)."""
+        return "lepex_loop" if self.in_process else "lepex_stack" if self.composed else "hydraulic_driver"
 
     def expected_graph(self) -> dict[str, tuple[int, int]]:
         """(publishers, subscribers) each loop topic has once every node but the driver is up."""
@@ -61,6 +62,8 @@ class StackSpec:
         for n in (*self.nodes, *self.composed):
             if n.parameters:
                 doc[n.name] = {"ros__parameters": dict(n.parameters)}
+        for name, params in self.extra_sections.items():
+            doc[name] = {"ros__parameters": dict(params)}
         return doc
 
     def write_params_file(self, path: str | Path) -> Path:
@@ -73,20 +76,26 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
                duration_s: float = 10.0, record_dir: str | Path | None = None,
                reference: Reference | None = None, backend: str = "sim",
                command_timeout_s: float = DEFAULT_HOLD_S, composed: bool = False, daq: dict | None = None,
-               in_process: bool = False, scheduling: dict | None = None, rt_chain: bool = False) -> StackSpec:
+               in_process: bool = False, scheduling: dict | None = None, rt_chain: bool = False,
+               foxglove_port: int | None = None) -> StackSpec:
     """Nodes and parameters of one run. Start order is the tuple order (the recorder first).
 
     ``composed``: the four loop nodes run in one process (executable ``lepex_stack``, same node
     names and parameter sections); the recorder stays a process of its own.
     ``daq``: the driver's daq parameters (``device``, ``daq_config``, ``emulator_socket``) with ``backend='daq'``.
-    ``in_process``: realtime only; the driver steps observer, reference and controller in its sampling
-    thread (``in_process_loop``) and the three nodes are not started; the recorder stays.
+    ``in_process``: realtime only; the four loop nodes run in one process, ``lepex_loop`` (the loop
+    manager, ``ros.loop_manager``: same node names and parameter sections, observer, reference and
+    controller stepped in the driver's sampling thread); the recorder stays its own process.
     ``scheduling``: ``{node name: {rt_priority, cpu_affinity, nice}}`` over the nodes' defaults
     (normal scheduling); ``rt_chain``: realtime at the design's ``ros.scheduling.CHAIN_PRIORITY``
     (SCHED_FIFO driver 80 > observer 79 > controller 78 > reference 70, recorder nice 19). Lockstep runs every node at ``rt_priority`` 0 and nice 0 unless given here: sim time
     waits for the loop, so priorities buy nothing there, and a loop stepping as fast as it can
     outruns a nice-19 recorder (measured: it lost the end of a composed run 2 times in 3).
+    ``foxglove_port``: also the live view, ``foxglove_bridge`` on that port (:func:`with_foxglove_bridge`).
     """
+    if foxglove_port is not None:      # the same stack, plus the bridge process (issue 14, live view)
+        same = {k: v for k, v in locals().items() if k not in ("cfg", "foxglove_port")}
+        return with_foxglove_bridge(stack_spec(cfg, **same), foxglove_port, scheduling)
     nodes = []
     if record_dir is not None:
         nodes.append(NodeSpec("bag_recorder", "bag_recorder", {
@@ -110,17 +119,68 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
         elif rt_chain:          # the design (ros.scheduling.CHAIN_PRIORITY; not the default yet, see there)
             n.parameters.update(rt_priority=CHAIN_PRIORITY.get(n.name, 0), nice=CHAIN_NICE.get(n.name, 0))
         n.parameters.update((scheduling or {}).get(n.name, {}))
-    if in_process:
-        if composed or mode != "realtime":
-            raise ValueError("in_process: realtime only, and not together with composed")
-        drv = next(n for n in nodes if n.executable == "hydraulic_driver")
-        drv.parameters.update({"in_process_loop": True, "controller_kind": controller,
-                               "min_measurement_readers": int(record_dir is not None), **ref_params})
-        nodes = [n for n in nodes if n.executable in ("bag_recorder", "hydraulic_driver")]
-        return StackSpec(tuple(nodes), dump_config(cfg), in_process=True)
-    if composed:
+    if in_process and (composed or mode != "realtime"):
+        raise ValueError("in_process: realtime only, and not together with composed")
+    if in_process:               # only the recorder reads the measurement over DDS
+        next(n for n in nodes if n.executable == "hydraulic_driver").parameters["min_measurement_readers"] = \
+            int(record_dir is not None)
+    if composed or in_process:
         loop = [n for n in nodes if n.executable != "bag_recorder"]
-        merged = NodeSpec("lepex_stack", "lepex_stack", {})
+        merged = NodeSpec("lepex_loop", "lepex_loop", {}) if in_process else NodeSpec("lepex_stack", "lepex_stack", {})
         nodes = [n for n in nodes if n.executable == "bag_recorder"] + [merged]
-        return StackSpec(tuple(nodes), dump_config(cfg), tuple(loop))
+        return StackSpec(tuple(nodes), dump_config(cfg), tuple(loop), in_process=in_process)
     return StackSpec(tuple(nodes), dump_config(cfg))
+
+
+
+def with_foxglove_bridge(spec: StackSpec, port: int, scheduling: dict | None = None,
+                         display_rate_hz: float | None = None) -> StackSpec:
+    """``spec`` plus ``foxglove_bridge`` (``lepex_ros.nodes.foxglove_bridge``) serving on ``port``: a process
+    of its own in every variant (plain, composed, in-process), started after the recorder and before the
+    loop processes (so stopped before the recorder, after the loop), at normal priority and nice 19
+    whatever the mode (a display may lag; the loop never waits for it), ``scheduling["foxglove_bridge"]``
+    over that. ValueError names a port outside 0..65535."""
+    if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port <= 65535:
+        raise ValueError(f"foxglove port {port!r}: allowed an integer in [0, 65535] (0: any free port)")
+    params = {"port": int(port), "rt_priority": 0, "nice": 19}
+    if display_rate_hz is not None:
+        params["display_rate_hz"] = float(display_rate_hz)
+    params.update((scheduling or {}).get("foxglove_bridge", {}))
+    bridge = NodeSpec("foxglove_bridge", "foxglove_bridge", params)
+    for n in (*spec.nodes, *spec.composed):     # the driver's start gate counts the bridge's measurement reader too
+        if n.name == "hydraulic_driver" and "min_measurement_readers" in n.parameters:
+            n.parameters["min_measurement_readers"] += 1
+    nodes = list(spec.nodes)
+    at = sum(1 for n in nodes if n.executable == "bag_recorder")     # the recorder comes first, if any
+    return replace(spec, nodes=tuple(nodes[:at] + [bridge] + nodes[at:]))
+
+MODEL_NODES = ("rbf_observer", "force_controller")   # the nodes that run the model of the plant
+MISMATCH_SECTION = "lepex_mismatch"                  # the params file's record of --model-scale / --truth-set
+
+
+def with_plant_overrides(spec: StackSpec, model: dict, truth: dict, record: dict | None = None) -> StackSpec:
+    """Per-node ``plant.*`` overrides (issue 13): the observer and controller get ``model`` (field ->
+    value of the plant they model), the driver ``truth`` (the same fields at the truth's values; ``/**``
+    holds the truth already, this makes it explicit and the driver's section is the file's last).
+
+    A node's own section overrides ``/**`` in rclpy (test/test_mismatch.py checks it on a real node).
+    ``record`` (e.g. ``{"model_scale": {...}, "truth_set": {...}}``) goes into a section no node reads,
+    ``lepex_mismatch``, so the flags are in the recorded parameter file too. The same with
+    ``in_process`` (``lepex_loop``'s nodes keep their names and sections).
+    """
+    import dataclasses
+
+    if not model and not truth and not record:
+        return spec
+    # in_process: the loop manager's four nodes read their own sections as the separate processes do
+    loop = {n.name: n for n in (*spec.nodes, *spec.composed)}
+    for name in MODEL_NODES:
+        if model:
+            loop[name].parameters["plant"] = {**loop[name].parameters.get("plant", {}), **model}
+    if truth:
+        drv = loop["hydraulic_driver"]
+        drv.parameters["plant"] = {**drv.parameters.get("plant", {}), **truth}
+    record = {k: dict(v) for k, v in (record or {}).items() if v}     # rcl refuses an empty mapping
+    if not record:
+        return spec
+    return dataclasses.replace(spec, extra_sections={**spec.extra_sections, MISMATCH_SECTION: record})

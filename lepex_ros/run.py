@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .launch_spec import StackSpec
+from .interfaces import MEASUREMENT_TOPIC
 
 STOP_TIMEOUT_S = 10.0
 
@@ -171,6 +172,25 @@ class Monitor:
         while time.monotonic() < settle:
             self.executor.spin_once(timeout_sec=0.05)
 
+    def wait_for_recording(self, samples: int, procs: StackProcesses, stall_s: float = 2.5) -> bool:
+        """After the run: until the recorder's diagnostics count ``samples`` measurements, or its count
+        has not grown for ``stall_s`` (1 Hz diagnostics); True if it got them all. The recorder lags
+        the loop by design (nice 19 in realtime; a lockstep loop outruns it): stopping it at once
+        lost the last samples of a run (measured: 11 of 1001 in a composed lockstep run)."""
+        key = f"count_{MEASUREMENT_TOPIC}"
+        last, since = -1, time.monotonic()
+        while time.monotonic() - since < stall_s:
+            self.executor.spin_once(timeout_sec=0.1)
+            got = self.recorder_status.get(key, "")
+            n = int(got) if got.isdigit() else -1
+            if n >= samples:
+                return True
+            if n != last:
+                last, since = n, time.monotonic()
+            if "bag_recorder" in procs.dead():
+                return False
+        return False
+
     def wait_until_finished(self, procs: StackProcesses, timeout_s: float, allow_exit=()) -> dict:
         """Until the driver's diagnostics say ``finished: true``; returns its last values.
 
@@ -207,6 +227,8 @@ def run_stack(spec: StackSpec, params_file: Path, env: dict, log_dir: Path, time
             if during is not None:
                 during(monitor, procs)
             status = monitor.wait_until_finished(procs, timeout_s, allow_exit)
+            if "bag_recorder" in procs.procs and status.get("sample", "").isdigit():
+                monitor.wait_for_recording(int(status["sample"]) + 1, procs)
     finally:
         procs.stop()
     return status, time.monotonic() - wall0, procs.exit_codes

@@ -2,7 +2,11 @@
 
 ```sh
 lepex sweep --grid FILE [--jobs N] [--out PATH.csv] [--json PATH] [--markdown PATH] [--no-progress]
+            [--model-scale FIELD=FACTOR,...] [--truth-set FIELD=VALUE,...]
 ```
+
+``--model-scale`` / ``--truth-set`` (as ``lepex sim``'s, :mod:`lepex_ros.core.mismatch`) apply to every
+point of the grid: checked on every point before the first run, recorded in the JSON.
 
 Grid file (YAML)::
 
@@ -75,7 +79,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .core.params import Config, ParameterError, SCHEMA, load_config, read_yaml_file, validate_value
+from .core.params import Config, ParameterError, SCHEMA, load_config, read_yaml_mapping, validate_value
 from .core.references import ReferenceSpecError, parse_reference_spec
 from .core.scenarios import SCENARIOS, get_scenario
 
@@ -102,6 +106,7 @@ class PointTask:
     controller: str
     duration_s: float | None
     reference: str | None
+    mismatch: Any = None            # core.mismatch.Mismatch applied to the point (None: none)
 
 
 @dataclass(frozen=True)
@@ -176,14 +181,7 @@ def load_grid(path: str | Path) -> GridSpec:
         The first problem, naming the grid file, the key, the value and the allowed range.
     """
     path = Path(path)
-    data, source = read_yaml_file(path, "a readable YAML grid file")
-    if not isinstance(data, Mapping):
-        raise ParameterError(source, "<file>", type(data).__name__, "a mapping with the keys " + ", ".join(TOP_KEYS),
-                             "wrong top-level type")
-    for key in data:
-        if key not in TOP_KEYS:
-            raise ParameterError(source, str(key), data[key], "one of the top-level keys " + ", ".join(TOP_KEYS),
-                                 "unknown key")
+    data, source = read_yaml_mapping(path, "a readable YAML grid file", TOP_KEYS, known="one of the top-level keys")
     for key in ("config", "grid"):
         if key not in data:
             raise ParameterError(source, key, None, "config: a rig YAML path; grid: {group.key: [values...]}",
@@ -266,8 +264,13 @@ def run_point(task: PointTask) -> dict:
     t0 = time.perf_counter()
     try:
         reference = parse_reference_spec(task.reference) if task.reference else None
-        result = sim.run_closed_loop(task.cfg, get_scenario(task.scenario), task.controller,
-                                     duration_s=task.duration_s, reference=reference)
+        cfg, scenario = task.cfg, get_scenario(task.scenario)
+        if task.mismatch is not None:
+            from .core.mismatch import apply
+
+            mm = apply(cfg, scenario, task.mismatch)
+            cfg, scenario = mm.cfg, mm.scenario
+        result = sim.run_closed_loop(cfg, scenario, task.controller, duration_s=task.duration_s, reference=reference)
         metrics, status, error = result.metrics, "ok", ""
     except Exception as exc:   # the run failed: record it, the sweep goes on
         metrics, status, error = {}, "error", f"{type(exc).__name__}: {exc}"
@@ -422,15 +425,43 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, metavar="PATH", help="write the sweep and every point's full metrics as JSON")
     p.add_argument("--markdown", type=Path, metavar="PATH", help="write the sorted results table (Markdown)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from .cli import add_mismatch_options
+
+    add_mismatch_options(p)   # --model-scale, --truth-set: applied to every point
     p.set_defaults(func=cmd_sweep)
     return p
+
+
+def with_mismatch(spec: GridSpec, mismatch) -> GridSpec:
+    """Every point with ``mismatch`` (a ``core.mismatch.Mismatch``), checked on each point first.
+
+    Raises :class:`ParameterError` naming the first point on which the scaled / set values are refused.
+    """
+    import dataclasses
+
+    from .core.mismatch import apply
+
+    if mismatch is None or mismatch.empty:
+        return spec
+    points = []
+    for t in spec.points:
+        try:
+            apply(t.cfg, get_scenario(t.scenario), mismatch)
+        except ParameterError as exc:
+            raise ParameterError(f"{exc.source}, grid point {t.index} ({_combo(t.values)})", exc.key, exc.value,
+                                 exc.allowed, exc.problem) from None
+        points.append(dataclasses.replace(t, mismatch=mismatch))
+    return dataclasses.replace(spec, points=points)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     jobs = default_jobs() if args.jobs is None else args.jobs
     if jobs < 1:
         raise ValueError(f"--jobs: got {args.jobs}; allowed: integer >= 1")
-    spec = load_grid(args.grid)
+    from .core.mismatch import Mismatch
+
+    mismatch = Mismatch.parse(getattr(args, "model_scale", None), getattr(args, "truth_set", None))
+    spec = with_mismatch(load_grid(args.grid), mismatch)
     n = len(spec.points)
     jobs = min(jobs, n)
     shape = " x ".join(map(str, spec.shape))
@@ -464,7 +495,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.json:
         doc = {"grid_file": str(args.grid), "config": str(spec.config_path), "scenario": spec.scenario,
                "controller": spec.controller, "duration_s": spec.duration_s, "reference": spec.reference,
-               "fixed": spec.fixed, "grid": spec.grid, "jobs": jobs, "n_points": n, "n_ok": n_ok, "n_failed": n_err,
+               "fixed": spec.fixed, "grid": spec.grid, **mismatch.as_dict(), "jobs": jobs, "n_points": n, "n_ok": n_ok, "n_failed": n_err,
                "n_cancelled": n_cancel, "interrupted": interrupted, **t,
                "best_point": None if best is None else best["point"], "points": rows}
         _write(args.json, json.dumps(doc, indent=2, sort_keys=True, default=str, allow_nan=True) + "\n")

@@ -13,3 +13,15 @@ python3-mcap-pip:
   osx:
     pip:
       packages: [mcap]
+# foxglove-sdk (the Foxglove WebSocket server of foxglove_bridge, issue 14): no key in rosdistro either
+# (checked against the same rosdistro 8468e88; it has python3-websockets).
+python3-foxglove-sdk-pip:
+  debian:
+    pip:
+      packages: [foxglove-sdk]
+  ubuntu:
+    pip:
+      packages: [foxglove-sdk]
+  osx:
+    pip:
+      packages: [foxglove-sdk]

@@ -168,7 +168,10 @@ def _analyze(*argv) -> int:
 
 # --------------------------------------------------------------------------- the stack bag
 
-RUN_ONLY_KEYS = {"wall_s", "exit_codes", "driver_diagnostics", "config", "composed", "in_process"}   # what a bag cannot know
+RUN_ONLY_KEYS = {"wall_s", "exit_codes", "driver_diagnostics", "config", "composed", "in_process",
+                 # the model's and the truth's values after the scenario's factors: the run computed them
+                 # from its flags and scenario; the bag's params hold the flags (model_scale, truth_set)
+                 "mismatch_values"}   # what a bag cannot know
 
 
 def test_analyze_reproduces_the_run_json_and_writes_figures(stack, tmp_path):

@@ -21,7 +21,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from lepex_ros.ros.bag import (
+from lepex_ros.bag.writer import (
     DELIMITER,
     BagError,
     BagWriter,
@@ -187,7 +187,7 @@ def test_bagwriter_fast_path_and_packed_indexes_give_mcaps_own_file(tmp_path, mo
     indexes serialised (a flat RSS over a long recording); the MCAP file is byte for byte the one
     mcap's own ``add_message`` and list of ChunkIndex objects give (log times out of order
     included), and the seeking reader finds every chunk through its summary."""
-    from lepex_ros.ros import bag as bagmod
+    from lepex_ros.bag import writer as bagmod
 
     msgs = [cdr(joint_state(i), JS) for i in range(3000)]
     stamps = [1_000_000 + i * 1000 + (-1) ** i * 700 * (i % 5) for i in range(len(msgs))]  # not monotonic
@@ -245,7 +245,7 @@ def test_bagwriter_kill_9_leaves_completed_chunks_and_matching_metadata(tmp_path
         import os, signal
         from rclpy.serialization import serialize_message
         from sensor_msgs.msg import JointState
-        from lepex_ros.ros.bag import BagWriter
+        from lepex_ros.bag.writer import BagWriter
         w = BagWriter({str(bag)!r}, {{"/a": {JS!r}}}, chunk_size=4096, flush_interval_s=None)
         m = JointState(); m.name = ["x"]
         for i in range(1000):

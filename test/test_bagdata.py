@@ -22,7 +22,7 @@ from rosbags.typesys import Stores, get_typestore
 from lepex_ros.analysis import MissingTopicsError, RunData, load_run, run_metrics
 from lepex_ros.analysis.bagdata import MISSING_NS, scan_mcap
 from lepex_ros.analysis.run_metrics import SIM_KEYS_NOT_FROM_BAG
-from lepex_ros.ros.bag import BagWriter
+from lepex_ros.bag.writer import BagWriter
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 JS, JT = "sensor_msgs/msg/JointState", "trajectory_msgs/msg/JointTrajectory"

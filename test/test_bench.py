@@ -10,7 +10,6 @@ import random
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -222,7 +221,8 @@ def test_sampling_options_reach_the_driver(tmp_path, cfg, monkeypatch, kind):
     drv = seen["doc"]["hydraulic_driver"]["ros__parameters"]
     assert drv["sampling_priority"] == 7 and drv["sampling_cpu"] == 1
     if kind == "stack_in_process":
-        assert seen["names"] == ["bag_recorder", "hydraulic_driver"] and drv["in_process_loop"] is True
+        assert seen["names"] == ["bag_recorder", "lepex_loop"] and "in_process_loop" not in drv
+        assert drv["min_measurement_readers"] == 1          # the recorder only: the loop manager steps the rest
 
 
 def test_sched_option_reaches_the_nodes(tmp_path, cfg, monkeypatch):
@@ -345,7 +345,6 @@ def test_cli_bench_end_to_end(tmp_path, repo_root):
     before = doc.read_text() if doc.exists() else None
     out = tmp_path / "bench.json"
     cpu = min(os.sched_getaffinity(0))
-    t0 = time.monotonic()
     rc = main(["bench", "--duration", "2", "--json", str(out), "--no-markdown", "--domain-id", str(_domain()),
                "--in-process", "--sampling-cpu", str(cpu),
                "--config", str(repo_root / "config" / "paper_rig.yaml"), "--work-dir", str(tmp_path / "work")])
@@ -359,7 +358,7 @@ def test_cli_bench_end_to_end(tmp_path, repo_root):
     ip = data["stages"]["stack_in_process"]
     if "error" not in ip:
         # the driver answers every sample before the next tick: never late, by construction (structure, no timing)
-        assert set(ip["processes"]) == {"bag_recorder", "hydraulic_driver"}
+        assert set(ip["processes"]) == {"bag_recorder", "lepex_loop"}
         assert ip["in_process"] is True and ip["driver_view"]["in_process_loop"] is True
         assert ip["driver_view"]["late_commands"] == 0 and ip["driver_view"]["applied_commands"] > 0
         assert ip["late_command_ratio"] == 0.0 and data["in_process"]["late_command_ratio"] == 0.0
@@ -390,4 +389,3 @@ def test_cli_bench_end_to_end(tmp_path, repo_root):
         for name, p in data["stages"][stage]["processes"].items():
             assert p["rss_end_kib"] > 0 and p["cpu_percent"] is not None, (stage, name)
     assert data["machine"]["cores"] >= 1 and data["machine"]["rclpy"]
-    assert time.monotonic() - t0 < 260

@@ -7,7 +7,7 @@ import pytest
 
 from lepex_ros.bench.stall import stall_error_N
 from lepex_ros.core.closed_loop import ClosedLoop
-from lepex_ros.core.loop import InProcessLoop, Measurement, SimDriver
+from lepex_ros.core.loop import Measurement, SimDriver
 from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.core.sim import TRACE_FIELDS, run_closed_loop
 
@@ -111,23 +111,6 @@ def test_command_at_tk_is_on_the_valve_from_tk_plus_delay(cfg, delay):
     assert np.all(tr["u_V"][:delay] == SimDriver(c, sc).hold_V)  # before the first command: the holding voltage
 
 
-def test_in_process_loop_answers_as_the_closed_loop(cfg):
-    """The driver's in-process loop (it samples and advances itself) computes what lepex sim computes."""
-    sc = get_scenario("robust")
-    trace = run_closed_loop(cfg, sc, "adaptive", duration_s=(N - 1) * cfg.loop.sample_period_s).trace
-    local = InProcessLoop("adaptive", sc.model_params(cfg.plant), cfg, sc.reference, sc.initial_force_N)
-    for _ in range(2):                                   # reset(): each activation starts afresh
-        drv, us, refs, hats = SimDriver(cfg, sc), [], [], []
-        for k in range(N):
-            us.append(local.step(drv.sample()))
-            refs.append(local.ref[0])
-            hats.append(local.estimator.est.force_N)
-            drv.advance(us[-1])
-        assert np.array_equal(us, trace["u_cmd_V"])
-        assert np.array_equal(refs, trace["ref_N"]) and np.array_equal(hats, trace["force_hat_N"])
-        local.reset()
-
-
 def test_stall_bench_without_a_stall_applies_the_closed_loops_commands(cfg):
     at_s, after_s = 0.1, 0.3
     err, applied = stall_error_N(cfg, "paper", at_s, 0, None, after_s=after_s)
@@ -145,3 +128,13 @@ def test_stalled_commands_never_reach_the_driver(cfg):
     _, free = stall_error_N(cfg, "paper", k0 * cfg.loop.sample_period_s, 0, None, after_s=0.05 + n_stall * 1e-3)
     assert np.array_equal(held[:k0], free[:k0])
     assert np.all(held[k0:k0 + n_stall] == held[k0 - 1]) and held[k0] != free[k0]
+
+
+@pytest.mark.parametrize("at_rest", [True, False])
+def test_first_command_is_the_held_voltage_when_the_observer_starts_at_rest(cfg, at_rest):
+    """Bumpless start on `robust` (model errors): the first command answering the rig at rest is the
+    voltage holding it (observer.start_at_rest), not the model's own holding voltage (0.74 V off)."""
+    c = cfg.replace(**{"observer.start_at_rest": at_rest})
+    tr = run_closed_loop(c, get_scenario("robust"), "adaptive", duration_s=0.005).trace
+    step = abs(tr["u_cmd_V"][0] - tr["u_V"][0])
+    assert (step < 0.05) if at_rest else (step > 0.5), step

@@ -183,3 +183,26 @@ def test_observer_force_estimate_exact_at_start(cfg):
     # reset on the measurement: the estimate equals the measured force before the first update
     err_x, err_f, _, _ = _run_open_loop(cfg, duration_s=0.002)
     assert err_f[0] == 0.0
+
+
+@pytest.mark.parametrize("scale", [0.5, 2.0])
+def test_start_at_rest_state_is_the_rigs_rest(cfg, scale):
+    """observer.start_at_rest: the rig at rest holds 120 N with a voltage the model (leakage scaled)
+    would not hold it with. Started from what the rig shows, the spool estimate is k_s u and the
+    residual cancels eq. (8)'s F_L' there (the model then explains the rig at rest, and the estimate
+    stays put while the rig does). Started cold the first estimate is the model's holding opening
+    with a zero residual, which the controller answers with the model's holding voltage
+    (test_closed_loop.py::test_first_command_is_the_held_voltage_when_the_observer_starts_at_rest)."""
+    from dataclasses import replace
+    model = replace(cfg.plant, leakage_m3_per_s_Pa=cfg.plant.leakage_m3_per_s_Pa * scale)
+    c = coefficients(model)
+    u_held = holding_spool_A(coefficients(cfg.plant), 120.0) / c.ks       # the rig's holding voltage
+    obs = RbfObserver(model, cfg.observer, cfg.loop.sample_period_s)
+    obs.reset(force_N=120.0, spool_A=holding_spool_A(c, 120.0))
+    obs.start_at_rest(u_held, 0.0)
+    assert obs.spool_A == c.ks * u_held
+    nf, _ = obs.nn_term(obs.force_N, obs.spool_A, u_held)
+    assert abs(c.n1 * obs.spool_A - c.n3 * 120.0 + c.n4 + nf + obs.disturbance_N_s) < 1e-6 * c.n3 * 120.0
+    for _ in range(20):                                  # and the estimate stays there while the rig does
+        obs.update(120.0, u_held, 0.0, 0.0)
+    assert abs(obs.spool_A - c.ks * u_held) < 1e-3 * abs(c.ks * u_held)

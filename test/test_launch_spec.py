@@ -116,3 +116,28 @@ def test_driver_exit_shuts_the_launch_down_and_the_params_file_is_removed(launch
     (cleanup,) = on_shutdown.kwargs["on_shutdown"]
     cleanup.kwargs["function"](None)
     assert not Path(params).exists() and not Path(params).parent.exists()
+
+
+def test_in_process_launch_argument_starts_the_loop_manager(launch_module, repo_root, tmp_path, monkeypatch):
+    """in_process:=true mode:=realtime: the recorder and one lepex_loop process holding the four loop
+    nodes (no name given: a __node remap would rename all four), whose exit ends the launch; their
+    parameter sections are in the file; a bad flag is refused naming it."""
+    import yaml
+
+    _fake_launch(monkeypatch)
+    context = {**launch_module.ARGUMENTS, "config": str(repo_root / "config" / "paper_rig.yaml"),
+               "record": str(tmp_path / "bag"), "mode": "realtime", "in_process": "true"}
+    actions = launch_module._launch_setup(context)
+    nodes = [a for a in actions if type(a).__name__ == "Node"]
+    assert [n.kwargs["executable"] for n in nodes] == ["bag_recorder", "lepex_loop"]
+    assert "name" not in nodes[1].kwargs and nodes[0].kwargs["name"] == "bag_recorder"
+    on_exit = next(a.args[0] for a in actions if type(a).__name__ == "RegisterEventHandler"
+                   and type(a.args[0]).__name__ == "OnProcessExit")
+    assert on_exit.kwargs["target_action"] is nodes[1]
+    doc = yaml.safe_load(open(nodes[0].kwargs["parameters"][0]).read())
+    assert {"rbf_observer", "force_reference", "force_controller", "hydraulic_driver"} <= set(doc)
+    assert doc["hydraulic_driver"]["ros__parameters"]["min_measurement_readers"] == 1
+    with pytest.raises(ValueError, match="in_process:='maybe'"):
+        launch_module._launch_setup({**context, "in_process": "maybe"})
+    with pytest.raises(ValueError, match="realtime only"):
+        launch_module._launch_setup({**context, "mode": "lockstep"})

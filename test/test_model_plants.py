@@ -297,6 +297,34 @@ def test_holding_spool_zeroes_force_rate(p, c, force):
     assert r[0] == 0.0
 
 
+@pytest.mark.parametrize("force", [-200.0, 0.0, 150.0, 500.0])
+def test_two_chamber_starts_at_rest_holding_its_force(p, c, force):
+    """Without a spool the two-chamber plant starts at its own rest state: both chambers' pressure
+    rates vanish at the holding voltage, the force is the one asked for, the spool is settled (eq. (1)'s
+    holding opening with a symmetric split was no rest of this model: a 31 N kick in 1 ms on `robust`)."""
+    plant = TwoChamberPlant(p, force_N=force)
+    phi, w, pa, pb, xv = plant.x
+    assert_allclose(p.area_A_m2 * pa - p.area_B_m2 * pb, force, atol=1e-6)
+    r = plant._rhs(plant.x, xv / c.ks)
+    assert abs(r[2]) < 1e-3 * p.supply_pressure_Pa and abs(r[3]) < 1e-3 * p.supply_pressure_Pa   # Pa/s: vs ~1e9
+    assert abs(p.area_A_m2 * r[2] - p.area_B_m2 * r[3]) < 1e-2      # dF/dt, N/s (terms ~1e6 N/s)
+    assert r[4] == 0.0
+    old = TwoChamberPlant(p, force_N=force, spool_A=holding_spool_A(c, force))   # the former start
+    r_old = old._rhs(old.x, old.x[4] / c.ks)
+    assert abs(p.area_A_m2 * r_old[2] - p.area_B_m2 * r_old[3]) > 1e3
+
+
+def test_sim_driver_starts_at_rest_on_the_two_chamber_plant(cfg):
+    from lepex_ros.core.loop import SimDriver
+    from lepex_ros.core.scenarios import get_scenario
+    drv = SimDriver(cfg, get_scenario("robust"))
+    f0 = drv.sample().true_force_N
+    for _ in range(20):
+        drv.advance(drv.hold_V)                       # the holding voltage, held
+    assert abs(drv.sample().true_force_N - f0) < 1e-3
+    assert drv.hold_V == drv.plant.out.spool_A / cfg.plant.valve_gain_A_per_V
+
+
 # ----------------------------------------------------------------- the plants' fast stepping
 def test_inlined_joint_terms_equal_the_model_functions(p, geom):
     # plants.joint_terms is an inlined copy of Geometry.kinematics + joint_acceleration (plus the

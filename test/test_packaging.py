@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from packaging.requirements import Requirement
 
-# import name -> rosdep key (ros/rosdistro rosdep/python.yaml, or rosdep/lepex.yaml for mcap)
+# import name -> rosdep key (ros/rosdistro rosdep/python.yaml, or rosdep/lepex.yaml for mcap, foxglove)
 ROSDEP_KEYS = {
     "rclpy": "rclpy", "rcl_interfaces": "rcl_interfaces", "builtin_interfaces": "builtin_interfaces",
     "sensor_msgs": "sensor_msgs", "trajectory_msgs": "trajectory_msgs", "diagnostic_msgs": "diagnostic_msgs",
@@ -23,11 +23,12 @@ ROSDEP_KEYS = {
     "numpy": "python3-numpy", "scipy": "python3-scipy", "yaml": "python3-yaml",
     "matplotlib": "python3-matplotlib", "tqdm": "python3-tqdm", "rosbags": "python3-rosbags-pip",
     "mcap": "python3-mcap-pip",
+    "foxglove": "python3-foxglove-sdk-pip", "websockets": "python3-websockets",
     "pytest": "python3-pytest", "hypothesis": "python3-hypothesis",
 }
 # import name -> distribution name on PyPI, for the non-ROS imports of the package
 PIP_NAMES = {"numpy": "numpy", "scipy": "scipy", "yaml": "PyYAML", "matplotlib": "matplotlib", "tqdm": "tqdm",
-             "rosbags": "rosbags", "mcap": "mcap"}
+             "rosbags": "rosbags", "mcap": "mcap", "foxglove": "foxglove-sdk", "websockets": "websockets"}
 ROS_MODULES = {k for k, v in ROSDEP_KEYS.items() if not v.startswith("python3-")}
 # imported inside a try whose ImportError is handled: not a dependency
 OPTIONAL = {"pandas": "RunData.to_dataframe (lepex_ros/analysis/bagdata.py) only"}
@@ -95,6 +96,8 @@ def test_custom_rosdep_keys_are_defined_in_the_repo(repo_root, declared):
     exec_keys, _ = declared
     custom = yaml.safe_load((repo_root / "rosdep" / "lepex.yaml").read_text())
     assert "python3-mcap-pip" in exec_keys and custom["python3-mcap-pip"]["ubuntu"]["pip"]["packages"] == ["mcap"]
+    assert (custom["python3-foxglove-sdk-pip"]["ubuntu"]["pip"]["packages"] == ["foxglove-sdk"]
+            and "python3-foxglove-sdk-pip" in exec_keys)
 
 
 def _install_requires(repo_root: Path) -> list[Requirement]:

@@ -35,8 +35,8 @@ from rosbags.typesys import Stores, get_typestore
 from lepex_ros.cli import main as lepex_main
 from lepex_ros.interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, LOOP_TOPIC_TYPES, MEASUREMENT_NAMES,
                                   RECORDED_TOPICS, TRUTH_NAMES)
-from lepex_ros.ros import bag as bagmod
-from lepex_ros.ros.bag import (BagError, BagWriteError, BagWriter, McapRecordScan, read_mcap_messages_tolerant,
+from lepex_ros.bag import writer as bagmod
+from lepex_ros.bag.writer import (BagError, BagWriteError, BagWriter, McapRecordScan, read_mcap_messages_tolerant,
                                recover_bag, scan_mcap_records)
 
 BIN = Path(sys.executable).parent

@@ -249,7 +249,7 @@ def _tiny_bag(path: Path, monkeypatch, n: int = 40, period_ns: int = 10_000_000,
     """A bag with /fake (fake_msgs/msg/Nope, not installed) and /lepex/valve_command, n each."""
     from rosbags.typesys import Stores, get_typestore
 
-    from lepex_ros.ros import bag as bagmod
+    from lepex_ros.bag import writer as bagmod
 
     real = bagmod.message_definition
     monkeypatch.setattr(bagmod, "message_definition",

@@ -6,6 +6,7 @@ import pytest
 
 from lepex_ros.analysis import load
 from lepex_ros.analysis.run_metrics import run_metrics
+from ros_test_utils import diagnostics_keys
 
 BAGS = ["paper_lockstep", "paper_realtime", "step_lockstep", "fault_estop"]
 # what only the live run knew (wall time, process exit codes, the driver's last diagnostics, paths);
@@ -60,21 +61,6 @@ def test_readme_spans_match_the_bags_metadata(repo_root):
         assert abs(meta["duration"]["nanoseconds"] / 1e9 - float(span)) <= 0.05, (name, span)
 
 
-def _diagnostics_keys(bag) -> dict[str, set[str]]:
-    """Status name -> every key its /diagnostics statuses carried in ``bag`` (a rosbag2 MCAP folder)."""
-    from diagnostic_msgs.msg import DiagnosticArray
-    from mcap.reader import make_reader
-    from rclpy.serialization import deserialize_message
-
-    keys: dict[str, set[str]] = {}
-    for path in sorted(bag.glob("*.mcap")):
-        with open(path, "rb") as f:
-            for _schema, channel, message in make_reader(f).iter_messages(topics=["/diagnostics"]):
-                for st in deserialize_message(message.data, DiagnosticArray).status:
-                    keys.setdefault(st.name, set()).update(kv.key for kv in st.values)
-    return keys
-
-
 def test_shipped_bags_carry_the_diagnostics_keys_the_nodes_publish_now(repo_root, tmp_path):
     # a fresh lockstep run of today's nodes against the shipped paper_lockstep bag (same command,
     # shorter): every node's status carries the same keys, so the bags are not older than the code
@@ -84,10 +70,10 @@ def test_shipped_bags_carry_the_diagnostics_keys_the_nodes_publish_now(repo_root
     argv = ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper", "--duration", "0.3",
             "--mode", "lockstep", "--record", str(tmp_path / "bag"), "--domain-id", str(150 + os.getpid() % 10)]
     assert main(argv) == 0
-    now = _diagnostics_keys(tmp_path / "bag")
+    now = diagnostics_keys(tmp_path / "bag")
     assert {"rbf_observer", "force_controller", "force_reference"} <= set(now) and len(now) >= 5, sorted(now)
     for name in BAGS:
-        shipped = _diagnostics_keys(repo_root / "bags" / name)
+        shipped = diagnostics_keys(repo_root / "bags" / name)
         for status, keys in now.items():
             assert status in shipped, f"bags/{name}: no /diagnostics status {status!r} (re-record: bags/make_sample_bags.py)"
             assert shipped[status] >= keys, \

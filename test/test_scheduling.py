@@ -23,7 +23,9 @@ def test_chain_order_and_defaults():
     p = CHAIN_PRIORITY
     assert p["hydraulic_driver"] > p["rbf_observer"] > p["force_controller"] > p["force_reference"] > 0
     assert p["bag_recorder"] == 0 and CHAIN_NICE["bag_recorder"] == 19
-    assert DEFAULT_PRIORITY == {} and DEFAULT_NICE == {}      # normal until the loop's CPU budget is met
+    # the loop's nodes and the recorder: normal until the loop's CPU budget is met; the live view (not
+    # in the loop, issue 14): nice 19 by default, so the loop does not feel it
+    assert DEFAULT_PRIORITY == {} and DEFAULT_NICE == {"foxglove_bridge": 19}
 
 
 def test_stack_spec_scheduling(cfg):

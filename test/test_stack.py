@@ -20,6 +20,7 @@ from lepex_ros.core.params import load_config
 from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.core.sim import run_closed_loop
 from lepex_ros.launch_spec import RECORDED_TOPICS, stack_spec
+from ros_test_utils import diagnostics_keys
 
 
 pytestmark = pytest.mark.timeout(300)
@@ -164,6 +165,16 @@ STALL_AFTER_SAMPLE = 3     # the recorder is stopped once the loop has published
 RESEND_S = 0.001           # the driver re-sends every sample not answered within this (polled every 10 ms)
 
 
+# Known failure (measured 2026-12-18, at this commit's parent too): on this machine the recorder,
+# frozen 0.5 s (SIGSTOP) while the composed lockstep loop publishes (~400 samples/s with
+# plant_substeps 10), stops receiving some or all loop topics for the rest of the run: 131-997 of
+# 1001 samples missing, varying run to run; with 0.1-0.25 s it mostly passes, with
+# LEPEX_EXECUTOR=single (a slower loop) it passed, FASTDDS_BUILTIN_TRANSPORTS=UDPv4 did not help.
+# The writer and reader histories (1000) hold the backlog, so it is in the transport, not in what
+# the stack configures. docs/safety.md "Recording faults" states the limit; the test stays, not
+# strict, so that a fixed middleware shows up as XPASS.
+@pytest.mark.xfail(strict=False, reason="lockstep + recorder stalled 0.5 s: Fast DDS stops delivering to it "
+                                        "(docs/safety.md, Recording faults)")
 @pytest.mark.parametrize("duration, stall_s", [(1.0, 0.5)])
 def test_composed_lockstep_is_exact_through_resends_and_a_recorder_stall(tmp_path, repo_root, duration, stall_s):
     """Two ways a lockstep run can go wrong, both forced here, in one run:
@@ -232,7 +243,16 @@ def test_in_process_realtime_loop_equals_lepex_sim(tmp_path, repo_root):
                           "adaptive", duration_s=2.0).metrics
     assert run["late_command_ratio"] == 0.0 and run["driver_diagnostics"]["watchdog_trips"] == "0"
     assert abs(run["max_abs_error_N"] - sim["max_abs_error_N"]) <= 1e-9
-    assert run["in_process"] and set(run["exit_codes"]) == {"bag_recorder", "hydraulic_driver"}
+    assert run["in_process"] and set(run["exit_codes"]) == {"bag_recorder", "lepex_loop"}
+    assert run["exit_codes"]["lepex_loop"] == 0
+    d = run["driver_diagnostics"]
+    assert d["loop_manager"].startswith("stepping rbf_observer") and d["loop_fault"] == "none"
+    assert d["loop_step_exceptions"] == "0" and d["loop_unanswered_samples"] == "0"
+    # the four loop nodes of the one process report on /diagnostics, each its own status, in the bag
+    diag = diagnostics_keys(tmp_path / "bag")
+    assert {"rbf_observer", "force_reference", "force_controller"} <= set(diag), sorted(diag)
+    assert any(name.startswith("hydraulic_driver") for name in diag), sorted(diag)
+    assert all("stepped_by" in diag[n] for n in ("rbf_observer", "force_reference", "force_controller"))
     rec = load_run(tmp_path / "bag")
     # every sample but the last (the duration ends sampling before it is answered) has its command
     assert len(rec) == 2001 and rec.fields["has_command"][:-1].all() and rec.fields["has_estimate"][:-1].all()

@@ -84,3 +84,18 @@ def test_robust_needs_the_nn_term():
     """On `robust` the adaptive NN term carries the result: without it the error is several times larger."""
     with_nn, without = metrics("robust", "adaptive"), metrics("robust", "adaptive", controller__nn_enabled=False)
     assert without["max_abs_error_N"] > 3 * with_nn["max_abs_error_N"]
+
+
+START_UP_MAX_ERROR_N = 5.0      # issue 13 item 5: the whole run, start-up included, on `robust`
+
+
+def test_robust_start_up_is_bumpless():
+    """Issue 13 item 5: max |F_L - r| over the whole run (the first second too: what the wearer feels
+    first) <= 5 N on `robust`. Measured 4.53 N with the observer started from the rig at rest; the
+    ablation (observer.start_at_rest false: the model's own holding opening, a zero residual) asks
+    at once for the model's holding voltage, a 0.7 V step: 58.9 N (68.2 N before the two-chamber
+    rig itself started at rest)."""
+    m = metrics("robust", "adaptive")
+    assert m["max_abs_error_all_N"] <= START_UP_MAX_ERROR_N
+    off = metrics("robust", "adaptive", observer__start_at_rest=False)
+    assert off["max_abs_error_all_N"] > 5 * m["max_abs_error_all_N"]

@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 6414332008
+    nanoseconds: 9578864757
   starting_time:
-    nanoseconds_since_epoch: 1797460487733844218
-  message_count: 8193
+    nanoseconds_since_epoch: 1797635665776114845
+  message_count: 8164
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 157
+    message_count: 116
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -168,7 +168,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 32
+    message_count: 44
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -176,9 +176,9 @@ rosbag2_bagfile_information:
   files:
   - path: step_lockstep_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797460487733844218
+      nanoseconds_since_epoch: 1797635665776114845
     duration:
-      nanoseconds: 6414332008
-    message_count: 8193
+      nanoseconds: 9578864757
+    message_count: 8164
   custom_data: {}
   ros_distro: jazzy

@@ -9,17 +9,11 @@ Reading
   with ``rosbags.rosbag2.Reader``.
 * Otherwise (a crashed recorder: no summary/footer, possibly a partial last chunk; or no
   ``metadata.yaml``; or rosbags refuses the bag) every MCAP file is read as a stream of top-level
-  records up to the first incomplete or corrupt one (:func:`scan_mcap`), and
-  :attr:`RunData.warnings` names the cut: file, byte offset of the end of the last complete record,
-  file size, messages recovered. Chunks are all-or-nothing (CRC-checked), so a chunk cut in the
-  middle is dropped whole; messages in earlier chunks are all returned.
-
-  This is the approach of :func:`lepex_ros.ros.bag.read_mcap_messages_tolerant`, re-implemented
-  here because that function (as of this writing) stops cleanly only when the cut falls on a
-  record boundary or inside a record's length prefix: a cut inside a record body (e.g. in the
-  MessageIndex records that follow every chunk) makes the mcap ``StreamReader`` raise
-  ``struct.error`` (a short read is not an ``EndOfFile``), which it does not catch; it also cannot
-  report where the cut is.
+  records up to the first incomplete or corrupt one (:func:`scan_mcap`, on the project's one
+  tolerant reader :mod:`lepex_ros.bag.mcap_scan`), and :attr:`RunData.warnings` names the cut:
+  file, byte offset of the end of the last complete record, file size, messages recovered. Chunks
+  are all-or-nothing (CRC-checked), so a chunk cut in the middle is dropped whole; messages in
+  earlier chunks are all returned.
 
 Alignment
 ---------
@@ -76,10 +70,9 @@ after 1973) or ``"sim"`` (sim time k*T): wall stamps mean a ``realtime`` run, si
 """
 from __future__ import annotations
 
-import io
 import math
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -100,6 +93,7 @@ __all__ = [
 ]
 
 # The contract of docs/ros_interfaces.md, shared with the nodes (lepex_ros.interfaces is ROS-free).
+from ..bag.mcap_scan import MCAP_MAGIC, McapScan, read_mcap_messages_tolerant  # noqa: E402,F401
 from ..interfaces import COMMAND_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, REFERENCE_TOPIC  # noqa: E402
 from ..interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, JOINT_STATE, JOINT_TRAJECTORY,  # noqa: E402,F401
                           MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES)
@@ -114,7 +108,6 @@ REQUIRED_TOPICS = (MEASUREMENT_TOPIC, ESTIMATE_TOPIC, REFERENCE_TOPIC, COMMAND_T
 REFERENCE_JOINTS = [REFERENCE_JOINT]
 
 MISSING_NS = np.iinfo(np.int64).min  # the *_log_ns value of a sample without that message
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 FIELD_DOC = {
     "t_s": "stamp - first stamp [s] (float64)",
@@ -267,114 +260,21 @@ def _typestore():
 
 # --------------------------------------------------------------------------- tolerant MCAP reading
 
-@dataclass
-class McapScan:
-    """What :func:`scan_mcap` found in one MCAP file."""
-
-    path: Path
-    size: int
-    complete: bool = False        # the footer was reached
-    data_complete: bool = False   # the DataEnd record was reached (every message was read)
-    good_offset: int = 0          # end of the last complete, valid record [bytes]
-    n_messages: int = 0           # messages read (all topics)
-    n_orphans: int = 0            # messages of an unknown channel (skipped)
-    reason: str = ""              # why reading stopped early
-    types: dict[str, str] = field(default_factory=dict)   # topic -> schema name
-
-    def describe(self) -> str:
-        return (f"{self.path.name}: {self.reason}; read {self.n_messages} message(s) from the first "
-                f"{self.good_offset} of {self.size} bytes (the last complete record ends at byte "
-                f"{self.good_offset}); anything after that offset is lost")
-
-
 def scan_mcap(path: str | Path, sink: Callable[[str, int, bytes], None]) -> McapScan:
     """Read every message of an MCAP file's data section, also of a file cut short (crash),
-    calling ``sink(topic, log_time_ns, data)``; stop at the first incomplete or corrupt record.
-
-    Records are read whole (opcode, length, body) before being parsed, so a partial record is
-    never parsed; a chunk is decompressed and CRC-checked before any of its messages is passed
-    on. Returns a :class:`McapScan` (``complete`` False, and ``reason``, when the footer was not
-    reached). Raises :class:`BagDataError` only if the file is not an MCAP file at all.
+    calling ``sink(topic, log_time_ns, data)``; stop at the first incomplete or corrupt record
+    (the project's one tolerant reader, :mod:`lepex_ros.bag.mcap_scan`, read on to the footer).
+    Returns the :class:`~lepex_ros.bag.mcap_scan.McapScan` (``footer`` False, and ``reason``,
+    when the footer was not reached; ``complete`` False when messages were lost). Raises
+    :class:`BagDataError` only if the file is not an MCAP file at all.
     """
-    from mcap.data_stream import ReadDataStream
-    from mcap.opcode import Opcode
-    from mcap.records import Channel, Chunk, Message, Schema
-    from mcap.stream_reader import breakup_chunk
-
     path = Path(path)
-    size = path.stat().st_size
-    scan = McapScan(path, size)
-    schemas: dict[int, str] = {}
-    channels: dict[int, str] = {}
-
-    def handle(record) -> None:
-        if isinstance(record, Message):
-            topic = channels.get(record.channel_id)
-            if topic is None:
-                scan.n_orphans += 1
-                return
-            scan.n_messages += 1
-            sink(topic, record.log_time, bytes(record.data))
-        elif isinstance(record, Channel):
-            channels[record.id] = record.topic
-            scan.types.setdefault(record.topic, schemas.get(record.schema_id, ""))
-        elif isinstance(record, Schema):
-            schemas[record.id] = record.name
-
-    with open(path, "rb") as fh:
-        if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise BagDataError(f"{path}: not an MCAP file (bad or missing magic)")
-        pos = scan.good_offset = len(MCAP_MAGIC)
-        while True:
-            head = fh.read(9)
-            if not head:
-                scan.reason = "the file ends without an MCAP footer (cut on a record boundary)"
-                break
-            if len(head) < 9:
-                scan.reason = f"cut inside the header of the record at byte {pos}"
-                break
-            opcode, length = head[0], int.from_bytes(head[1:], "little")
-            left = size - pos - 9
-            if length > left:
-                name = _opcode_name(opcode)
-                scan.reason = (f"cut inside a {name} record at byte {pos} ({length} bytes long, "
-                               f"only {left} in the file)")
-                break
-            body = fh.read(length)
-            try:
-                if opcode == Opcode.FOOTER:
-                    scan.complete = True
-                    scan.good_offset = pos + 9 + length
-                    break
-                if opcode == Opcode.DATA_END:
-                    scan.data_complete = True
-                elif opcode == Opcode.CHUNK:
-                    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-                    for record in breakup_chunk(chunk, validate_crc=True):   # all or nothing
-                        handle(record)
-                elif opcode == Opcode.MESSAGE:
-                    handle(Message.read(ReadDataStream(io.BytesIO(body)), length))
-                elif opcode == Opcode.CHANNEL:
-                    handle(Channel.read(ReadDataStream(io.BytesIO(body))))
-                elif opcode == Opcode.SCHEMA:
-                    handle(Schema.read(ReadDataStream(io.BytesIO(body))))
-            except Exception as exc:   # noqa: BLE001 - corrupt record: stop here, keep what was read
-                scan.reason = (f"corrupt {_opcode_name(opcode)} record at byte {pos}: "
-                               f"{type(exc).__name__}: {exc}")
-                break
-            pos += 9 + length
-            scan.good_offset = pos
-    if scan.data_complete and not scan.complete and scan.reason:
-        scan.reason += " (in the summary section, after DataEnd: every message was read)"
+    scan = McapScan(path)
+    for topic, log_ns, data in read_mcap_messages_tolerant(path, scan, to_footer=True):
+        sink(topic, log_ns, data)
+    if scan.reason.startswith("not an MCAP file"):
+        raise BagDataError(f"{path}: not an MCAP file (bad or missing magic)")
     return scan
-
-
-def _opcode_name(opcode: int) -> str:
-    from mcap.opcode import Opcode
-    try:
-        return Opcode(opcode).name
-    except ValueError:
-        return f"opcode 0x{opcode:02x}"
 
 
 def has_footer(path: Path) -> bool:
@@ -493,8 +393,8 @@ def _read_bag(bag: Path, wanted: set[str]) -> _RawBag:
         for topic, schema in scan.types.items():
             types.setdefault(topic, schema)
             listed.setdefault(topic, 0)
-        if not scan.complete:
-            if not scan.data_complete:
+        if not scan.footer:
+            if not scan.complete:
                 complete = False
             warnings.append(scan.describe())
         if scan.n_orphans:

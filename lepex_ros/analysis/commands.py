@@ -57,6 +57,7 @@ import yaml
 
 from ..core.metrics import format_metric_rows
 from ..core.params import Config, ParameterError, load_config
+from ..launch_spec import MISMATCH_SECTION
 from .bagdata import FIELD_DOC, BagDataError, RunData, load_run
 from .run_metrics import run_metrics
 
@@ -200,8 +201,12 @@ def analysis_metrics(run: RunData, cfg: Config | None = None, *, eval_start_s: f
                 if rc.flat()[key] != used:
                     warnings.append(f"the run was recorded with {key} = {rc.flat()[key]!r} ({recorded.path}), "
                                     f"analysed with {used!r}; pass --config {recorded.path} to use the recorded value")
+    mismatch = recorded.node(MISMATCH_SECTION) if recorded is not None else {}
     m.update({
         "scenario": scenario,
+        # lepex run's --model-scale / --truth-set, as the params file records them (issue 13)
+        "model_scale": dict(mismatch.get("model_scale") or {}),
+        "truth_set": dict(mismatch.get("truth_set") or {}),
         "controller": controller,
         "reference": reference,
         "requested_duration_s": float(requested) if isinstance(requested, (int, float)) else None,
@@ -304,9 +309,9 @@ def _labels(bags: list[Path]) -> list[str]:
 
 
 def _config(args, *, need: bool = False, recorded: RecordedParams | None = None) -> tuple[Config, str]:
-    from ..cli import _parse_set
+    from ..core.params import parse_set_overrides
 
-    overrides = _parse_set(args.set)
+    overrides = parse_set_overrides(args.set)
     if args.config is not None:
         return load_config(args.config, overrides=overrides), str(args.config)
     if recorded is not None and need:

@@ -5,7 +5,7 @@ message types, QoS, executors and threading as the stack, without any of its com
 
 ``ping`` (driver-like, ``python -m lepex_ros.bench.floor ping``)
     A dedicated thread ticks every T on absolute ``clock_nanosleep`` deadlines (the driver's
-    :class:`~lepex_ros.nodes.hydraulic_driver.AbsoluteSleeper`), stamps a measurement-shaped JointState with the wall clock
+    :class:`~lepex_ros.rt.timing.AbsoluteSleeper`), stamps a measurement-shaped JointState with the wall clock
     (``time.time_ns``), and publishes it as raw CDR (``ros.codecs``) with the driver's writer QoS,
     at the driver's scheduling (SCHED_FIFO 80 where permitted). Like the driver it takes the replies by
     polling, at each tick, a ``COMMAND_QOS`` subscription owned by a node no executor spins; their
@@ -60,7 +60,7 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
     from ..core.loop import Measurement
     from ..interfaces import COMMAND_NAMES, MEASUREMENT_NAMES
     from ..nodes.bag_recorder import SUBSCRIPTION_QOS
-    from ..nodes.hydraulic_driver import AbsoluteSleeper
+    from ..rt.timing import AbsoluteSleeper
     from ..ros import conversions as conv
     from ..ros.codecs import JointStateCodec, encode_measurement
     from ..ros.node_utils import COMMAND_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor

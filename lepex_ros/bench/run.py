@@ -257,10 +257,14 @@ STACK_KINDS = {   # stage key -> (stack_spec options, column heading)
     "stack": ({}, "stack, 5 processes"),
     "stack_composed": ({"composed": True}, "stack, composed"),
     "stack_in_process": ({"in_process": True}, "stack, in-process loop"),
+    "stack_foxglove": ({"foxglove": True}, "stack, 5 processes + Foxglove bridge"),
 }
-SUMMARY_KEY = {"stack_composed": "composed", "stack_in_process": "in_process"}   # result[...] of a column
-TARGET_LABEL = {"stack": "5 processes", "stack_composed": "composed", "stack_in_process": "in-process loop"}
-DRIVER_LATENCY_SOURCE = "driver: sample stamp -> command computed in its sampling thread (whole run)"
+SUMMARY_KEY = {"stack_composed": "composed", "stack_in_process": "in_process",
+               "stack_foxglove": "foxglove"}   # result[...] of a column
+TARGET_LABEL = {"stack": "5 processes", "stack_composed": "composed", "stack_in_process": "in-process loop",
+                "stack_foxglove": "5 processes + Foxglove"}
+DRIVER_LATENCY_SOURCE = ("driver: tick deadline -> command computed in its sampling thread by the loop manager's "
+                         "nodes (whole run)")
 DRIVER_ARRIVAL_SOURCE = "driver: sample stamp -> DDS arrival of the command at the driver (whole run)"
 
 
@@ -285,14 +289,35 @@ def driver_view(status: dict) -> dict:
             else None,
             "command_latency_run_ms": {q: num(f"command_latency_run_{q}_s", 1e3) for q in ("p50", "p99", "max")},
             "deadline_misses": count("deadline_misses"), "overruns": count("overruns"),
+            "deadline_miss_ratio": (count("deadline_misses") / (count("sample") + 1)
+                                    if count("deadline_misses") is not None and count("sample") is not None else None),
             "loop_period_max_ms": num("loop_period_max_s", 1e3), "timing": status.get("timing"),
             "in_process_loop": status.get("in_process_loop") == "true"}
+
+
+def apply_driver_view(m: dict, dv: dict, in_process: bool) -> None:
+    """A realtime run's figures from the driver's own accounting (``lepex run`` and the bench alike).
+
+    The bag's command times are the recorder's receive times (nice 19: it lags by design), not when
+    the driver had the command; under the loop manager the stamps are the plant's clock (t_first +
+    k T), so the bag shows no deadline miss at all: the driver counts them. The bag's figures stay
+    in ``recorder_view``."""
+    keys = ("late_command_ratio", "sample_to_command_latency_ms") + (("deadline_miss_ratio",) if in_process else ())
+    m["recorder_view"] = {k: m.get(k) for k in keys}
+    m["late_command_ratio"] = dv["late_command_ratio"]
+    m["sample_to_command_latency_ms"] = dict(dv["command_latency_run_ms"])
+    m["latency_source"] = DRIVER_LATENCY_SOURCE if in_process else DRIVER_ARRIVAL_SOURCE
+    if in_process:
+        m["deadline_miss_ratio"] = dv["deadline_miss_ratio"]
 
 
 def bench_stack(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
                 composed: bool = False, in_process: bool = False, sampling_priority: int = 0,
                 sampling_cpu: int = -1, progress=None, attempt: int = 0, rt_chain: bool = False,
-                scheduling: dict | None = None) -> dict:
+                scheduling: dict | None = None, foxglove: bool = False) -> dict:
+    """One realtime stack run. ``foxglove``: plus ``foxglove_bridge`` (``lepex run --foxglove``) on a free
+    port and one WebSocket client of this process subscribed to every channel it advertises, so the
+    bridge really serves while the loop runs (what it received: ``foxglove_client``)."""
     from ..analysis.bagdata import load_run
     from ..analysis.run_metrics import metrics_for_config
     from ..launch_spec import stack_spec
@@ -301,12 +326,21 @@ def bench_stack(cfg, config_path: Path, scenario, duration_s: float, env: dict, 
     if composed and in_process:
         raise ValueError("bench_stack: in_process and composed exclude each other")
     name = "stack_composed" if composed else "stack_in_process" if in_process else "stack"
+    fox_port = None
+    if foxglove:
+        import socket
+
+        name += "_foxglove"
+        with socket.socket() as s_:           # a free port for the bridge (released before it binds)
+            s_.bind(("127.0.0.1", 0))
+            fox_port = s_.getsockname()[1]
+    viewer: list = []
     base = work / f"{name}{_suffix(attempt)}"
     record, logs = base / "bag", base / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     spec = stack_spec(cfg, scenario=scenario.name, mode="realtime", duration_s=duration_s, record_dir=record,
                       reference=scenario.reference, composed=composed, in_process=in_process, rt_chain=rt_chain,
-                      scheduling=scheduling)
+                      scheduling=scheduling, foxglove_port=fox_port)
     drv = next(n for n in (*spec.nodes, *spec.composed) if n.name == "hydraulic_driver")
     drv.parameters.update({"sampling_priority": int(sampling_priority), "sampling_cpu": int(sampling_cpu)})
     params = spec.write_params_file(logs / "params.yaml")
@@ -317,17 +351,24 @@ def bench_stack(cfg, config_path: Path, scenario, duration_s: float, env: dict, 
     def during(monitor, procs) -> None:
         # sample the processes, and keep every 1 Hz driver diagnostics window until the run finishes
         # (run_stack's wait_until_finished then returns at once, or reports a dead node)
+        if fox_port is not None:      # the bridge is up (started with the recorder): one client on every channel
+            from ..nodes.foxglove_bridge import FoxgloveViewer
+            viewer.append(FoxgloveViewer(f"ws://127.0.0.1:{fox_port}"))
         sampler.start(procs.procs)
         last = None
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and not procs.dead():
-            monitor.executor.spin_once(timeout_sec=0.1)
-            st = monitor.driver_status
-            if st and st is not last:
-                windows.append(dict(st))
-                last = st
-                if st.get("finished") == "true":
-                    return
+        try:
+            while time.monotonic() < deadline and not procs.dead():
+                monitor.executor.spin_once(timeout_sec=0.1)
+                st = monitor.driver_status
+                if st and st is not last:
+                    windows.append(dict(st))
+                    last = st
+                    if st.get("finished") == "true":
+                        return
+        finally:                      # the client leaves before the processes are stopped
+            if viewer:
+                viewer.append(viewer[0].stop())
 
     _note(progress, f"lepex bench: (b) realtime stack{' (composed)' if composed else ' (in-process loop)' if in_process else ''}, "
                     f"{len(spec.nodes)} processes, {duration_s:g} s ...")
@@ -335,15 +376,18 @@ def bench_stack(cfg, config_path: Path, scenario, duration_s: float, env: dict, 
         status, wall, codes = run_stack(spec, params, env, logs, timeout, during=during)
     finally:
         sampler.stop()
+        if len(viewer) == 1:          # during() did not get to stop it
+            viewer.append(viewer[0].stop())
+        client = viewer[1] if viewer else None
     run = load_run(record)
     m = metrics_for_config(run, cfg, duration_s)
+    if foxglove:
+        m["foxglove_client"] = client
+        m["foxglove_port"] = fox_port
     m["driver_view"] = dv = driver_view(status)
     # the bag's command times are the recorder's receive times (nice 19: it lags by design), not when the
     # driver had the command: the driver's own accounting is the measure (as `lepex run --mode realtime`)
-    m["recorder_view"] = {k: m.get(k) for k in ("late_command_ratio", "sample_to_command_latency_ms")}
-    m["late_command_ratio"] = dv["late_command_ratio"]
-    m["sample_to_command_latency_ms"] = dict(dv["command_latency_run_ms"])
-    m["latency_source"] = DRIVER_LATENCY_SOURCE if in_process else DRIVER_ARRIVAL_SOURCE
+    apply_driver_view(m, dv, in_process)
     m.update({"composed": composed, "in_process": in_process, "processes_started": [n.name for n in spec.nodes],
               "sampling_priority": int(sampling_priority), "sampling_cpu": int(sampling_cpu), "wall_s": float(wall),
               "exit_codes": codes, "driver_diagnostics": status, "warnings": list(run.warnings),
@@ -402,7 +446,8 @@ class CpuHogs:
 
 def run_bench(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
               composed: bool = False, in_process: bool = False, sampling_priority: int = 0, sampling_cpu: int = -1,
-              progress=print, hog: int = 0, rt_chain: bool = False, scheduling: dict | None = None) -> dict:
+              progress=print, hog: int = 0, rt_chain: bool = False, scheduling: dict | None = None,
+              foxglove: bool = False) -> dict:
     """All stages; the result dict (:data:`REQUIRED_KEYS` at the top, the stages under ``stages``).
 
     ``hog``: that many busy-loop processes at normal priority run through every stage (floor and
@@ -413,7 +458,7 @@ def run_bench(cfg, config_path: Path, scenario, duration_s: float, env: dict, wo
     with CpuHogs(hog):
         result = _run_stages(cfg, config_path, scenario, duration_s, env, work, composed=composed,
                              in_process=in_process, sampling_priority=sampling_priority, sampling_cpu=sampling_cpu,
-                             progress=progress, rt_chain=rt_chain, scheduling=scheduling)
+                             progress=progress, rt_chain=rt_chain, scheduling=scheduling, foxglove=foxglove)
     result["cpu_hogs"] = int(hog)
     result["rt_chain"] = bool(rt_chain)
     result["scheduling"] = dict(scheduling or {})
@@ -422,7 +467,7 @@ def run_bench(cfg, config_path: Path, scenario, duration_s: float, env: dict, wo
 
 def _run_stages(cfg, config_path: Path, scenario, duration_s: float, env: dict, work: Path, *,
                 composed: bool, in_process: bool, sampling_priority: int, sampling_cpu: int, progress,
-                rt_chain: bool = False, scheduling: dict | None = None) -> dict:
+                rt_chain: bool = False, scheduling: dict | None = None, foxglove: bool = False) -> dict:
     from .core import bench_core, numpy_vs_floats
 
     machine = machine_info()
@@ -430,6 +475,7 @@ def _run_stages(cfg, config_path: Path, scenario, duration_s: float, env: dict, 
     d = cfg.loop.delay_samples
     stages: dict = {"floor": attempts(lambda a: bench_floor(duration_s, env, work, d, progress, a), "floor", progress)}
     keys = ["stack"] + (["stack_composed"] if composed else []) + (["stack_in_process"] if in_process else [])
+    keys += ["stack_foxglove"] if foxglove else []        # the 5-process stack again, with the live view
     for key in keys:
         opts = STACK_KINDS[key][0]
         stages[key] = attempts(lambda a: bench_stack(cfg, config_path, scenario, duration_s, env, work, **opts,
@@ -778,6 +824,12 @@ def format_summary(result: dict) -> str:
         lines.append(f"  composed latency p50/p99/max ms   "
                      f"{_lat(st['stack_composed'].get('sample_to_command_latency_ms', {}))}"
                      f"  (p99 {_f(result['composed']['latency_ratio_p99'], '{:.2f}')}x floor)")
+    if "stack_foxglove" in st:
+        fx, fc = result["foxglove"], st["stack_foxglove"].get("foxglove_client") or {}
+        lines.append(f"  + Foxglove p50/p99/max ms         "
+                     f"{_lat(st['stack_foxglove'].get('sample_to_command_latency_ms', {}))}"
+                     f"  (p99 {_f(fx['latency_ratio_p99'], '{:.2f}')}x floor), late {_pct(fx['late_command_ratio'])}, "
+                     f"client got {sum((fc.get('messages') or {}).values())} messages")
     if "stack_in_process" in st:
         ip = result["in_process"]
         lines.append(f"  in-process p50/p99/max ms         "
@@ -813,6 +865,8 @@ def reproduce_command(args: argparse.Namespace) -> str:
         parts.append("--composed")
     if getattr(args, "in_process", False):
         parts.append("--in-process")
+    if getattr(args, "foxglove", False):
+        parts.append("--foxglove")
     if getattr(args, "sampling_priority", 0):
         parts.append(f"--sampling-priority {args.sampling_priority}")
     if getattr(args, "sampling_cpu", -1) != -1:
@@ -835,7 +889,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from ..core.scenarios import get_scenario
     from ..run import ros_env
 
-    from ..cli import parse_sched
+    from ..ros.scheduling import parse_sched
 
     config = _existing(args.config)
     cfg = load_config(config)
@@ -855,7 +909,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         result = run_bench(cfg, args.config, scenario, args.duration, env, work, composed=args.composed,
                            in_process=args.in_process, sampling_priority=args.sampling_priority,
                            sampling_cpu=args.sampling_cpu, hog=args.hog, rt_chain=args.rt_chain,
-                           scheduling=scheduling)
+                           scheduling=scheduling, foxglove=args.foxglove)
     except KeyboardInterrupt:
         print(f"lepex bench: interrupted; every process started was stopped (logs in {work})", file=sys.stderr)
         return 130
@@ -895,6 +949,9 @@ def register(sub) -> None:
                    help="Markdown file whose generated section is rewritten (default docs/BENCHMARKS.md)")
     p.add_argument("--no-markdown", action="store_true", help="do not write the Markdown file")
     p.add_argument("--composed", action="store_true", help="also run the composed stack (its own column)")
+    p.add_argument("--foxglove", action="store_true",
+                   help="also run the 5-process stack with the Foxglove bridge (lepex run --foxglove) and one WebSocket "
+                        "client subscribed to every channel (its own column, stack_foxglove)")
     p.add_argument("--in-process", action="store_true",
                    help="also run the in-process loop (its own column): the driver runs observer, reference and "
                         "controller in its sampling thread, only driver and recorder are started; its late ratio and "

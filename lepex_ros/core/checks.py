@@ -1,8 +1,11 @@
-"""ROS-free input checks shared by the loop's components: the stamp gate and the reject counters.
+"""ROS-free input checks shared by the loop's components: plausibility bounds, the stamp gate, the reject counters.
 
 - :class:`BadMessage` and the reasons :data:`REASONS`: a rejected input and its category, the one
   class the nodes' parse functions (:mod:`lepex_ros.ros.conversions` re-exports it) and the
   components' stamp gate raise.
+- :class:`InputBounds` and :func:`check_measurement` / :func:`check_estimate`: the plausibility
+  checks of every value the loop reads (the nodes' ``parse_*`` apply the same functions to message
+  fields; the loop manager and the offline re-run to the core objects).
 - :class:`StampGate`: stamps from the past, from the future, jumps (:func:`stamp_gate` builds one
   from the ``input_check.*`` node parameters).
 - :class:`RejectStats`: rejects per reason, the consecutive-reject streak, the last rejection.
@@ -13,12 +16,21 @@ Nothing here imports rclpy: a stamp is anything with integer ``sec`` and ``nanos
 from __future__ import annotations
 
 import math
+import sys
 import time
 from typing import Any, Mapping
 
+from .model import coefficients
+from .params import PlantParams
+from ..interfaces import MEASUREMENT_NAMES
+
 __all__ = ["LAYOUT", "NON_FINITE", "OUT_OF_RANGE", "STAMP_PAST", "STAMP_FUTURE", "OBSERVER_FAULT", "REASONS",
            "BadMessage", "StampGate", "stamp_gate", "RejectStats", "COMMON_SAFETY_KEYS", "check_safety_values",
-           "is_number"]
+           "is_number", "InputBounds", "FINITE", "check_measurement", "check_measurement_values", "check_estimate",
+           "check_estimate_values"]
+
+_BIG = sys.float_info.max
+_MEASUREMENT_NAMES = MEASUREMENT_NAMES     # the names a rejection uses
 
 # BadMessage.reason values, in the order diagnostics list them (= lepex_ros.ros.conversions.REASONS)
 LAYOUT = "layout"                  # names, array sizes, a malformed stamp
@@ -36,6 +48,146 @@ class BadMessage(ValueError):
     def __init__(self, message: str, reason: str = LAYOUT):
         super().__init__(message)
         self.reason = reason
+
+
+class InputBounds:
+    """Closed plausibility intervals of every value the loop reads from a message.
+
+    The default instance (``InputBounds()``) only requires finiteness (the bounds are the largest
+    finite floats). :meth:`from_plant` derives physical bounds from the rig's parameters.
+    Attributes (all floats): ``force_N`` (|F_L|, |F_L_hat|, |r|), ``pressure_min_Pa``,
+    ``pressure_max_Pa``, ``angle_rad`` (|phi|), ``cylinder_min_m``/``cylinder_max_m`` (x_c),
+    ``joint_velocity_rad_s``, ``cylinder_velocity_m_s``, ``valve_V`` (|u| of the measurement),
+    ``spool_A`` (|x_v_hat|), ``force_rate_N_s`` (|residual of dF_L/dt|, |r'|), ``spool_rate_A_s``
+    (|residual of dx_v/dt|).
+    """
+
+    __slots__ = ("force_N", "pressure_min_Pa", "pressure_max_Pa", "angle_rad", "cylinder_min_m",
+                 "cylinder_max_m", "joint_velocity_rad_s", "cylinder_velocity_m_s", "valve_V", "spool_A",
+                 "force_rate_N_s", "spool_rate_A_s")
+
+    def __init__(self, **bounds: float):
+        for name in self.__slots__:
+            default = -_BIG if name in ("pressure_min_Pa", "cylinder_min_m") else _BIG
+            setattr(self, name, float(bounds.pop(name, default)))
+        if bounds:
+            raise TypeError(f"unknown bounds {sorted(bounds)}")
+
+    @classmethod
+    def from_plant(cls, plant: PlantParams, range_factor: float = 3.0, pressure_min_Pa: float = -1e6,
+                   pressure_max_factor: float = 2.0, angle_margin_rad: float = 0.2, stroke_margin_m: float = 0.01,
+                   max_joint_velocity_rad_s: float = 50.0, max_cylinder_velocity_m_s: float = 5.0) -> "InputBounds":
+        """Bounds for the rig ``plant`` (f = ``range_factor``):
+
+        - |F_L|, |F_L_hat|, |r| <= f A1 p_s (the stall force at supply pressure, 1787.5 N on the
+          paper rig: 5362.5 N with f = 3);
+        - p_A, p_B in [pressure_min_Pa, pressure_max_factor p_s] ([-1, 11] MPa on the paper rig);
+        - |phi| <= joint_angle_limit_rad + angle_margin_rad; x_c within the stroke
+          [dead - l0, dead - l0 + stroke] widened by stroke_margin_m on each side;
+        - |phi'| <= max_joint_velocity_rad_s, |x_c'| <= max_cylinder_velocity_m_s;
+        - |u| <= valve_voltage_limit_V (the driver saturates there; relative tolerance 1e-9);
+        - |x_v_hat| <= f k_s u_max; |residual of dx_v/dt| <= f 2 k_s u_max / tau (the spool's
+          fastest slew);
+        - |residual of dF_L/dt|, |r'| <= f (n1 k_s u_max + n3 A1 p_s) (eq. (1) at full opening and
+          stall force: 1.69e7 N/s on the paper rig).
+        """
+        c = coefficients(plant)
+        stall = plant.area_A_m2 * plant.supply_pressure_Pa
+        spool = c.ks * plant.valve_voltage_limit_V
+        lo = plant.dead_length_m - plant.neutral_length_m
+        return cls(
+            force_N=range_factor * stall,
+            pressure_min_Pa=pressure_min_Pa,
+            pressure_max_Pa=pressure_max_factor * plant.supply_pressure_Pa,
+            angle_rad=plant.joint_angle_limit_rad + angle_margin_rad,
+            cylinder_min_m=lo - stroke_margin_m,
+            cylinder_max_m=lo + plant.stroke_m + stroke_margin_m,
+            joint_velocity_rad_s=max_joint_velocity_rad_s,
+            cylinder_velocity_m_s=max_cylinder_velocity_m_s,
+            valve_V=plant.valve_voltage_limit_V * (1.0 + 1e-9),
+            spool_A=range_factor * spool,
+            force_rate_N_s=range_factor * (c.n1 * spool + c.n3 * stall),
+            spool_rate_A_s=range_factor * 2.0 * spool / c.tau,
+        )
+
+    def as_dict(self) -> dict[str, float]:
+        return {name: getattr(self, name) for name in self.__slots__}
+
+    def __repr__(self) -> str:
+        return "InputBounds(" + ", ".join(f"{k}={v:.6g}" for k, v in self.as_dict().items()) + ")"
+
+
+FINITE = InputBounds()   # finiteness only: the default of every parse_*
+
+
+def _fault(what: str, checks) -> None:
+    """Raise the BadMessage of the first failing ``(name, value, lo, hi)`` (called once a check failed)."""
+    for name, v, lo, hi in checks:
+        if not math.isfinite(v):
+            raise BadMessage(f"{what}: {name} is not finite ({v})", NON_FINITE)
+        if not lo <= v <= hi:
+            raise BadMessage(f"{what}: {name} = {v:.6g} is outside the plausible [{lo:.6g}, {hi:.6g}]", OUT_OF_RANGE)
+    raise AssertionError("a failed check did not name its value")  # pragma: no cover
+
+
+def check_measurement_values(a: float, xc: float, f: float, pa: float, pb: float, u: float, w: float, v: float,
+                             b: InputBounds) -> None:
+    """Raise the BadMessage naming the first of a measurement's values outside ``b`` (NaN included):
+    joint angle (rad), cylinder position (m), load force (N), p_A, p_B (Pa), valve (V), joint and
+    cylinder velocity (rad/s, m/s). One chained comparison on the good path."""
+    if not (-b.angle_rad <= a <= b.angle_rad and b.cylinder_min_m <= xc <= b.cylinder_max_m
+            and -b.force_N <= f <= b.force_N and b.pressure_min_Pa <= pa <= b.pressure_max_Pa
+            and b.pressure_min_Pa <= pb <= b.pressure_max_Pa and -b.valve_V <= u <= b.valve_V
+            and -b.joint_velocity_rad_s <= w <= b.joint_velocity_rad_s
+            and -b.cylinder_velocity_m_s <= v <= b.cylinder_velocity_m_s):
+        n = _MEASUREMENT_NAMES
+        _fault("measurement", (
+            (n[0], a, -b.angle_rad, b.angle_rad), (n[1], xc, b.cylinder_min_m, b.cylinder_max_m),
+            (n[2], f, -b.force_N, b.force_N), (n[3], pa, b.pressure_min_Pa, b.pressure_max_Pa),
+            (n[4], pb, b.pressure_min_Pa, b.pressure_max_Pa), (n[5], u, -b.valve_V, b.valve_V),
+            (n[0] + " velocity", w, -b.joint_velocity_rad_s, b.joint_velocity_rad_s),
+            (n[1] + " velocity", v, -b.cylinder_velocity_m_s, b.cylinder_velocity_m_s)))
+
+
+def check_measurement(m, b: InputBounds) -> None:
+    """:func:`check_measurement_values` of a :class:`~lepex_ros.core.loop.Measurement` (what a node's
+    ``parse_measurement`` checks of the message, applied to the core object)."""
+    check_measurement_values(m.joint_angle_rad, m.cylinder_position_m, m.force_N, m.pressure_A_Pa, m.pressure_B_Pa,
+                             m.valve_command_V, m.joint_velocity_rad_s, m.cylinder_velocity_m_s, b)
+
+
+def check_estimate_values(f: float, x: float, rf: float, rx: float, innov: float, accel: float,
+                          b: InputBounds) -> None:
+    """Raise the BadMessage of an estimate's values: reason ``observer_fault`` when force and spool are
+    both NaN (the observer's fault flag), else the first value outside ``b``: F_L_hat (N), x_v_hat,
+    the force and spool residuals (N/s, A/s), the innovation (N), the rate of the force residual
+    (N/s^2; NaN allowed: "not estimated")."""
+    if not (-b.force_N <= f <= b.force_N and -b.spool_A <= x <= b.spool_A
+            and -b.force_rate_N_s <= rf <= b.force_rate_N_s and -b.spool_rate_A_s <= rx <= b.spool_rate_A_s
+            and -_BIG <= innov <= _BIG and (-_BIG <= accel <= _BIG or accel != accel)):
+        if f != f and x != x:
+            raise BadMessage("estimate: flagged invalid by the observer (all NaN: observer fault)", OBSERVER_FAULT)
+        _fault("estimate", (
+            ("load_force", f, -b.force_N, b.force_N), ("spool", x, -b.spool_A, b.spool_A),
+            ("load_force residual", rf, -b.force_rate_N_s, b.force_rate_N_s),
+            ("spool residual", rx, -b.spool_rate_A_s, b.spool_rate_A_s),
+            ("innovation", innov, -_BIG, _BIG),
+            ("load_force residual rate", 0.0 if accel != accel else accel, -_BIG, _BIG)))
+
+
+def checked(check, item, b: InputBounds):
+    """``item`` if ``check(item, b)`` passes, else the BadMessage it raised (what a component's step takes)."""
+    try:
+        check(item, b)
+    except BadMessage as exc:
+        return exc
+    return item
+
+
+def check_estimate(e, b: InputBounds) -> None:
+    """:func:`check_estimate_values` of a :class:`~lepex_ros.core.loop.Estimate`."""
+    check_estimate_values(e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
+                          e.residual_force_accel_N_s2, b)
 
 
 class StampGate:

@@ -10,8 +10,8 @@ Sample k (t_k = k T):
    commit ``u`` (zero-order hold, one-sample computation delay; ``loop.delay_samples`` d puts it on
    the valve over [t_k+d, t_k+d+1)).
 
-:meth:`ClosedLoop.answer` is 2-4 (what a driver computing in its own sampling thread runs:
-``core.loop.InProcessLoop``), :meth:`ClosedLoop.step` 1-4 and :meth:`ClosedLoop.advance` 5, apart so
+:meth:`ClosedLoop.answer` is 2-4 (the loop manager, ``ros.loop_manager``, runs the same order
+through the nodes' components, with their input checks), :meth:`ClosedLoop.step` 1-4 and :meth:`ClosedLoop.advance` 5, apart so
 that a caller can change the command on its way to the driver (``bench.stall`` drops it during a
 stall); :meth:`ClosedLoop.run` strings n samples together (``core.sim``, ``bench.core``).
 """
@@ -20,7 +20,7 @@ from __future__ import annotations
 from typing import Callable, Iterator, NamedTuple
 
 from .loop import Estimate, Estimator, ForceLoop, Measurement, SimDriver
-from .params import Config, PlantParams
+from .params import Config
 from .references import Reference
 from .scenarios import Scenario
 
@@ -54,24 +54,11 @@ class ClosedLoop:
 
     def __init__(self, cfg: Config, scenario: Scenario, controller: str = "adaptive",
                  reference: Reference | None = None, driver=None, clock: Callable[[], float] | None = None):
-        driver = driver if driver is not None else SimDriver(cfg, scenario)
-        self._build(cfg, scenario.model_params(cfg.plant), controller, reference or scenario.reference,
-                    scenario.initial_force_N, driver, clock)
-
-    @classmethod
-    def without_driver(cls, cfg: Config, model: PlantParams, controller: str, reference: Reference,
-                       initial_force_N: float = 0.0, clock: Callable[[], float] | None = None) -> ClosedLoop:
-        """Steps 2-4 only (:meth:`answer`), for a driver that samples and advances itself; ``model``: the
-        observer's and controller's plant parameters, ``initial_force_N`` the force held at rest (N)."""
-        self = cls.__new__(cls)
-        self._build(cfg, model, controller, reference, initial_force_N, None, clock)
-        return self
-
-    def _build(self, cfg, model, controller, reference, initial_force_N, driver, clock) -> None:
-        self.driver = driver
-        self.estimator = Estimator(model, cfg, initial_force_N)
+        model = scenario.model_params(cfg.plant)
+        self.driver = driver if driver is not None else SimDriver(cfg, scenario)
+        self.estimator = Estimator(model, cfg, scenario.initial_force_N)
         self.loop = ForceLoop(controller, model, cfg)
-        self.reference = reference
+        self.reference = reference or scenario.reference
         self._clock = clock or _no_clock
 
     def reset(self) -> None:

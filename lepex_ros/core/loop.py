@@ -2,8 +2,10 @@
 
 ``SimDriver`` (plant + sensors + the valve hold), ``Estimator`` (observer) and ``ForceLoop``
 (controller) each advance one sample per call with an explicit sample, in the manner of a
-ros2_control ``update()``. ``core.sim`` wires them in one process; the nodes wire the same objects
-over topics, so a lockstep ROS run computes exactly what ``lepex sim`` computes.
+ros2_control ``update()``. ``core.closed_loop.ClosedLoop`` wires them in one process (``lepex
+sim``); the nodes' components (``core.components``) wire the same objects over topics or, stepped
+by the loop manager (``ros.loop_manager``), in one thread, so a lockstep ROS run and an
+in-process realtime run compute exactly what ``lepex sim`` computes.
 
 Timing of sample k (t_k = k T), with the one-sample computation delay:
 - the driver samples at t_k; its measurement carries the voltage committed for [t_k, t_k+1);
@@ -68,15 +70,17 @@ def initial_spool_A(p: PlantParams, force_N: float) -> float:
 class SimDriver:
     """The ``sim`` backend of ``hydraulic_driver``: truth plant, sensors and the valve hold.
 
-    The rig starts at rest holding ``scenario.initial_force_N`` (the valve open against the leakage).
+    The rig starts at rest holding ``scenario.initial_force_N`` (the valve open against the leakage,
+    at the truth plant's own rest state), with ``hold_V`` the voltage holding it.
     """
 
     def __init__(self, cfg: Config, scenario: Scenario):
         truth = cfg.plant
         self.T = cfg.loop.sample_period_s
         self.substeps = cfg.loop.plant_substeps
-        x0 = initial_spool_A(truth, scenario.initial_force_N)
-        self.plant = make_plant(scenario.plant, truth, force_N=scenario.initial_force_N, spool_A=x0)
+        # at rest holding the initial force (the plant's own rest state: the two-chamber plant's is not eq. (1)'s)
+        self.plant = make_plant(scenario.plant, truth, force_N=scenario.initial_force_N)
+        x0 = self.plant.out.spool_A
         self.sensors = PressureSensors(scenario.sensor_params(cfg), truth)
         self.u_limit_V = truth.valve_voltage_limit_V
         self.hold_V = x0 / truth.valve_gain_A_per_V
@@ -143,6 +147,7 @@ class Estimator:
         self.observer = RbfObserver(model, cfg.observer, cfg.loop.sample_period_s)
         self.accel = _ModelAccel(model)
         self.x0_A = initial_spool_A(model, initial_force_N)
+        self.start_at_rest = cfg.observer.start_at_rest
         self.est = Estimate()
         self._prev = None  # (u over the past sample, x_c', x_c'') of the previous measurement
 
@@ -154,6 +159,8 @@ class Estimator:
         obs = self.observer
         if self._prev is None:
             obs.reset(force_N=m.force_N, spool_A=self.x0_A)
+            if self.start_at_rest:
+                obs.start_at_rest(m.valve_command_V, m.cylinder_velocity_m_s)
         else:
             obs.update(m.force_N, *self._prev)
         self._prev = (m.valve_command_V, m.cylinder_velocity_m_s, acc)
@@ -190,30 +197,3 @@ class ForceLoop:
         inp.ref_N, inp.ref_rate_N_s, inp.ref_accel_N_s2 = ref
         inp.u_applied_V = m.valve_command_V
         return self.ctrl.compute(inp)
-
-
-class InProcessLoop:
-    """Observer, reference and controller stepped in the driver's own sampling thread.
-
-    What the three nodes compute over topics, without the two topic hops per sample: the driver
-    answers sample k itself (the command is ready ~25 us after the sample instead of several ms
-    later on a loaded 2-core machine), and publishes the estimate, reference and command for the
-    recorder. The reference is sampled at the measurement's ``time_s`` (k T), as in ``lepex sim``:
-    :meth:`step` is :meth:`core.closed_loop.ClosedLoop.answer`, the driver sampling and advancing itself.
-    """
-
-    def __init__(self, kind: str, model: PlantParams, cfg: Config, reference, initial_force_N: float = 0.0):
-        from .closed_loop import ClosedLoop   # here, not at the top: closed_loop is built on this module
-
-        self.closed = ClosedLoop.without_driver(cfg, model, kind, reference, initial_force_N)
-        self.estimator, self.loop, self.reference = self.closed.estimator, self.closed.loop, reference
-        self.ref = (0.0, 0.0, 0.0)
-
-    def reset(self) -> None:
-        self.closed.reset()
-
-    def step(self, m: Measurement) -> float:
-        """The voltage answering ``m`` (for [t_k+1, t_k+2)); ``self.estimator.est`` and ``self.ref`` hold the rest."""
-        tick = self.closed.answer(m)
-        self.ref = tick.reference
-        return tick.command_V

@@ -88,6 +88,24 @@ class RbfObserver:
         self.disturbance_rate_N_s2 = 0.0
         self.nn_rate = (0.0, 0.0)   # NN term of eq. (8) in physical units (N/s, A/s)
 
+    def start_at_rest(self, u_held_V: float, dxc_m_s: float) -> None:
+        """After :meth:`reset` at the first measurement, taken with the plant at rest (``observer.start_at_rest``):
+        the spool where the held voltage settles, x_v = k_s u (eq. (1)'s valve at rest), and the lumped
+        residual that makes eq. (8)'s F_L' zero there, -(n1 x_v - n2 x_c' - n3 F_L + n4 + NN term).
+
+        Interpretation (the paper starts its observer at zero): the model's own holding opening
+        (reset's default) and a zero residual claim that the model holds the measured force with
+        the model's voltage; a model with other leakage/flow gains than the rig then asks at once for
+        its own holding voltage instead of the one holding the rig, a step of 0.7 V on `robust`
+        (a 68 N kick in the first 2 ms). Starting from what the rig shows (at rest, this voltage)
+        the first command is the held one (bumpless)."""
+        c = self.c
+        self.spool_A = c.ks * u_held_V
+        if self.disturbance_order >= 1:
+            nf, _ = self.nn_term(self.force_N, self.spool_A, u_held_V)
+            self.disturbance_N_s = -(c.n1 * self.spool_A - c.n2 * dxc_m_s - c.n3 * self.force_N + c.n4 + nf)
+            self.nn_rate = (nf + self.disturbance_N_s, self.nn_rate[1])
+
     def nn_term(self, force_N: float, spool_A: float, u_V: float) -> tuple[float, float]:
         """W_hat S_1(H z_bar_hat) of eq. (7)-(8) in physical units (N/s, A/s)."""
         s = self.basis(force_N, spool_A, u_V)

@@ -113,6 +113,7 @@ class ObserverParams:
     disturbance_order: int = P(1, "", 1, 2, "1: residual held per sample; 2: residual and its rate (tracks ramps: lag error ~ (w/p)^2)", "extension")
     nn_output_scale: float = P(1e-3, "", 0.0, 1e3, "gain on the NN term of eq. (8) in normalised units (1 = as printed; W0 ~ U[0, 0.3] then biases x_v_hat by ~3e-5 A, i.e. ~10 N of force)", "interpretation of eq. (7)")
     force_range_N: float = P(400.0, "N", 1.0, 1e6, "half range of F_L spanned by the RBF centres", "", lo_open=True)
+    start_at_rest: bool = P(True, "", doc="the first measurement is taken at rest: x_v_hat = k_s u of the held voltage and the lumped residual from F_L' = 0 there (bumpless start); false: the model's holding opening and a zero residual", paper="interpretation (the paper starts at zero)")
 
 
 @dataclass(frozen=True)
@@ -372,6 +373,20 @@ def read_yaml_file(path: str | Path, what: str = "a readable YAML file") -> tupl
         raise ParameterError(source, "<file>", where, "valid YAML", f"YAML syntax error ({getattr(exc, 'problem', exc)})") from None
 
 
+def read_yaml_mapping(path: str | Path, what: str, keys: tuple[str, ...],
+                      known: str = "one of the keys") -> tuple[Mapping[str, Any], str]:
+    """:func:`read_yaml_file` of a file whose document must be a mapping with keys from ``keys``;
+    :class:`ParameterError` names the file and the first wrong top-level type or unknown key."""
+    data, source = read_yaml_file(path, what)
+    if not isinstance(data, Mapping):
+        raise ParameterError(source, "<file>", type(data).__name__, "a mapping with the keys " + ", ".join(keys),
+                             "wrong top-level type")
+    for key in data:
+        if key not in keys:
+            raise ParameterError(source, str(key), data[key], f"{known} " + ", ".join(keys), "unknown key")
+    return data, source
+
+
 def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Config:
     """Load and validate a rig YAML file (``plant:``, ``observer:``, ... groups).
 
@@ -413,4 +428,20 @@ def dump_config(cfg: Config) -> dict[str, dict[str, Any]]:
     for key, value in cfg.flat().items():
         g, f = key.split(".", 1)
         out.setdefault(g, {})[f] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def parse_set_overrides(items: list[str]) -> dict:
+    """The CLI's ``--set group.key=value`` overrides (every command that takes a config); values are
+    parsed as YAML scalars (``true``, ``1.5e9``) and checked against the schema (ParameterError)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in SCHEMA:
+            raise ParameterError("--set", key, item, "KEY=VALUE with KEY a schema key (e.g. controller.K2=24)",
+                                 "unknown key" if sep else "malformed override")
+        try:
+            out[key] = validate_value(key, yaml_load(value), source="--set")
+        except yaml.YAMLError:
+            raise ParameterError("--set", key, value, SCHEMA[key].allowed(), "not a YAML scalar") from None
     return out

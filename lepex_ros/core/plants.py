@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .model import Geometry, coefficients
+from .model import Geometry, coefficients, holding_spool_A
 from .params import PlantParams
 
 END_STOP_STIFFNESS_N_PER_M = 2.0e7   # why: keeps the stroke ends from being crossed in fault runs
@@ -101,8 +101,11 @@ class Eq1Plant(_Plant):
     as the split the two-chamber plant would have at the same F_L, p_s/2 +- (F_L - F_null)/(2 A_i).
     """
 
-    def __init__(self, p: PlantParams, force_N: float = 0.0, phi_rad: float = 0.0, spool_A: float = 0.0):
+    def __init__(self, p: PlantParams, force_N: float = 0.0, phi_rad: float = 0.0, spool_A: float | None = None):
+        """``spool_A`` None: the opening that holds ``force_N`` at rest (eq. (1) with F_L' = 0, x_c' = 0)."""
         super().__init__(p)
+        if spool_A is None:
+            spool_A = holding_spool_A(self.c, force_N)
         self.x = [phi_rad, 0.0, force_N, spool_A]
         c, joint = self.c, self._joint
         n1, n2, n3, n4, ks, tau = c.n1, c.n2, c.n3, c.n4, c.ks, c.tau
@@ -162,14 +165,20 @@ class TwoChamberPlant(_Plant):
     eq. (1)'s n1, n2, n3 (tested in test/test_model_plants.py).
     """
 
-    def __init__(self, p: PlantParams, force_N: float = 0.0, phi_rad: float = 0.0, spool_A: float = 0.0):
+    def __init__(self, p: PlantParams, force_N: float = 0.0, phi_rad: float = 0.0, spool_A: float | None = None):
+        """``spool_A`` None: at rest holding ``force_N`` (:meth:`rest_state`: both chambers in flow
+        balance); given: that opening with the pressures split symmetrically (not at rest)."""
         super().__init__(p)
         a1, a2 = p.area_A_m2, p.area_B_m2
         self.h0 = 2.0 * p.initial_volume_m3 / (a1 + a2)
         self.kq = (2 * p.flow_gain_m3_per_s_A * a1 / (a1 + a2), 2 * p.flow_gain_m3_per_s_A * a2 / (a1 + a2))
         ctot = 2 * p.flow_pressure_coeff_m3_per_s_Pa + p.leakage_m3_per_s_Pa
         self.cleak = (2 * a1 * ctot / (a1 + a2), 2 * a2 * ctot / (a1 + a2))
-        self.x = [phi_rad, 0.0, *self.pressures_for_force(force_N), spool_A]
+        if spool_A is None:
+            pa, pb, spool_A = self.rest_state(force_N)
+        else:
+            pa, pb = self.pressures_for_force(force_N)
+        self.x = [phi_rad, 0.0, pa, pb, spool_A]
         self._f = self._make_rhs()
         self._fill()
 
@@ -196,6 +205,39 @@ class TwoChamberPlant(_Plant):
                     beta / (vb0 - a2 * xc) * (-qb - cb * (pb - half) + a2 * dxc),
                     (ks * u - xv) / tau)
         return f
+
+    def rest_state(self, force_N: float) -> tuple[float, float, float]:
+        """(p_A Pa, p_B Pa, x_v A) at rest (x_c' = 0) holding ``force_N``: each chamber's orifice flow
+        balances its leakage toward p_s/2 and A1 p_A - A2 p_B = ``force_N``. Eq. (1)'s holding opening
+        is this model's only to first order: starting from it with the symmetric split of
+        :meth:`pressures_for_force` kicked the `robust` rig by 31 N in the first millisecond, before
+        any command (the start-up the wearer feels first). Solved by nested bisection (scipy's brentq:
+        each chamber's balance is monotone in its pressure, the force monotone in the opening)."""
+        from scipy.optimize import brentq
+
+        p = self.p
+        ps, half = p.supply_pressure_Pa, 0.5 * p.supply_pressure_Pa
+        a1, a2 = p.area_A_m2, p.area_B_m2
+        kqa, kqb = self.kq[0] / math.sqrt(half), self.kq[1] / math.sqrt(half)
+        ca, cb = self.cleak
+
+        def pa_of(xv: float) -> float:      # chamber A: inflow kqa xv sqrt(drop) = leakage ca (pa - ps/2)
+            drop = (lambda pa: ps - pa) if xv >= 0.0 else (lambda pa: pa)
+            return brentq(lambda pa: kqa * xv * math.sqrt(max(drop(pa), 0.0)) - ca * (pa - half), 0.0, ps,
+                          xtol=1e-9)
+
+        def pb_of(xv: float) -> float:      # chamber B: the mirror image
+            drop = (lambda pb: pb) if xv >= 0.0 else (lambda pb: ps - pb)
+            return brentq(lambda pb: -kqb * xv * math.sqrt(max(drop(pb), 0.0)) - cb * (pb - half), 0.0, ps,
+                          xtol=1e-9)
+
+        lim = abs(self.c.ks) * p.valve_voltage_limit_V
+        try:
+            xv = brentq(lambda xv: a1 * pa_of(xv) - a2 * pb_of(xv) - force_N, -lim, lim, xtol=1e-15)
+        except ValueError:
+            raise ValueError(f"two-chamber plant: no rest state holds {force_N:g} N within the valve's range "
+                             f"+-{p.valve_voltage_limit_V:g} V") from None
+        return pa_of(xv), pb_of(xv), xv
 
     def pressures_for_force(self, force_N: float) -> tuple[float, float]:
         """Chamber pressures giving ``force_N``, split symmetrically about the null (as Eq1Plant reports)."""

@@ -25,10 +25,15 @@ class Scenario:
     reference: Reference = field(default_factory=SineReference)
     initial_force_N: float = 0.0
     description: str = ""
+    # PlantParams field -> value the model starts from instead of the truth's (before model_scale);
+    # empty for the shipped scenarios; set by core.mismatch.apply for --model-scale / --truth-set
+    model_values: dict = field(default_factory=dict)
 
     def model_params(self, truth: PlantParams) -> PlantParams:
-        """The observer's and controller's model: the truth with this scenario's errors applied."""
-        return dataclasses.replace(truth, **{k: getattr(truth, k) * f for k, f in self.model_scale.items()})
+        """The observer's and controller's model: the truth (with ``model_values`` in place of its own
+        values, if any) with this scenario's errors applied."""
+        base = dataclasses.replace(truth, **self.model_values) if self.model_values else truth
+        return dataclasses.replace(base, **{k: getattr(base, k) * f for k, f in self.model_scale.items()})
 
     def sensor_params(self, cfg: Config) -> SensorParams:
         return dataclasses.replace(cfg.sensors, **self.sensors)

@@ -47,7 +47,6 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..core.loop import initial_spool_A
 from ..core.params import Config
 from ..core.plants import make_plant
 from ..core.scenarios import get_scenario
@@ -155,7 +154,7 @@ class RigEmulator:
         p = cfg.plant
         self.T, self.substeps = cfg.loop.sample_period_s, cfg.loop.plant_substeps
         f0 = self.scenario.initial_force_N
-        self.plant = make_plant(self.scenario.plant, p, force_N=f0, spool_A=initial_spool_A(p, f0))
+        self.plant = make_plant(self.scenario.plant, p, force_N=f0)     # at rest (the plant's own rest state)
         self.channels = daq.channels()
         self.cal_in = tuple(daq.inputs[n] for n in INPUTS)
         self.cal_out = daq.outputs["valve"]

@@ -38,7 +38,7 @@ loop topics):
   (the driver now waits for them), lost with either executor.
 * The callback: receive time from ``time.time_ns()`` (0.5 us; ``Clock.now()`` takes 19 us here)
   unless ``use_sim_time``; the bag writer appends the MCAP record itself (7-9 us instead of
-  14-23 us, :mod:`lepex_ros.ros.bag`).
+  14-23 us, :mod:`lepex_ros.bag.writer`).
 * Spinning: one ``spin_until_future_complete(stopped, timeout_sec=5)`` call, whose future the
   signal handler completes; the handler runs inside the next Python callback, so a stop takes
   effect within one tick timer period (0.25 s). Not ``spin_once`` in a loop: it returns after
@@ -71,7 +71,7 @@ loop topics):
   threshold had risen: [heap] +4 MiB in 90 s, RSS +0.8-2 MiB/min; :func:`main` fixes the
   threshold (:func:`fix_malloc_mmap_threshold`); (2) mcap's list of chunk indexes, ~580 B of
   Python objects per chunk (one a second: ~35 KiB/min), kept serialised now (~130 B,
-  :mod:`lepex_ros.ros.bag`); (3) per-window ``spin_until_future_complete`` calls (above).
+  :mod:`lepex_ros.bag.writer`); (3) per-window ``spin_until_future_complete`` calls (above).
   tracemalloc (60-96 s at 5 kHz) found no other Python growth: no per-message objects, counts
   dicts or statistics accumulate. A one-off plateau, not a slope: Fast DDS allocates reader
   history entries as it needs them, up to 1000 per topic, i.e. a step each time the recorder lags
@@ -81,7 +81,7 @@ loop topics):
 
 SIGINT and SIGTERM both stop the recorder and close the bag (exactly once); the bag path and the
 per-topic counts are printed at exit. Crash robustness (kill -9) is described in
-:mod:`lepex_ros.ros.bag`.
+:mod:`lepex_ros.bag.writer`.
 
 Recording faults (docs/safety.md, "Recording faults"). The control loop never depends on the
 recorder: no loop node waits for it once running, so every recording fault ends the *recording*,
@@ -101,10 +101,10 @@ never the run.
   second: message ``recording stopped: ...`` with ``errno``, ``error``, ``failed_path``,
   ``messages_on_disk`` among the values. At SIGINT/SIGTERM it exits with code 1 (0 otherwise), so
   a supervisor sees that the recording is incomplete. The part written reads like a crashed
-  recording (``lepex analyze`` warns and reads it up to the cut; ``python -m lepex_ros.ros.bag
+  recording (``lepex analyze`` warns and reads it up to the cut; ``python -m lepex_ros.bag
   recover`` makes a complete bag of it).
 * kill -9 of the recorder: the loop keeps running (the driver's watchdog and valve do not involve
-  the recorder); the bag holds every completed chunk (see :mod:`lepex_ros.ros.bag`).
+  the recorder); the bag holds every completed chunk (see :mod:`lepex_ros.bag.writer`).
 """
 from __future__ import annotations
 
@@ -127,7 +127,7 @@ from rclpy.task import Future
 
 from ..core.params import ParameterError
 from ..interfaces import RECORDED_TOPICS
-from ..ros.bag import BagError, BagSummary, BagWriteError, BagWriter
+from ..bag.writer import BagError, BagSummary, BagWriteError, BagWriter
 from ..ros.gc_pauses import freeze_heap
 from ..ros.node_utils import ERROR, OK, WARN, DiagnosticsPublisher, make_executor
 from ..ros.node_utils import message_class as _message_class

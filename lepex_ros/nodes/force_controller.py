@@ -105,6 +105,7 @@ if ``keep_weights_on_reset`` (default false) and they are finite and within the 
 """
 from __future__ import annotations
 
+import threading
 import time
 
 from rcl_interfaces.msg import SetParametersResult
@@ -113,6 +114,8 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from lepex_ros.core.checks import OBSERVER_FAULT, check_estimate, check_measurement, checked
+from lepex_ros.core.components.observer import FAULT_FLAG
 from lepex_ros.core.components.controller import (CONTROLLER_KINDS, PENDING_SAMPLES, PREVIEW_RING,  # noqa: F401
                                                   RUNOUT_MODES, ControllerComponent, check_controller_kind,
                                                   check_runout_mode)
@@ -124,7 +127,7 @@ from lepex_ros.ros.conversions import BadMessage, parse_estimate, parse_measurem
 from lepex_ros.ros.node_utils import (COMMAND_TOPIC, COMMAND_WRITER_QOS, ESTIMATE_TOPIC, INPUT_CHECK_SPECS,
                                       KEEP_WEIGHTS_SPEC, LOOP_QOS, MAX_REJECTS_SPEC, MEASUREMENT_TOPIC,
                                       REFERENCE_TOPIC, DiagnosticsPublisher, TimingStats,
-                                      declare_checked_parameter, declare_node_parameters, declare_scenario,
+                                      component_log, declare_checked_parameter, declare_node_parameters, declare_scenario,
                                       input_bounds, node_spec, run_node)
 from lepex_ros.ros.params import declare_schema
 
@@ -168,9 +171,13 @@ class ForceControllerNode(Node):
     waited_for_preview = _forwarded("waited_for_preview")
     last_ns = _forwarded("last_ns")
 
-    def __init__(self, **node_kwargs):
+    def __init__(self, stepped: bool = False, lock=None, outbox=None, **node_kwargs):
+        """``stepped``, ``lock``, ``outbox``: built for the loop manager (as ``RbfObserverNode``)."""
         super().__init__(NODE_NAME, **node_kwargs)
-        self.component = ControllerComponent(log=self._log)
+        self._lock = lock if lock is not None else threading.RLock()
+        self.stepped = stepped
+        self._outbox = outbox
+        self.component = ControllerComponent(log=component_log(self))
         self._live = False
         # registered before every other parameter callback, so rclpy calls it last: once each declared
         # check agreed, the component is configured with the candidate values or refuses them
@@ -203,7 +210,7 @@ class ForceControllerNode(Node):
         self._cmd_codec = JointStateCodec(COMMAND_NAMES, "valve command")
         self._cmd = encode_command(0.0, 0, self._cmd_codec)    # the last published (a lockstep re-send gets it again)
         self._pub = self.create_publisher(JointState, COMMAND_TOPIC, COMMAND_WRITER_QOS)
-        self._subs = [
+        self._subs = [] if stepped else [
             self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement, LOOP_QOS, raw=True),
             self.create_subscription(JointState, ESTIMATE_TOPIC, self._on_estimate, LOOP_QOS, raw=True),
             self.create_subscription(JointTrajectory, REFERENCE_TOPIC, self._on_reference, LOOP_QOS, raw=True),
@@ -220,12 +227,6 @@ class ForceControllerNode(Node):
     @_answer.setter
     def _answer(self, fn) -> None:
         self.component._answer = fn
-
-    def _log(self, level: str, text: str) -> None:
-        if level == "error":
-            self.get_logger().error(text)
-        else:
-            self.get_logger().info(text)
 
     # ------------------------------------------------------------ parameters
     def _configure_on_set(self, params) -> SetParametersResult:
@@ -250,20 +251,64 @@ class ForceControllerNode(Node):
                 values[k] = check_spec_value(_SAFETY_BY_KEY[k], changed[k], source)
             bounds = input_bounds(cfg.plant, values)
             scenario = get_scenario(changed["scenario"]) if "scenario" in changed else comp.scenario
-            commands = comp.configure(cfg, scenario, changed.get("controller_kind", comp.kind), values,
-                                      changed.get("preview_runout", comp.runout_mode), rebuild=rebuild)
+            with self._lock:           # the loop manager's tick boundary (stepped); uncontended otherwise
+                commands = comp.configure(cfg, scenario, changed.get("controller_kind", comp.kind), values,
+                                          changed.get("preview_runout", comp.runout_mode), rebuild=rebuild)
+                self.safety, self.bounds = values, bounds
+                self._publish(commands)
         except (ValueError, TypeError) as exc:     # ParameterError is a ValueError
             return SetParametersResult(successful=False, reason=str(exc))
-        self.safety, self.bounds = values, bounds
-        self._publish(commands)
         return _OK
 
     # ------------------------------------------------------------ callbacks
-    def _publish(self, commands) -> None:
+    def _publish(self, commands, stamp_ns: int = -1):
+        """Publish ``commands`` (stepped: queue them on the outbox); the volts answering ``stamp_ns``, or None."""
+        answer = None
         for c in commands:
             if not c.resend:           # a re-send publishes the last message again
                 self._cmd = encode_command(c.volts, c.stamp_ns, self._cmd_codec)
-            self._pub.publish(self._cmd)
+            if self._outbox is not None:
+                self._outbox.put(self._pub, self._cmd)
+            else:
+                self._pub.publish(self._cmd)
+            if c.stamp_ns == stamp_ns:
+                answer = c.volts
+        return answer
+
+    # ------------------------------------------------------------ stepped by the loop manager
+    @property
+    def loop_publisher(self):
+        return self._pub
+
+    def step(self, stamp_ns: int, m, estimate, preview):
+        """The loop manager's call (its tick, the lock held): a new reference preview (or None), the
+        measurement the driver read and the observer's answer to it (an Estimate, the observer's
+        ``FAULT_FLAG``, or None: the observer rejected it, so no estimate exists), each checked with
+        this node's bounds as its topic callbacks check the messages, then handed to the component
+        in the order the topics deliver them. Returns the volts answering ``stamp_ns`` (None: no
+        answer at this tick: an input rejected, or waiting for a preview); every command the
+        component gives is queued for publishing."""
+        comp = self.component
+        n = comp.commands
+        answer = None
+        if preview is not None:
+            answer = self._publish(comp.on_preview(preview), stamp_ns)
+        got = self._publish(comp.on_measurement(stamp_ns, checked(check_measurement, m, self.bounds)), stamp_ns)
+        if got is not None:
+            answer = got
+        if estimate is not None:
+            e = (BadMessage("estimate: flagged invalid by the observer (all NaN: observer fault)", OBSERVER_FAULT)
+                 if estimate is FAULT_FLAG else checked(check_estimate, estimate, self.bounds))
+            got = self._publish(comp.on_estimate(stamp_ns, e), stamp_ns)
+            if got is not None:
+                answer = got
+        if comp.commands != n:
+            self.timing.add(time.perf_counter() - comp.answer_started)
+        return answer
+
+    def restart_stepped(self) -> None:
+        """A new activation of the manager's driver: stamps and pending samples forgotten, the law afresh."""
+        self.component.reset(keep_weights=False)
 
     def _on_measurement(self, data: bytes) -> None:
         comp = self.component
@@ -317,13 +362,17 @@ class ForceControllerNode(Node):
                 self.timing.add(time.perf_counter() - comp.answer_started)
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        response.message = self.component.reset(self.safety["keep_weights_on_reset"])
+        with self._lock:
+            response.message = self.component.reset(self.safety["keep_weights_on_reset"])
         response.success = True
         return response
 
     def _diagnostics(self):
-        level, message, values = self.component.status()
-        values.update(self.timing.report())
+        with self._lock:
+            level, message, values = self.component.status()
+            values.update(self.timing.report())
+        if self.stepped:
+            values["stepped_by"] = "lepex_loop (loop manager: no subscription)"
         return level, message, values
 
 

@@ -159,6 +159,7 @@ FIRST_SAMPLE_WAIT_S = 0.5            # the first-sample thread re-checks its sto
 NOW_SOURCES = ("auto", "measurement", "wall_clock")   # the now_source parameter (module docstring)
 NOW_FROM_STAMPS = "measurement stamps"
 NOW_FROM_WALL_CLOCK = "wall clock (measurement reader closed after the first sample)"
+NOW_FROM_LOOP = "the loop manager's sample stamps (stepped)"
 # now_source auto: the wall clock only if the first stamps were at most this far from this machine's
 # wall clock when polled (a driver on another host, its clock off by more, keeps the reader). Below
 # horizon - period (80 ms): an offset it lets through still leaves the controller preview to spare.
@@ -244,9 +245,18 @@ class _Stamp:
 
 
 class ForceReferenceNode(Node):
-    def __init__(self, **node_kwargs):
+    """``stepped``: built for the loop manager (``ros.loop_manager``): no measurement reader, no poll
+    timer, no first-sample thread; :meth:`step` with each sample's stamp is "now" (the first is the
+    time base) and publishes a preview every ``preview_period_s`` of stamps; ``lock``: the lock the
+    manager's tick holds; ``outbox``: where the previews go to be published."""
+
+    def __init__(self, stepped: bool = False, lock=None, outbox=None, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
-        self._lock = threading.RLock()   # timer, parameter callbacks (executor) and the first-sample thread
+        # timer, parameter callbacks (executor) and the first-sample thread; stepped: the tick too
+        self._lock = lock if lock is not None else threading.RLock()
+        self.stepped = stepped
+        self._outbox = outbox
+        self._fresh = False             # stepped: a preview was published since the last step
         # All groups, although only loop.sample_period_s and the plant are read: cross-group
         # constraints (e.g. loop.plant_substeps against the plant's leakage pole) are then checked
         # against the rig's own plant, not the schema defaults, exactly as in the other nodes.
@@ -294,18 +304,21 @@ class ForceReferenceNode(Node):
         # a private node of the same context that no executor spins: the measurement reader
         # (best effort, keep last 10, raw: only the stamp of the newest is read, when polled); it
         # stays for the first sample whatever now_source says, and may be closed after it
-        self._poll_node = rclpy.create_node(f"_{self.get_name()}_poll", context=self.context,
-                                            namespace=self.get_namespace(), use_global_arguments=False,
-                                            enable_rosout=False, start_parameter_services=False)
         self._meas_sub = None
         self._note = ""                 # what the reader's opening or closing has to log (outside the lock)
-        self._open_reader()
-        self._make_timer()
         self._stop_waiting = threading.Event()
         self._wake = _rclpy.GuardCondition(self.context.handle)
         self._waiter = threading.Thread(target=self._wait_first_sample, name="force_reference_first_sample",
                                         daemon=True)
-        self._waiter.start()
+        if stepped:                     # the tick gives "now": no reader, timer or waiting thread
+            self._poll_node = None
+        else:
+            self._poll_node = rclpy.create_node(f"_{self.get_name()}_poll", context=self.context,
+                                                namespace=self.get_namespace(), use_global_arguments=False,
+                                                enable_rosout=False, start_parameter_services=False)
+            self._open_reader()
+            self._waiter.start()
+        self._make_timer()
         self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
 
     # ------------------------------------------------------------ limits and the profile
@@ -383,6 +396,9 @@ class ForceReferenceNode(Node):
             self._r, self._dr, self._ddr = np.zeros(n), np.zeros(n), np.zeros(n)
 
     def _make_timer(self) -> None:
+        self._step_period_ns = round(self.limits["preview_period_s"] * 1e9)
+        if self.stepped:
+            return
         if self._timer is not None:
             self.destroy_timer(self._timer)
         self._timer = self.create_timer(self.limits["preview_period_s"], self._on_timer,
@@ -450,7 +466,9 @@ class ForceReferenceNode(Node):
 
     def _update_now(self) -> bool:
         """Move "now" on (caller holds the lock): the wall clock once the reader is closed, else a poll
-        of the measurement reader. True if "now" moved on."""
+        of the measurement reader. True if "now" moved on. Stepped: "now" is the last stamp :meth:`step` got."""
+        if self.stepped:
+            return False
         if self._meas_sub is None:
             if self.t0_ns is None:
                 return False
@@ -643,11 +661,51 @@ class ForceReferenceNode(Node):
             ns += T
         self.clipped_force += clipped
         self.rate_limited += limited
-        self._pub.publish(self._encoder.encode(start_ns, r_out, dr_out, ddr_out))
+        data = self._encoder.encode(start_ns, r_out, dr_out, ddr_out)
+        if self._outbox is not None:
+            self._outbox.put(self._pub, data)
+        else:
+            self._pub.publish(data)
+        self._fresh = True
         self._sent.spare().set_points(start_ns, T, r_out, dr_out, ddr_out)
         self._sent.commit()
         self._counted_to_ns = max(self._counted_to_ns, start_ns + (n - 1) * T)
         self.previews += 1
+
+    # ------------------------------------------------------------ stepped by the loop manager
+    @property
+    def loop_publisher(self):
+        return self._pub
+
+    def step(self, stamp_ns: int, force_N: float):
+        """The loop manager's call (its tick, the lock held), once per sample: the sample's stamp is
+        "now" (the first one the time base t0, its force the rate limiter's start); a preview from it
+        is published when ``preview_period_s`` of stamps have passed since the last preview's start
+        (the timer's role in the separate process). Returns the newest published preview if one was
+        published since the last call (this one or a change from ``set_parameters``), else None."""
+        if self.t0_ns is None:
+            self.t0_ns = stamp_ns
+            self._first_force = force_N
+            self.first_stamp_age_ns = 0
+        self.newest_ns = self.newest_stamp_ns = stamp_ns
+        last = self._sent.newest
+        if last is None or stamp_ns - last.start_ns >= self._step_period_ns:
+            if last is not None:
+                ahead = last.end_ns - stamp_ns
+                if self._ahead_min_ns is None or ahead < self._ahead_min_ns:
+                    self._ahead_min_ns = ahead
+            self._publish(stamp_ns, change=False)
+        if self._fresh:
+            self._fresh = False
+            return self._sent.newest
+        return None
+
+    def restart_stepped(self) -> None:
+        """A new activation of the manager's driver: the next stamp is the new time base."""
+        self.t0_ns = self.newest_ns = self.newest_stamp_ns = None
+        self._sent = PreviewRing(size=4)
+        self._counted_to_ns = -1
+        self._fresh = False
 
     # ------------------------------------------------------------ shutdown
     def destroy_node(self):
@@ -673,13 +731,15 @@ class ForceReferenceNode(Node):
             last = self._sent.newest
             ahead_min, self._ahead_min_ns = self._ahead_min_ns, None
             values = {"reference": format_reference_spec(self.reference), "previews": self.previews,
+                      **({"stepped_by": "lepex_loop (loop manager: \"now\" is each sample's stamp)"} if self.stepped else {}),
                       "change_previews": self.change_previews, "switches": self.switches, "polls": self.polls,
                       "preview_points": self._encoder.n,
                       "preview_horizon_s": f"{self.limits['preview_horizon_s']:.6g}",
                       "preview_period_s": f"{self.limits['preview_period_s']:.6g}",
                       "force_limit_N": f"{self.force_limit_N:.6g}", "rate_limit_N_s": f"{self.rate_limit_N_s:.6g}",
                       "clipped_force": self.clipped_force, "rate_limited": self.rate_limited,
-                      "now_source": NOW_FROM_STAMPS if self._meas_sub is not None else NOW_FROM_WALL_CLOCK,
+                      "now_source": (NOW_FROM_LOOP if self.stepped else NOW_FROM_STAMPS if self._meas_sub is not None
+                                     else NOW_FROM_WALL_CLOCK),
                       "now_source_param": self.now_mode, "reader_closes": self.reader_closes,
                       "first_stamp_age_ms": (f"{self.first_stamp_age_ns / 1e6:.3f}"
                                              if self.first_stamp_age_ns is not None else "none"),

@@ -35,6 +35,29 @@ and the node's own (read at configure; a change takes effect at the next configu
 ``sampling_cpu``       -1: realtime only, pin the sampling thread to this CPU (-1: no pinning)
 ``lock_memory``        false: realtime only, mlockall(MCL_CURRENT | MCL_FUTURE) before sampling
                        (all three report in diagnostics ``timing`` when refused; docs/rig.md)
+``force_limit_N``, ``relief_pressure_Pa``: 1200 N, 6e6 Pa: the limits of the latched safe stop
+``max_consecutive_rejects``  3: more rejected commands in a row: 0 V until a valid one
+``min_measurement_readers``  1: the first sample waits for this many matched measurement readers
+``diag_*``             the loop statistics' warn/error thresholds (core.loopstats.Thresholds)
+
+The policy (which voltage, saturation, watchdog, e-stop, limits, rejects, duration, statistics,
+status) is the ROS-free :class:`lepex_ros.core.components.driver.DriverComponent`, stepped by hand
+in ``test/test_driver_component.py``; the backend is a :class:`lepex_ros.core.hardware.Hardware`;
+the sampling thread's timing is :mod:`lepex_ros.rt.timing`. This module declares, wires, spins
+and publishes.
+
+Under the loop manager (``lepex_loop``, ``lepex run --in-process``)
+------------------------------------------------------------------
+:class:`lepex_ros.ros.loop_manager.LoopManager` attaches itself (:meth:`HydraulicDriver.attach_loop`,
+before configure; realtime only, configure refuses lockstep): there is no command subscription
+and no input monitor; at each tick, after the sample is published, the sampling thread calls the
+manager, which steps the observer, reference and controller nodes of the same process, and the
+voltage it returns is the command answering that sample (committed at the next tick as a command
+from the topic would be: saturated, e-stop, watchdog and reject streak alike; no answer = a late
+tick). The stamp of sample k is the plant's clock t_first + k T (sim) or the tick's deadline (daq);
+``command_latency_*`` is then the tick's deadline -> the answer computed. Diagnostics add
+``loop_manager``, ``loop_fault``, ``loop_step_exceptions``, ``loop_unanswered_samples``,
+``outbox_*``; ``in_process_loop`` is ``true``.
 
 The daq backend
 ---------------
@@ -100,19 +123,14 @@ lockstep mode
 
 Commands are saturated at +-``valve_limit_V``; a malformed or non-finite command
 (:class:`~lepex_ros.ros.conversions.BadMessage`) is rejected and counted, the held voltage is kept
-(lockstep: the sim does not advance), and after more than ``REJECT_LIMIT`` consecutive rejected
+(lockstep: the sim does not advance), and after more than ``max_consecutive_rejects`` consecutive rejected
 commands the valve is held at 0 V until a valid one arrives. The e-stop latches 0 V (commands are
 ignored) across all lifecycle transitions until ``~/reset_estop``, which is refused while a fault
 persists (realtime watchdog tripped, commands being rejected, a sampling-thread failure).
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import dataclasses
-import math
-from collections import deque
-import os
 import signal
 import sys
 import threading
@@ -132,139 +150,77 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from lepex_ros.core.loop import SimDriver
-from lepex_ros.core.loopstats import ERROR as STATS_ERROR, WARN as STATS_WARN, LatencyWindow, PeriodStats, Thresholds, judge
+from lepex_ros.core.components.driver import (BACKENDS, DEFAULT_MAX_REJECTS, SETTING_DEFAULTS,
+                                              DriverComponent, check_settings, open_hardware)
+from lepex_ros.core.loopstats import ERROR as STATS_ERROR, Thresholds, judge
 from lepex_ros.core.params import ParameterError
-from lepex_ros.core.scenarios import SCENARIOS, get_scenario
+from lepex_ros.core.scenarios import SCENARIOS
 from lepex_ros.ros import codecs, conversions as conv
-from lepex_ros.core.watchdog import DEFAULT_HOLD_S, DEFAULT_RAMP_S, StallPolicy
 from lepex_ros.ros import scheduling
 from lepex_ros.ros.gc_pauses import freeze_heap, monitor as gc_monitor
-from lepex_ros.ros.node_utils import CLOCK_QOS, COMMAND_QOS, COMMAND_WRITER_QOS, DIAGNOSTICS_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor, spin_until_stopped, take_all
+from lepex_ros.ros.node_utils import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, LOOP_WRITER_QOS, component_log,
+                                      make_executor, spin_until_stopped, take_all)
 from lepex_ros.ros.params import declare_schema
+from lepex_ros.rt.timing import AbsoluteSleeper, realtime_setup
+
+from ..interfaces import CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, REFERENCE_TOPIC
+from ..interfaces import COMMAND_NAMES, MEASUREMENT_NAMES, TRUTH_NAMES
+from ..interfaces import PreviewError, preview_span_ns
+from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC
 
 NODE_NAME = "hydraulic_driver"
-from ..interfaces import CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, MEASUREMENT_TOPIC  # noqa: E402
-from ..interfaces import ESTIMATE_TOPIC, REFERENCE_TOPIC  # noqa: E402
-from ..interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES, TRUTH_NAMES  # noqa: E402
-from ..interfaces import PreviewError, preview_span_ns  # noqa: E402
-from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC  # noqa: E402
-
-BACKENDS = ("sim", "daq")
-MODES = ("lockstep", "realtime")
-REJECT_LIMIT = 3          # more consecutive rejected commands than this: valve held at 0 V
+REJECT_LIMIT = DEFAULT_MAX_REJECTS      # the default of max_consecutive_rejects (kept for readers of this name)
 DIAGNOSTICS_PERIOD_S = 1.0
-SCHEMA_GROUPS = ("plant", "loop", "sensors", "observer", "controller", "pid")   # the last three: in_process_loop
+# the whole schema, although the driver reads plant, loop and sensors only: a parameter file is then
+# refused by every node alike (a bad controller.K2 too), and cross-group constraints are checked
+# against the rig's own values (as force_reference does)
+SCHEMA_GROUPS = None
 GIL_SWITCH_INTERVAL_S = 1e-4     # lepex_stack only: four nodes' callbacks share the GIL with the sampling thread
 LOCKSTEP_POLL_S = 0.01    # lockstep: first-sample gate and re-send check
 REALTIME_READER_WAIT_S = 10.0   # realtime: the first sample waits at most this long for its readers
-LOG_THROTTLE_S = 1.0      # watchdog trip/recovery and reject logs: at most one per second each
-
+# which node publishes each input the watchdog may find missing (lepex_ros.interfaces' contract)
+INPUT_PUBLISHERS = {ESTIMATE_TOPIC: "rbf_observer", REFERENCE_TOPIC: "force_reference"}
 
 _SUCCESS, _FAILURE, _ERROR = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
                               TransitionCallbackReturn.ERROR)
+_LEVELS = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
+
+# the node's own parameters: name -> description (defaults: core.components.driver.SETTING_DEFAULTS)
+_OWN = {
+    "backend": f"hardware backend, one of {', '.join(BACKENDS)}",
+    "scenario": f"sim backend plant/sensors, one of {', '.join(SCENARIOS)}",
+    "mode": "'realtime': 1 kHz on the wall clock; 'lockstep': one sample per command, sim time on /clock",
+    "command_timeout_s": "command watchdog: no fresh command for this long (wall clock): the held voltage starts "
+                         "its ramp to the safe 0 V (core.watchdog.StallPolicy) [unit: s]",
+    "safe_ramp_s": "command watchdog: the ramp from the held voltage to 0 V after command_timeout_s; the valve "
+                   "is safe command_timeout_s + safe_ramp_s after the last fresh command; 0: a step [unit: s]",
+    "valve_limit_V": "command saturation +- (at most plant.valve_voltage_limit_V) [unit: V]",
+    "duration_s": "0: sample for ever; else stop after round(duration_s/T)+1 samples [unit: s]",
+    "lockstep_resend_s": "lockstep: re-publish an unanswered sample after this long; 0: never [unit: s]",
+    "force_limit_N": "|measured F_L| above this: latched safe stop [unit: N]",
+    "relief_pressure_Pa": "a measured chamber pressure above this: latched safe stop [unit: Pa]",
+    "max_consecutive_rejects": "more rejected valve commands in a row than this: the valve at 0 V until a valid one",
+}
 
 
-# ----------------------------------------------------------------------------- timing
-class _Timespec(ctypes.Structure):
-    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
-
-
-class AbsoluteSleeper:
-    """Sleep to absolute ``time.monotonic_ns()`` deadlines (Linux CLOCK_MONOTONIC)."""
-
-    CLOCK_MONOTONIC = 1
-    TIMER_ABSTIME = 1
-    EINTR = 4
-
-    def __init__(self):
-        self._fn = None
-        if sys.platform.startswith("linux"):
-            try:
-                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-                fn = libc.clock_nanosleep
-                fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.POINTER(_Timespec)]
-                fn.restype = ctypes.c_int
-                self._fn, self._ts = fn, _Timespec()
-            except (OSError, AttributeError):
-                self._fn = None
-        self.method = ("clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)" if self._fn is not None
-                       else "time.sleep to absolute monotonic deadlines")
-
-    def sleep_until(self, deadline_ns: int) -> None:
-        if self._fn is None:
-            remaining = deadline_ns - time.monotonic_ns()
-            if remaining > 0:
-                time.sleep(remaining * 1e-9)
-            return
-        ts = self._ts
-        ts.tv_sec, ts.tv_nsec = divmod(deadline_ns, 1_000_000_000)
-        while self._fn(self.CLOCK_MONOTONIC, self.TIMER_ABSTIME, ctypes.byref(ts), None) == self.EINTR:
-            pass
-
-
-def realtime_setup(priority: int, cpu: int, lock_memory: bool, log) -> str:
-    """SCHED_FIFO ``priority`` and affinity ``cpu`` for the calling thread, mlockall if asked.
-
-    Returns the description for diagnostics ``timing``; what the system refuses is named there and
-    logged as a warning, and the thread runs on (normal scheduling, any CPU, pageable memory).
-    """
-    parts = []
-    if priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(int(priority), 99)))  # this thread only
-            parts.append(f"SCHED_FIFO {priority}")
-        except (OSError, AttributeError) as exc:
-            parts.append(f"normal (SCHED_FIFO {priority} refused: {exc}; see docs/rig.md, rtprio)")
-    else:
-        parts.append("normal")
-    if cpu >= 0:
-        try:
-            os.sched_setaffinity(0, {int(cpu)})          # on Linux pid 0 is the calling thread
-            parts.append(f"CPU {cpu}")
-        except (OSError, AttributeError, ValueError) as exc:
-            parts.append(f"any CPU (affinity {cpu} refused: {exc})")
-    if lock_memory:
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-            if libc.mlockall(3) != 0:                    # MCL_CURRENT | MCL_FUTURE
-                raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
-            parts.append("memory locked")
-        except (OSError, AttributeError) as exc:
-            parts.append(f"memory not locked (mlockall refused: {exc}; see docs/rig.md, memlock)")
-    text = ", ".join(parts)
-    if "refused" in text:
-        log.warning(f"sampling thread: {text}")
-    return text
-
-
-# ----------------------------------------------------------------------------- the node
 class HydraulicDriver(LifecycleNode):
     """The lifecycle driver node (see the module docstring for the behaviour)."""
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
+        self._local = None               # the loop manager (ros.loop_manager) stepping the other nodes, if any
         self._guard_change_state_service()
         self.bridge = declare_schema(self, groups=SCHEMA_GROUPS)
-        self._declare("backend", "sim", f"hardware backend, one of {', '.join(BACKENDS)}")
-        self._declare("daq_config", "", "daq: channel map and calibration YAML ('': config/rig_daq.yaml)")
-        self._declare("device", "", "daq: 'comedi' or 'emulated' ('': rig_daq.yaml device.driver)")
-        self._declare("emulator_socket", "", "daq, emulated: socket path of lepex rig-emulator ('': rig_daq.yaml)")
-        self._declare("scenario", "paper", f"sim backend plant/sensors, one of {', '.join(SCENARIOS)}")
-        self._declare("mode", "realtime",
-                      "'realtime': 1 kHz on the wall clock; 'lockstep': one sample per command, sim time on /clock")
-        self._declare("command_timeout_s", DEFAULT_HOLD_S,
-                      "command watchdog: no fresh command for this long (wall clock): the held voltage starts "
-                      "its ramp to the safe 0 V (core.watchdog.StallPolicy) [unit: s]")
-        self._declare("safe_ramp_s", DEFAULT_RAMP_S,
-                      "command watchdog: the ramp from the held voltage to 0 V after command_timeout_s; the valve "
-                      "is safe command_timeout_s + safe_ramp_s after the last fresh command; 0: a step [unit: s]")
-        self._declare("valve_limit_V", float(self.bridge.config.plant.valve_voltage_limit_V),
-                      "command saturation +- (at most plant.valve_voltage_limit_V) [unit: V]")
-        self._declare("duration_s", 0.0, "0: sample for ever; else stop after round(duration_s/T)+1 samples [unit: s]")
+        for name, description in _OWN.items():
+            default = SETTING_DEFAULTS[name]
+            self._declare(name, float(self.bridge.config.plant.valve_voltage_limit_V) if default is None else default,
+                          description)
+        for name, description in (
+                ("daq_config", "daq: channel map and calibration YAML ('': config/rig_daq.yaml)"),
+                ("device", "daq: 'comedi' or 'emulated' ('': rig_daq.yaml device.driver)"),
+                ("emulator_socket", "daq, emulated: socket path of lepex rig-emulator ('': rig_daq.yaml)")):
+            self._declare(name, "", description)
         self._declare("autostart", False, "configure and activate at start")
-        self._declare("lockstep_resend_s", 1.0,
-                      "lockstep: re-publish an unanswered sample after this long; 0: never [unit: s]")
         self._declare("min_measurement_readers", 1,
                       "the first sample waits for this many matched measurement readers "
                       "(lepex run: observer, reference, controller and recorder, so none misses sample 0)")
@@ -276,33 +232,23 @@ class HydraulicDriver(LifecycleNode):
             self._declare(f"diag_{f.name}", float(f.default),
                           f"diagnostics: {f.name.replace('_', ' ')} of a 1 s window above which the status is "
                           f"{'WARN' if '_warn_' in f.name else 'ERROR'}" + (" [unit: s]" if f.name.endswith("_s") else ""))
-        self._declare("in_process_loop", False,
-                      "realtime: observer, reference and controller run in the sampling thread (no topic hops); "
-                      "estimate, reference and command are still published")
-        self._declare("controller_kind", "adaptive", "in_process_loop: adaptive, pid or literal")
-        self._declare("reference", "", "in_process_loop: KIND:key=value,... ('': the scenario's)")
-        self._declare("force_limit_N", 1200.0, "|measured F_L| above this: latched safe stop [unit: N]")
-        self._declare("relief_pressure_Pa", 6.0e6, "a measured chamber pressure above this: latched safe stop [unit: Pa]")
 
         self._lock = threading.RLock()
         self._sleeper = AbsoluteSleeper()
-        self._sim: Optional[SimDriver] = None
-        self._local = None               # in_process_loop: core.loop.InProcessLoop
+        self.core = DriverComponent(log=component_log(self))
         self._pubs: dict = {}
         self._cmd_sub = None
         self._cmd_node = None
+        self._inputs = {}                # topic -> [newest stamp ns, reader]: which input went missing
         self._lockstep_timer = None
         self._thread: Optional[threading.Thread] = None
-        self._sampling = False           # True while active and not finished
         self._stopping = False           # SIGINT/SIGTERM: valve safe, publish nothing more
-        self._estop = False              # the e-stop latch (survives every lifecycle transition)
-        self._fault = ""                 # an exception in the sampling thread
-        self._sensor_fault = ""          # daq: the latched sensor fault
-        self._device = ""
-        self._reset_counters()
-        self._mode, self._backend, self._scenario = "", "", ""
         self._priority = "normal"
-        self._period_ns = int(round(self.bridge.config.loop.sample_period_s * 1e9))
+        self._wd_missing = ""
+        self._rejected_logged = 0
+        self._stamp0_ns = None           # loop manager: wall-clock ns of sample 0 of this activation
+        self._deadline_ns = 0
+        self._thresholds = Thresholds()
 
         self.scheduling = scheduling.declare_scheduling(self, NODE_NAME)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -337,47 +283,36 @@ class HydraulicDriver(LifecycleNode):
 
         srv.callback = change_state
 
-    def _reset_counters(self) -> None:
-        self._k_published: Optional[int] = None  # sim.k of the sample last published (for re-activation)
-        self._prev_stamp_ns: Optional[int] = None  # stamp of the last published sample in this activation
-        self._cmds: dict = {}            # realtime: valid commands by answered stamp: (u_V, arrival monotonic ns)
-        self._stamps = deque(maxlen=1)   # realtime: stamps of the last d published samples
-        self._delay = 1
-        self._u_committed = 0.0
-        self._cmd_fresh_ns = 0
-        self._ahead = False              # realtime: the plant is integrated over the interval of the last sample
-        self._wd_tripped = False
-        self._wd_trips = 0
-        self._wd_last_reaction_s = math.nan
-        self._wd_missing = ""
-        self._wd_unreported = 0          # trips not yet logged (the tick never formats strings)
-        self._wd_recovered = 0           # recoveries not yet logged
-        self._late = 0
-        self._applied = 0
-        self._unmatched = 0
-        self._clamped = 0
-        self._rejected = 0
-        self._reject_streak = 0
-        self._last_reject_exc = None     # the newest rejected command's BadMessage (formatted at 1 Hz only)
-        self._rejected_logged = 0
-        self._ignored_inactive = 0
-        self._overruns = 0
-        self._resends = 0
-        self._finished = False
-        self._awaiting_peers = False     # lockstep: first sample of the activation not yet published
-        self._last_publish_ns = 0
-        self._stats = PeriodStats(getattr(self, "_period_ns", 1_000_000))
-        self._latency = LatencyWindow()     # realtime, sample stamp -> command arrival, per diagnostics window
-        self._latency_run = LatencyWindow()  # the same since configure
-        self._late_window = 0
-        self._samples_window = 0
-        self._inputs = {}                   # topic -> [newest stamp ns, reader]: which input went missing
-        self._limit_fault = ""
-
     @property
     def lifecycle_state(self) -> str:
         sm = getattr(self, "_state_machine", None)
         return sm.current_state[1] if sm is not None else "unknown"
+
+    @property
+    def _sim(self):
+        """The backend (``core.hw``)."""
+        return self.core.hw
+
+    @property
+    def _mode(self) -> str:
+        return self.core.settings.mode if self.core.settings is not None else ""
+
+    # ------------------------------------------------------------------ the loop manager
+    @property
+    def loop_lock(self) -> threading.RLock:
+        """The lock of the sampling thread's tick: the loop manager's nodes take it in their callbacks."""
+        return self._lock
+
+    def attach_loop(self, manager) -> None:
+        """Let ``manager`` (:class:`lepex_ros.ros.loop_manager.LoopManager`) answer every sample in the
+        sampling thread (realtime only; takes effect at the next configure): no command subscription,
+        the manager's ``answer(stamp_ns, measurement)`` gives the voltage for the next sample."""
+        with self._lock:
+            self._local = manager
+
+    def latch_loop_fault(self, text: str) -> None:
+        """A loop manager step raised: e-stop latched with this reason (caller: the sampling thread, lock held)."""
+        self.core.latch_loop_fault(text)
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -390,191 +325,73 @@ class HydraulicDriver(LifecycleNode):
 
     def _configure(self) -> TransitionCallbackReturn:
         log = self.get_logger()
-        p = {n: self.get_parameter(n).value for n in ("backend", "scenario", "mode", "command_timeout_s",
-                                                      "safe_ramp_s", "valve_limit_V", "duration_s", "lockstep_resend_s")}
-        for n in ("command_timeout_s", "safe_ramp_s", "valve_limit_V", "duration_s", "lockstep_resend_s"):
-            v = p[n]
-            p[n] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
         cfg = self.bridge.config
-        problem = None
-        if p["backend"] not in BACKENDS:
-            problem = f"backend {p['backend']!r}: unknown; allowed: {', '.join(BACKENDS)}"
-        elif p["scenario"] not in SCENARIOS:
-            problem = f"scenario {p['scenario']!r}: unknown; allowed: {', '.join(SCENARIOS)}"
-        elif p["mode"] not in MODES:
-            problem = f"mode {p['mode']!r}: unknown; allowed: {', '.join(MODES)}"
-        elif not (math.isfinite(p["command_timeout_s"]) and p["command_timeout_s"] > 0):
-            problem = f"command_timeout_s {p['command_timeout_s']!r}: must be a finite number > 0"
-        elif not (math.isfinite(p["safe_ramp_s"]) and p["safe_ramp_s"] >= 0):
-            problem = f"safe_ramp_s {p['safe_ramp_s']!r}: must be a finite number >= 0 (0: a step to 0 V)"
-        elif not 0 < p["valve_limit_V"] <= cfg.plant.valve_voltage_limit_V:
-            problem = (f"valve_limit_V {p['valve_limit_V']!r}: must be in (0, plant.valve_voltage_limit_V = "
-                       f"{cfg.plant.valve_voltage_limit_V:g}] V")
-        elif not (math.isfinite(p["duration_s"]) and p["duration_s"] >= 0):
-            problem = f"duration_s {p['duration_s']!r}: must be a finite number >= 0 (0: for ever)"
-        elif not p["lockstep_resend_s"] >= 0:
-            problem = f"lockstep_resend_s {p['lockstep_resend_s']!r}: must be a number >= 0 (0: never)"
-        else:
-            th = {f.name: self.get_parameter(f"diag_{f.name}").value for f in dataclasses.fields(Thresholds)}
-            bad = [k for k, v in th.items() if isinstance(v, bool) or not isinstance(v, (int, float))]
-            limits = {n: self.get_parameter(n).value for n in ("force_limit_N", "relief_pressure_Pa")}
-            if bad:
-                problem = f"diag_{bad[0]} {th[bad[0]]!r}: must be a number"
-            elif Thresholds(**{k: float(v) for k, v in th.items()}).problems():
-                problem = "diagnostics thresholds: " + "; ".join(Thresholds(**{k: float(v) for k, v in th.items()}).problems())
-            elif not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-                         for v in limits.values()):
-                problem = f"force_limit_N / relief_pressure_Pa {limits}: must be finite numbers > 0"
-            else:
-                self._thresholds = Thresholds(**{k: float(v) for k, v in th.items()})
-                self._force_limit_N, self._relief_Pa = float(limits["force_limit_N"]), float(limits["relief_pressure_Pa"])
-        if problem:
-            log.error(f"configure refused: {problem}")
+        values = {n: self.get_parameter(n).value for n in SETTING_DEFAULTS}
+        try:
+            s = check_settings(values, cfg)
+            if self._local is not None and s.mode != "realtime":
+                raise ValueError("the loop manager (lepex_loop, --in-process) runs realtime only (lockstep over "
+                                 "topics equals lepex sim already)")
+            with self._lock:
+                hw, device = open_hardware(cfg, s, {n: self.get_parameter(n).value
+                                                    for n in ("daq_config", "device", "emulator_socket")})
+                self.core.configure(cfg, s, hw, device)
+        except ValueError as exc:
+            log.error(f"configure refused: {exc}")
             return _FAILURE
-
-        self._backend, self._scenario, self._mode = p["backend"], p["scenario"], p["mode"]
-        self._timeout_ns = int(round(p["command_timeout_s"] * 1e9))
-        self._stall = StallPolicy(p["command_timeout_s"], p["safe_ramp_s"])
-        self._limit_V = p["valve_limit_V"]
-        self._angle_limit = cfg.plant.joint_angle_limit_rad
-        self._resend_ns = int(round(p["lockstep_resend_s"] * 1e9))
-        T = cfg.loop.sample_period_s
-        self._period_ns = int(round(T * 1e9))
-        self._n_samples = int(round(p["duration_s"] / T)) + 1 if p["duration_s"] > 0 else 0
-        with self._lock:
-            # realtime picks the command answering sample k-d itself (so it may arrive up to d samples
-            # late); lockstep commits through SimDriver's own d-sample queue, exactly as lepex sim
-            self._delay = cfg.loop.delay_samples
-            sim_cfg = cfg if self._mode == "lockstep" else cfg.replace(**{"loop.delay_samples": 1})
-            if self._backend == "daq":
-                problem = self._open_daq(sim_cfg)
-                if problem:
-                    log.error(f"configure refused: {problem}")
-                    return _FAILURE
-            else:
-                self._sim = SimDriver(sim_cfg, get_scenario(self._scenario))
-                self._device = f"sim:{self._scenario}"
-            self._local = None
-            if self.get_parameter("in_process_loop").value:
-                problem = self._make_local_loop(cfg)
-                if problem:
-                    log.error(f"configure refused: {problem}")
-                    self._sim = None
-                    return _FAILURE
-            self._reset_counters()
-            self._u_committed = self._sim.u_now_V
-            self._fault = ""
-            self._sensor_fault = ""
-            self._limit_fault = ""
+        self._thresholds = s.thresholds
+        self._period_ns = self.core.period_ns
         # raw CDR (ros.codecs): the floats patched into a byte template, ~2 us instead of ~14 us for a message
         # object; the driver's own codec instances (a codec is not thread-safe; lepex_stack shares the module)
         self._meas_codec, self._truth_codec = codecs.JointStateCodec(MEASUREMENT_NAMES, "measurement"), \
             codecs.JointStateCodec(TRUTH_NAMES, "sim truth")
+        self._cmd_codec = codecs.JointStateCodec(COMMAND_NAMES, "valve command")
         self._clock_msg = ClockMsg()
         self._pubs = {"measurement": self.create_publisher(JointState, MEASUREMENT_TOPIC, LOOP_WRITER_QOS)}
-        if self._backend == "sim":        # a rig has no truth to publish
+        if s.backend == "sim":        # a rig has no truth to publish
             self._pubs["truth"] = self.create_publisher(JointState, TRUTH_TOPIC, LOOP_WRITER_QOS)
-        if self._local is not None:       # what the three nodes would publish, for the recorder
-            self._pubs["estimate"] = self.create_publisher(JointState, ESTIMATE_TOPIC, LOOP_WRITER_QOS)
-            self._pubs["reference"] = self.create_publisher(JointTrajectory, REFERENCE_TOPIC, LOOP_WRITER_QOS)
-            self._pubs["command"] = self.create_publisher(JointState, COMMAND_TOPIC, COMMAND_WRITER_QOS)
-        if self._mode == "lockstep":
+        if s.mode == "lockstep":
             self._pubs["clock"] = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
             self._lockstep_timer = self.create_timer(LOCKSTEP_POLL_S, self._lockstep_poll,
                                                    clock=Clock(clock_type=ClockType.STEADY_TIME))
         # a private node of the same context that no executor spins (hidden name, no global arguments:
         # topics resolve with this node's remappings first): the realtime command reader, and the
-        # readers that tell which input went missing (keep last 1, taken only when asked)
+        # readers that tell which input went missing (keep last 1, taken only when asked; not with the
+        # loop manager: its nodes are stepped here, and a reader would cost a delivery per sample)
         self._cmd_node = rclpy.create_node(f"_{self.get_name()}_commands", context=self.context,
                                            namespace=self.get_namespace(), use_global_arguments=False,
                                            enable_rosout=False, start_parameter_services=False)
-        self._inputs = {
+        self._inputs = {} if self._local is not None else {
             topic: [None, self._cmd_node.create_subscription(ty, self.resolve_topic_name(topic), lambda msg: None,
                                                              COMMAND_QOS, raw=True)]
             for topic, ty in ((ESTIMATE_TOPIC, JointState), (REFERENCE_TOPIC, JointTrajectory))}
-        if self._mode == "realtime" and self._local is not None:
+        if self._local is not None:
             self._cmd_sub = None                  # commands are computed here, none are taken
-        elif self._mode == "realtime":
+        elif s.mode == "realtime":
             # Polled by the sampling thread at each tick instead of delivered by the executor: the
             # command then needs only to reach the DDS reader before the deadline, not also to be
-            # scheduled through the executor thread (one wake-up less on the critical path). A
-            # subscription of this node would be waited on by the executor, so it lives on a private
-            # node of the same context that no executor spins (hidden name, no global arguments:
-            # the topic is resolved with this node's remappings first).
+            # scheduled through the executor thread (one wake-up less on the critical path).
             self._cmd_sub = self._cmd_node.create_subscription(
                 JointState, self.resolve_topic_name(COMMAND_TOPIC), lambda msg: None, COMMAND_QOS, raw=True)
         else:
             self._cmd_sub = self.create_subscription(JointState, COMMAND_TOPIC, self._on_command, COMMAND_QOS,
                                                      raw=True)
-        self._cmd_codec = codecs.JointStateCodec(COMMAND_NAMES, "valve command")
-        log.info(f"configured: backend {self._backend} ({self._device}), scenario {self._scenario}, mode {self._mode}, T {T:g} s, "
-                 f"command timeout {self._timeout_ns * 1e-9:g} s, valve limit +-{self._limit_V:g} V, "
-                 f"{'duration for ever' if not self._n_samples else f'{self._n_samples} samples'}"
-                 + (f", timing: {self._sleeper.method}" if self._mode == "realtime" else ""))
+        c = self.core
+        log.info(f"configured: backend {s.backend} ({c.device}), scenario {s.scenario}, mode {s.mode}, "
+                 f"T {c.period_ns * 1e-9:g} s, command timeout {s.command_timeout_s:g} s, valve limit +-{s.valve_limit_V:g} V, "
+                 f"{'duration for ever' if not c.n_samples else f'{c.n_samples} samples'}"
+                 + (f", timing: {self._sleeper.method}" if s.mode == "realtime" else ""))
         return _SUCCESS
-
-    def _make_local_loop(self, cfg) -> str:
-        from lepex_ros.core.loop import InProcessLoop
-        from lepex_ros.core.references import ReferenceSpecError, parse_reference_spec
-
-        if self._mode != "realtime":
-            return "in_process_loop: realtime only (lockstep over topics is exact already)"
-        kind, spec = self.get_parameter("controller_kind").value, self.get_parameter("reference").value
-        if kind not in ("adaptive", "pid", "literal"):
-            return f"controller_kind {kind!r}: unknown; allowed: adaptive, pid, literal"
-        scenario = get_scenario(self._scenario)
-        try:
-            ref = parse_reference_spec(spec) if spec else scenario.reference
-        except ReferenceSpecError as exc:
-            return f"reference: {exc}"
-        self._local = InProcessLoop(kind, scenario.model_params(cfg.plant), cfg.replace(**{"loop.delay_samples": 1}),
-                                    ref, scenario.initial_force_N)
-        self._est_codec, self._ref_msg = codecs.JointStateCodec(ESTIMATE_NAMES, "estimate"), conv.new_reference_msg()
-        self._out_cmd_codec = codecs.JointStateCodec(COMMAND_NAMES, "valve command")
-        return ""
-
-    def _open_daq(self, cfg) -> str:
-        """Build and open the daq backend into ``self._sim``; return the problem ('' if none). Caller holds the lock."""
-        from lepex_ros.daq.calibration import default_daq_config_path, load_daq_config
-        from lepex_ros.daq.device import DeviceError
-        from lepex_ros.daq.driver import DaqDriver, make_device
-
-        path = self.get_parameter("daq_config").value or str(default_daq_config_path())
-        try:
-            daq = load_daq_config(path)
-            device = make_device(daq, self.get_parameter("device").value, self.get_parameter("emulator_socket").value)
-        except (ParameterError, ValueError) as exc:
-            return f"daq_config: {exc}"
-        try:
-            drv = DaqDriver(cfg, daq, device, cfg.loop.delay_samples)
-        except DeviceError as exc:
-            device.close()
-            return f"device: {exc} (nothing was written to the device)"
-        if self._mode == "lockstep" and not device.scan_clocked:
-            drv.close()
-            return (f"mode lockstep needs a scan-clocked device (the rig emulator with --clock scan); "
-                    f"{device.describe()} runs on the wall clock: use mode realtime")
-        self._sim, self._device = drv, device.describe()
-        return ""
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
             with self._lock:
-                if self._finished:
-                    self.get_logger().error("activate refused: the configured duration has been run; "
-                                            "clean up and configure again")
+                problem = self.core.activate(time.monotonic_ns())
+                if problem:
+                    self.get_logger().error(f"activate refused: {problem}")
                     return _FAILURE
-                self._stats.restart()
-                self._prev_stamp_ns = None
-                self._cmds.clear()
-                self._stamps = deque(maxlen=self._delay)
-                self._cmd_fresh_ns = time.monotonic_ns()
-                self._wd_tripped = False
-                self._stall.reset()
-                self._sampling = True
-                self._sim.enable()
                 if self._mode == "lockstep":
-                    self._awaiting_peers = True
+                    self.core.awaiting_peers = True
                     self._lockstep_poll()        # publishes the first sample now if a controller is there
             if self._mode == "realtime":
                 self._drain_commands()
@@ -609,10 +426,7 @@ class HydraulicDriver(LifecycleNode):
     def make_safe(self) -> None:
         """Stop sampling and put 0 V on the valve (idempotent; any thread but the sampling one)."""
         with self._lock:
-            self._sampling = False
-            if self._sim is not None:
-                self._sim.force_valve(0.0)
-            self._u_committed = 0.0
+            self.core.make_safe()
         t = self._thread
         if t is not None and t is not threading.current_thread():
             t.join(timeout=1.0)
@@ -634,19 +448,12 @@ class HydraulicDriver(LifecycleNode):
             self.destroy_timer(self._lockstep_timer)
             self._lockstep_timer = None
         with self._lock:
-            sim, self._sim = self._sim, None
-            if sim is not None and hasattr(sim, "close"):
-                sim.close()                  # daq: safe state, device released
+            self.core.close()                # daq: safe state, device released
 
     def request_stop(self) -> None:
         """From a signal handler: no lock taken; the next tick puts 0 V on the valve and publishes nothing."""
         self._stopping = True
-        self._sampling = False
-        sim = self._sim
-        if isinstance(sim, SimDriver):
-            sim.force_valve(0.0)
-        # a device is never touched from a signal handler (it may be mid-transfer in this thread):
-        # the sampling thread's next tick, or spin_with_driver's make_safe, writes the safe state
+        self.core.stop_now()
 
     def autostart(self) -> bool:
         """Configure and activate (the ``autostart`` parameter); False (logged) if either fails."""
@@ -663,20 +470,8 @@ class HydraulicDriver(LifecycleNode):
 
     # ------------------------------------------------------------------ the loop
     def _publish_sample(self, stamp_ns: int, now_ns: int) -> None:
-        """Sample (or re-publish the stored sample after a re-activation) and publish it; caller holds the lock."""
-        sim = self._sim
-        if self._k_published == sim.k:
-            m = sim.meas                       # same plant state: keep the sample, report the voltage now held
-            m.valve_command_V = sim.u_now_V
-        else:
-            m = sim.sample()
-            if not self._limit_fault:
-                self._check_limits(m)
-            fault = getattr(sim, "fault", None)
-            if fault is not None and not self._sensor_fault:
-                self._sensor_fault = str(fault)
-                self.get_logger().error(f"{self._sensor_fault}: valve 0 V, valve and pump disabled (latched until "
-                                        "cleanup + configure)")
+        """Read (or re-publish the stored sample after a re-activation) and publish it; caller holds the lock."""
+        m = self.core.read(stamp_ns, now_ns, count_misses=self._mode == "realtime")
         if self._mode == "lockstep":
             c = self._clock_msg
             conv.set_stamp_ns(c.clock, stamp_ns)
@@ -684,64 +479,26 @@ class HydraulicDriver(LifecycleNode):
         self._pubs["measurement"].publish(codecs.encode_measurement(m, stamp_ns, self._meas_codec))
         if "truth" in self._pubs:
             self._pubs["truth"].publish(codecs.encode_truth(m, stamp_ns, self._truth_codec))
-        self._k_published = sim.k
-        if stamp_ns != self._prev_stamp_ns:
-            self._stamps.append(stamp_ns)
-        self._prev_stamp_ns = stamp_ns
-        self._last_publish_ns = now_ns
-        self._stats.add(now_ns, count_misses=self._mode == "realtime")
-        if self._n_samples and sim.k + 1 >= self._n_samples:
-            self._finished = True
-            self._sampling = False
-            sim.force_valve(0.0)
-            self._u_committed = 0.0
-            self.get_logger().info(f"duration reached after {sim.k + 1} samples: sampling stopped, valve 0 V")
-
-    def _check_limits(self, m) -> None:
-        """Pressure above relief, |F_L| above the force limit, |phi| beyond the joint limit: latched
-        safe stop (the e-stop latch with this reason; ``~/reset_estop`` once the value is back in range)."""
-        why = ""
-        if max(m.pressure_A_Pa, m.pressure_B_Pa) > self._relief_Pa:
-            why = (f"pressure above relief: p_A {m.pressure_A_Pa:.4g} Pa, p_B {m.pressure_B_Pa:.4g} Pa "
-                   f"> relief_pressure_Pa {self._relief_Pa:g}")
-        elif abs(m.force_N) > self._force_limit_N:
-            why = f"force beyond limit: |F_L| {abs(m.force_N):.4g} N > force_limit_N {self._force_limit_N:g}"
-        elif abs(m.joint_angle_rad) > self._angle_limit:
-            why = (f"joint angle beyond limit: |phi| {abs(m.joint_angle_rad):.4g} rad > plant.joint_angle_limit_rad "
-                   f"{self._angle_limit:g}")
-        if why:
-            self._limit_fault = f"limit at sample {m.sample}: {why}"
-            self._estop = True
-            if self._backend == "daq":
-                self._sim.force_valve(0.0)       # a rig: 0 V and the enables low now, not at the next commit
-            self.get_logger().error(f"{self._limit_fault}: latched safe stop, valve 0 V (reset with ~/reset_estop "
-                                    "once back in range)")
-
-    def _limits_exceeded(self) -> bool:
-        m = self._sim.meas if self._sim is not None else None
-        return m is not None and (max(m.pressure_A_Pa, m.pressure_B_Pa) > self._relief_Pa
-                                  or abs(m.force_N) > self._force_limit_N or abs(m.joint_angle_rad) > self._angle_limit)
 
     def _missing_inputs(self) -> str:
         """Which loop input stopped: the newest estimate / reference stamp against the newest sample
         (caller holds the lock; takes from never-spun keep-last-1 readers, so it costs nothing per sample)."""
-        newest = self._prev_stamp_ns
+        newest = self.core.prev_stamp_ns
         if newest is None or not self._inputs:
             return ""
         behind = []
         for topic, entry in self._inputs.items():
-            sub = entry[1]
-            for data, _info in take_all(sub):
+            for data, _info in take_all(entry[1]):
                 try:                  # raw: a preview's end is a few struct reads, its deserialization ~2 ms
                     entry[0] = (preview_span_ns(data)[1] if topic == REFERENCE_TOPIC
                                 else codecs.stamp_ns(data, topic))
                 except (conv.BadMessage, PreviewError):
                     pass              # a malformed message says nothing about who is missing
             last = entry[0]
-            node = "rbf_observer" if topic == ESTIMATE_TOPIC else "force_reference"
+            node = INPUT_PUBLISHERS[topic]
             if last is None:
                 behind.append(f"{topic} ({node}): none received")
-            elif newest - last > max(self._timeout_ns, 2 * self._period_ns * max(self._delay, 1)):   # lagging is not missing
+            elif newest - last > max(self.core.timeout_ns, 2 * self.core.period_ns * max(self.core.delay, 1)):
                 behind.append(f"{topic} ({node}): newest {1e-6 * (newest - last):.1f} ms behind the newest sample")
         if not behind:
             return f"{COMMAND_TOPIC} (force_controller): estimate and reference are current"
@@ -751,7 +508,10 @@ class HydraulicDriver(LifecycleNode):
         """Publishers of the sampling thread still short of readers: measurement below ``readers``, any
         topic below the subscriptions the graph already lists for it (DDS matches lag the graph)."""
         short = []
-        for key, pub in self._pubs.items():
+        pubs = list(self._pubs.items())
+        if self._local is not None:       # the stepped nodes' outputs: the recorder must not miss their first
+            pubs += [("stepped", pub) for pub in self._local.publishers]
+        for key, pub in pubs:
             if key == "clock":
                 continue
             want = self.count_subscribers(pub.topic_name)
@@ -760,6 +520,27 @@ class HydraulicDriver(LifecycleNode):
             if pub.get_subscription_count() < want:
                 short.append(f"{pub.topic_name} {pub.get_subscription_count()}/{want}")
         return short
+
+    def _wait_for_readers(self) -> None:
+        """Realtime, before the first sample: a sample published before the recorder (and observer,
+        controller) matched is lost to them (volatile topics), so wait for min_measurement_readers and
+        every reader the graph lists on the other topics (at most REALTIME_READER_WAIT_S: a rig must not
+        wait for ever on a monitor)."""
+        readers = max(0, int(self.get_parameter("min_measurement_readers").value))   # 0: start at once
+        self.core.awaiting_peers = True
+        give_up = time.monotonic() + REALTIME_READER_WAIT_S
+        while self.core.sampling and not self._stopping:
+            short = self._unmatched_readers(readers)
+            if not short:
+                break
+            if time.monotonic() > give_up:
+                self.get_logger().warning(f"realtime: readers not matched after {REALTIME_READER_WAIT_S:g} s "
+                                          f"({', '.join(short)}): sampling anyway")
+                break
+            time.sleep(LOCKSTEP_POLL_S)
+        with self._lock:
+            self.core.awaiting_peers = False
+            self.core.cmd_fresh_ns = time.monotonic_ns()       # the watchdog counts from the first sample
 
     def _run_realtime(self) -> None:
         own = self.get_parameter("sampling_priority").value > 0 or self.get_parameter("sampling_cpu").value >= 0
@@ -770,191 +551,115 @@ class HydraulicDriver(LifecycleNode):
                                         self.get_parameter("lock_memory").value, self.get_logger())
         if not own:
             self._priority = f"as the process: {self.scheduling_text}"
-        T = self._period_ns
-        # like lockstep's first sample: a sample published before the recorder (and the observer,
-        # controller) matched is lost to them (volatile topics), so wait for min_measurement_readers
-        # and for every reader the graph lists on the other topics this thread publishes (sim_truth, ...)
-        readers = max(0, int(self.get_parameter("min_measurement_readers").value))   # 0: start at once
-        self._awaiting_peers = True
-        give_up = time.monotonic() + REALTIME_READER_WAIT_S      # a rig must not wait for ever on a monitor
-        while self._sampling and not self._stopping:
-            short = self._unmatched_readers(readers)
-            if not short:
-                break
-            if time.monotonic() > give_up:
-                self.get_logger().warning(f"realtime: readers not matched after {REALTIME_READER_WAIT_S:g} s "
-                                          f"({', '.join(short)}): sampling anyway")
-                break
-            time.sleep(LOCKSTEP_POLL_S)
-        with self._lock:
-            self._awaiting_peers = False
-            self._cmd_fresh_ns = time.monotonic_ns()       # the watchdog counts from the first sample
+        T = self.core.period_ns
+        core = self.core
+        self._wait_for_readers()
         deadline = time.monotonic_ns()
         try:
-            while self._sampling:
+            while core.sampling:
                 self._sleeper.sleep_until(deadline)
                 now = time.monotonic_ns()
                 lag = now - deadline
                 if lag >= T:                       # skip the deadlines already passed
                     skipped = lag // T
-                    self._overruns += skipped
+                    core.overruns += skipped
                     deadline += skipped * T
                 with self._lock:
-                    if not self._sampling or self._stopping:
-                        if self._stopping and self._sim is not None:
-                            self._sim.force_valve(0.0)     # daq: the safe state from the thread owning the device
+                    if not core.sampling or self._stopping:
+                        if self._stopping and core.hw is not None:
+                            core.hw.force_valve(0.0)     # daq: the safe state from the thread owning the device
                         break
-                    stamp = time.time_ns()
                     if self._local is None:
+                        stamp = time.time_ns()
                         self._poll_commands(now)
-                    sim = self._sim
-                    if self._ahead:
-                        # the first tick of a re-activation has no sample to answer: it commits the held (safe) voltage
-                        u = self._realtime_voltage(now) if self._prev_stamp_ns is not None else self._u_committed
-                        sim.commit(u)
-                        self._u_committed = u
-                        self._ahead = False
+                    core.commit_tick(now)
+                    if self._local is not None:
+                        stamp = self._loop_stamp(deadline)     # after the commit: sample k's
                     self._publish_sample(stamp, now)
-                    integrate = self._sampling
+                    integrate = core.sampling
                     if integrate and self._local is not None:
-                        self._answer_locally(stamp)
+                        self._answer_locally(stamp, deadline)
+                    hw = core.hw
                 if integrate:
                     # outside the lock (0.1-0.3 ms): the executor thread's services and diagnostics need not
                     # wait for it; it touches only the plant, which nothing else steps
-                    sim.integrate()
-                    self._ahead = True
+                    hw.integrate()
+                    core.integrated()
                 deadline += T
         except Exception as exc:  # noqa: BLE001 - report, go safe, stop
-            self._fault = f"sampling thread failed: {exc!r}"
-            self.get_logger().error(self._fault + "; valve 0 V, sampling stopped")
+            core.thread_fault = f"sampling thread failed: {exc!r}"
+            self.get_logger().error(core.thread_fault + "; valve 0 V, sampling stopped")
             with self._lock:
-                self._sampling = False
-                if self._sim is not None:
-                    self._sim.force_valve(0.0)
+                core.make_safe()
 
-    def _answer_locally(self, stamp: int) -> None:
-        """in_process_loop: the command answering the sample just published, computed here (caller holds the lock)."""
-        loop = self._local
-        u = loop.step(self._sim.meas)
+    def _loop_stamp(self, deadline_ns: int) -> int:
+        """The stamp of this tick's sample under the loop manager (ros.loop_manager docstring): sim, the
+        plant's clock t_first + k T; daq, the tick's deadline on the wall clock. Set at an activation's first tick."""
+        hw = self.core.hw
+        if self._stamp0_ns is None:
+            self._stamp0_ns, self._deadline0_ns, self._k0 = time.time_ns(), deadline_ns, hw.k
+        if self.core.settings.backend == "sim":
+            return self._stamp0_ns + (hw.k - self._k0) * self.core.period_ns
+        return self._stamp0_ns + (deadline_ns - self._deadline0_ns)
+
+    def _answer_locally(self, stamp: int, deadline_ns: int) -> None:
+        """Loop manager: the command answering the sample just published, computed in this thread by the
+        stepped nodes (caller holds the lock); none (the tick is late at the next commit) if it has none."""
+        self._deadline_ns = deadline_ns
+        u = self._local.answer(stamp, self.core.hw.meas)
         done = time.monotonic_ns()
-        self._cmds[stamp] = (u, done)
-        latency = time.time_ns() - stamp
-        self._latency.add(latency)
-        self._latency_run.add(latency)
-        self._pubs["estimate"].publish(codecs.encode_estimate(loop.estimator.est, stamp, self._est_codec))
-        self._pubs["reference"].publish(conv.fill_reference(self._ref_msg, loop.ref, stamp))
-        self._pubs["command"].publish(codecs.encode_command(u, stamp, self._out_cmd_codec))
+        # the tick's deadline -> the command computed (wake-up lateness included): the stamps are the
+        # plant's clock here (sim), which a stall does not move, so stamp -> now would measure the stall for ever
+        self.core.local_answer(stamp, u, done, done - deadline_ns)
 
-    def _realtime_voltage(self, now_ns: int) -> float:
-        """The voltage to commit at this tick (caller holds the lock); no string work here (1 kHz path)."""
-        # the command for [t_k, t_k+1) answers sample k-d (d = loop.delay_samples)
-        cmd = self._cmds.pop(self._stamps[0], None) if len(self._stamps) == self._stamps.maxlen else None
-        stall = self._stall
-        if cmd is not None:
-            self._cmd_fresh_ns = cmd[1]
-            self._applied += 1
-            if self._wd_tripped:
-                self._wd_tripped = False
-                self._wd_recovered += 1           # logged by the diagnostics callback
-            stall.fresh()
-        else:
-            self._late += 1
-            self._late_window += 1
-        if cmd is not None:
-            u = self._saturate(cmd[0])
-        elif self._local is not None:
-            # in_process_loop: this thread computed the answer to every sample it published, so a late
-            # tick of its own (a stall) is no missing controller: hold; the watchdog guards the topic path
-            u = self._u_committed
-        else:
-            # no fresh command: hold, then ramp to the safe 0 V (core.watchdog: a stall is not a dead
-            # controller); judged under a fault too, so that ~/reset_estop sees a missing controller
-            u = stall.voltage(now_ns - self._cmd_fresh_ns, self._u_committed)
-            if stall.tripped and not self._wd_tripped:
-                self._wd_tripped = True
-                self._wd_trips += 1
-                self._wd_last_reaction_s = (now_ns - self._cmd_fresh_ns) * 1e-9
-                self._wd_unreported += 1          # the diagnostics callback names the missing input and logs
-        if self._estop or self._reject_streak > REJECT_LIMIT or self._sensor_fault:
-            return 0.0                            # faults are no stall: safe at once
-        return u
-
-    def _saturate(self, u: float) -> float:
-        if abs(u) > self._limit_V:
-            self._clamped += 1
-            return math.copysign(self._limit_V, u)
-        return u
-
-    def _parse(self, data: bytes) -> Optional[tuple[float, int]]:
-        """``(voltage, stamp ns)`` of a raw command, or None (rejected and counted: malformed or non-finite;
-        logged by the diagnostics callback, not here)."""
+    def _parse(self, data: bytes):
+        """``(volts or the BadMessage, stamp ns)`` of a raw command (logged by the diagnostics callback, not here)."""
         try:
             msg = self._cmd_codec.decode(data)
-            u = conv.parse_command(msg)
-            stamp = conv.stamp_to_ns(msg.header.stamp)
+            return conv.parse_command(msg), conv.stamp_to_ns(msg.header.stamp)
         except conv.BadMessage as exc:
-            self._rejected += 1
-            self._reject_streak += 1
-            self._last_reject_exc = exc
-            return None
-        self._reject_streak = 0
-        return u, stamp
+            return exc, -1
 
     def _poll_commands(self, now_ns: int) -> None:
         """realtime: take what the command subscription holds (from the sampling thread, at the tick)."""
         sub = self._cmd_sub
         wall = time.time_ns()
+        core = self.core
         with sub.handle:
             while True:
                 taken = sub.handle.take_message(sub.msg_type, sub.raw)
                 if taken is None:
                     return
-                msg, info = taken
-                if not self._sampling:
-                    self._ignored_inactive += 1
+                data, info = taken
+                if not core.sampling:
+                    core.ignored_inactive += 1
                     continue
-                parsed = self._parse(msg)
-                if parsed is None:
-                    continue
-                u, stamp = parsed
+                item, stamp = self._parse(data)
                 received = info.get("received_timestamp", 0) or wall      # DDS arrival, system clock
-                if self._stamps and stamp >= self._stamps[0]:   # older answers can never be applied
-                    self._cmds[stamp] = (u, now_ns - max(0, wall - received))  # arrival, monotonic clock
-                    if len(self._cmds) > 4 * self._delay + 4:
-                        for old in [k for k in self._cmds if k < self._stamps[0]]:
-                            del self._cmds[old]
-                latency = received - stamp                                # sample stamp -> command arrival
-                if 0 <= latency < 1_000_000_000:
-                    self._latency.add(latency)
-                    self._latency_run.add(latency)
+                core.realtime_command(stamp, item, now_ns - max(0, wall - received),   # arrival, monotonic clock
+                                      received - stamp if stamp >= 0 else -1)
 
     def _drain_commands(self) -> None:
         """realtime, at activation: drop what arrived while inactive (commands are never queued)."""
         if self._local is not None:
-            self._local.reset()               # every activation starts the observer and controller afresh
+            self._local.reset()               # every re-activation starts the stepped nodes afresh
+            self._stamp0_ns = None
         if self._mode == "realtime" and self._cmd_sub is not None:
-            sampling, self._sampling = self._sampling, False
+            core = self.core
+            sampling, core.sampling = core.sampling, False
             self._poll_commands(time.monotonic_ns())
-            self._sampling = sampling
+            core.sampling = sampling
 
     def _on_command(self, data: bytes) -> None:
         """lockstep: the command answering the current sample advances the sim by one sample."""
-        if not self._sampling:
-            self._ignored_inactive += 1
+        core = self.core
+        if not core.sampling:
+            core.ignored_inactive += 1
             return
-        parsed = self._parse(data)
-        if parsed is None:
-            return
-        u, stamp = parsed
+        item, stamp = self._parse(data)
         with self._lock:
-            if not self._sampling or stamp != self._prev_stamp_ns:
-                self._unmatched += 1
-                return
-            v = 0.0 if self._estop else self._saturate(u)
-            self._applied += 1
-            self._sim.advance(v)
-            self._u_committed = v
-            self._publish_sample(self._sim.k * self._period_ns, time.monotonic_ns())
+            if core.lockstep_command(stamp, item):
+                self._publish_sample(core.hw.k * core.period_ns, time.monotonic_ns())
 
     def _peers(self) -> bool:
         """A measurement reader and a command writer matched (DDS matches, not the graph cache)."""
@@ -966,25 +671,23 @@ class HydraulicDriver(LifecycleNode):
     def _lockstep_poll(self) -> None:
         """lockstep, every LOCKSTEP_POLL_S: publish the first sample of an activation once a controller is
         matched (a sample nobody receives would leave the loop waiting for ever), re-send an unanswered one."""
+        core = self.core
         with self._lock:
-            if not self._sampling:
+            if not core.sampling:
                 return
             now = time.monotonic_ns()
-            if self._awaiting_peers:
+            if core.awaiting_peers:
                 if self._peers():
-                    self._awaiting_peers = False
-                    self._publish_sample(self._sim.k * self._period_ns, now)
-            elif self._resend_ns > 0 and now - self._last_publish_ns > self._resend_ns:
-                self._resends += 1
-                self._publish_sample(self._prev_stamp_ns, now)
+                    core.awaiting_peers = False
+                    self._publish_sample(core.hw.k * core.period_ns, now)
+            elif core.resend_ns > 0 and now - core.last_publish_ns > core.resend_ns:
+                core.resends += 1
+                self._publish_sample(core.prev_stamp_ns, now)
 
     # ------------------------------------------------------------------ e-stop
     def _on_estop(self, req: Trigger.Request, resp: Trigger.Response) -> Trigger.Response:
         with self._lock:               # the next commit (next sample) is 0 V; a rig's output at once
-            was = self._estop
-            self._estop = True
-            if self._backend == "daq" and self._sim is not None:
-                self._sim.force_valve(0.0)
+            was = self.core.latch_estop()
         if not was:
             self.get_logger().warning("E-STOP latched: valve 0 V until ~/reset_estop")
         resp.success, resp.message = True, "e-stop latched: valve 0 V" + (" (already latched)" if was else "")
@@ -992,163 +695,71 @@ class HydraulicDriver(LifecycleNode):
 
     def _on_reset_estop(self, req: Trigger.Request, resp: Trigger.Response) -> Trigger.Response:
         with self._lock:
-            faults = self._faults()
-            if not self._estop:
-                resp.success, resp.message = True, "e-stop was not latched"
-            elif faults:
-                resp.success, resp.message = False, "reset refused while a fault persists: " + "; ".join(faults)
-            else:
-                self._estop = False
-                self._limit_fault = ""
-                if self._sim is not None and self._sampling:
-                    self._sim.enable()           # daq: the enables the e-stop dropped
-                resp.success, resp.message = True, "e-stop cleared: valve follows commands again"
-        if self._estop and not resp.success:
+            resp.success, resp.message = self.core.reset_estop()
+            if resp.success and self._local is not None:
+                self._local.clear_fault()
+        if self.core.estop and not resp.success:
             self.get_logger().warning(resp.message)
         elif resp.message.startswith("e-stop cleared"):
             self.get_logger().info(resp.message)
         return resp
 
-    @property
-    def _last_reject(self) -> str:
-        exc = self._last_reject_exc
-        return "" if exc is None else str(exc)
-
-    def _faults(self) -> list[str]:
-        out = []
-        if self._sampling and self._mode == "realtime" and self._wd_tripped:
-            out.append("command watchdog tripped (no fresh valve commands)")
-        if self._reject_streak > REJECT_LIMIT:
-            out.append(f"valve commands being rejected ({self._last_reject})")
-        if self._fault:
-            out.append(self._fault)
-        if self._sensor_fault:
-            out.append(self._sensor_fault + " (latched until cleanup + configure)")
-        if self._limit_fault and self._limits_exceeded():
-            out.append(self._limit_fault + " (still beyond the limit)")
-        return out
-
     # ------------------------------------------------------------------ diagnostics
     def publish_diagnostics(self) -> None:
         # Under the lock only the numbers are copied (the sampling thread waits for it); reading the
         # input monitors, formatting and logging happen after it is released.
+        core = self.core
         with self._lock:
-            mean, std, mx = self._stats.summary()
-            window_misses = self._stats.window_misses
-            samples = self._stats.n
-            self._stats.reset_window()
-            lw = self._latency
-            lat_mean, lat_p50, lat_p99 = lw.mean_s(), lw.quantile_s(0.5), lw.quantile_s(0.99)
-            lat_max = lw.max * 1e-9 if lw.n else math.nan
-            lw.reset()
-            late_window, self._late_window = self._late_window, 0
-            trips, self._wd_unreported = self._wd_unreported, 0
-            recovered, self._wd_recovered = self._wd_recovered, 0
-            tripped = self._wd_tripped
-            stalled = (self._mode == "lockstep" and not self._awaiting_peers
-                       and time.monotonic_ns() - self._last_publish_ns > 500_000_000)   # no answer for 0.5 s
-            sim = self._sim
-            applied = sim.u_now_V if (sim is not None and self._sampling) else 0.0
-            stall_state = self._stall.state if hasattr(self, "_stall") else "ok"
-        missing = self._missing_inputs() if (tripped or stalled or trips) and sim is not None else ""
+            w = core.take_window()
+            stalled = (self._mode == "lockstep" and not core.awaiting_peers
+                       and time.monotonic_ns() - core.last_publish_ns > 500_000_000)   # no answer for 0.5 s
+            have_hw = core.hw is not None
+            values = core.values(w)
+            local = self._local.values() if self._local is not None else {}
+        tripped, trips = w["tripped"], w["trips"]
+        missing = self._missing_inputs() if (tripped or stalled or trips) and have_hw else ""
         if missing and (tripped or trips):
             self._wd_missing = missing            # the newest view while the trip lasts
         if trips:
             self.get_logger().warning(
-                f"command watchdog tripped ({trips} time(s) in the last period, {self._wd_trips} in all): no fresh "
-                f"valve command for {self._wd_last_reaction_s * 1e3:.1f} ms (> {self._timeout_ns * 1e-6:g} ms): "
-                f"valve ramping to 0 V over {self._stall.ramp_ns * 1e-6:g} ms; missing: {self._wd_missing}")
-        rejected = self._rejected
+                f"command watchdog tripped ({trips} time(s) in the last period, {core.wd_trips} in all): no fresh "
+                f"valve command for {core.wd_last_reaction_s * 1e3:.1f} ms (> {core.timeout_ns * 1e-6:g} ms): "
+                f"valve ramping to 0 V over {core.stall.ramp_ns * 1e-6:g} ms; missing: {self._wd_missing}")
+        rejected = core.rejected
         if rejected != self._rejected_logged:
             self.get_logger().warning(f"valve commands rejected: {rejected - self._rejected_logged} in the last period, "
-                                      f"{rejected} so far (last: {self._last_reject})")
+                                      f"{rejected} so far (last: {core.last_reject})")
             self._rejected_logged = rejected
-        if recovered and not tripped:
-            self.get_logger().info(f"valve commands resumed: watchdog cleared (trip {self._wd_trips})")
-        # formatted without the lock: a value read while the sampling thread updates it is at most one tick old
+        if w["recovered"] and not tripped:
+            self.get_logger().info(f"valve commands resumed: watchdog cleared (trip {core.wd_trips})")
         state = self.lifecycle_state
         realtime = self._mode == "realtime"
-        watchdog = ("tripped" if self._wd_tripped else "ok") if (realtime and self._sampling) else (
-            "n/a (lockstep)" if self._mode == "lockstep" else "idle")
         values = {
-            "lifecycle_state": state,
-            "backend": self._backend, "scenario": self._scenario, "mode": self._mode, "device": self._device,
-            "sensor_fault": self._sensor_fault or "none",
-            "missed_scans": str(getattr(sim, "missed", 0)),
+            "lifecycle_state": state, **values,
             "timing": (f"{self._sleeper.method}, sampling thread {self._priority}" if realtime
                        else "lockstep (one sample per command)"),
-            "sampling": str(self._sampling).lower(),
-            "sample": "" if sim is None else str(sim.k),
-            "sim_time_s": "" if sim is None else f"{sim.k * self._period_ns * 1e-9:.6f}",
-            "loop_period_mean_s": f"{mean:.6g}", "loop_period_std_s": f"{std:.6g}",
-            "loop_period_max_s": f"{mx:.6g}",
-            "deadline_misses": str(self._stats.misses), "deadline_misses_window": str(window_misses),
-            "overruns": str(self._overruns),
-            "late_commands": str(self._late), "applied_commands": str(self._applied),
-            "command_latency_mean_s": f"{lat_mean:.6g}", "command_latency_max_s": f"{lat_max:.6g}",
-            "command_latency_p50_s": f"{lat_p50:.6g}", "command_latency_p99_s": f"{lat_p99:.6g}",
-            "samples_window": str(samples),
             "measurement_readers_matched": str(self._pubs["measurement"].get_subscription_count()
                                                if "measurement" in self._pubs else 0),
-            "command_latency_run_p50_s": f"{self._latency_run.quantile_s(0.5):.6g}",
-            "command_latency_run_p99_s": f"{self._latency_run.quantile_s(0.99):.6g}",
-            "command_latency_run_max_s": f"{self._latency_run.max * 1e-9 if self._latency_run.n else math.nan:.6g}",
-            "in_process_loop": str(self._local is not None).lower(),
-            "late_ratio_window": f"{late_window / samples:.6g}" if samples else "nan",
-            "deadline_miss_ratio_window": f"{window_misses / samples:.6g}" if samples else "nan",
+            "in_process_loop": str(self._local is not None).lower(), **local,
             "missing_input": missing or self._wd_missing or "none",
-            "limit_fault": self._limit_fault or "none",
-            "unmatched_commands": str(self._unmatched), "clamped_commands": str(self._clamped),
-            "ignored_inactive_commands": str(self._ignored_inactive),
-            "watchdog": watchdog, "watchdog_trips": str(self._wd_trips), "watchdog_state": stall_state,
-            "watchdog_time_to_safe_s": f"{self._stall.time_to_safe_s:.6g}" if hasattr(self, "_stall") else "nan",
             "scheduling": self.scheduling_text,
-            "watchdog_last_reaction_s": f"{self._wd_last_reaction_s:.6g}",
-            "estop": "latched" if self._estop else "clear",
-            "rejected_commands": str(self._rejected), "last_reject_reason": self._last_reject,
-            "lockstep_resends": str(self._resends),
-            "applied_voltage_V": f"{applied:.6g}",
-            "finished": str(self._finished).lower(),
         }
         gcm = gc_monitor()
         if gcm is not None:
             values.update(gcm.values())
-        level, message = self._summary(state, watchdog, window_misses)
-        if realtime and self._sampling and level == DiagnosticStatus.OK:
-            stats_level, stats_msg = judge(self._thresholds, samples, late_window, window_misses, lat_p99)
+        level, message = core.summary(state, self._wd_missing)
+        if realtime and core.sampling and level == 0:
+            stats_level, stats_msg = judge(self._thresholds, w["samples"], w["late"], w["misses"], w["latency_p99_s"])
             if stats_level:
-                level = DiagnosticStatus.ERROR if stats_level == STATS_ERROR else DiagnosticStatus.WARN
+                level = 2 if stats_level == STATS_ERROR else 1
                 message = f"loop statistics: {stats_msg}"
-        status = DiagnosticStatus(level=level, name=f"{self.get_name()}: loop", message=message,
-                                  hardware_id=f"{self._backend or 'none'}:{self._scenario or 'none'}",
+        status = DiagnosticStatus(level=_LEVELS[level], name=f"{self.get_name()}: loop", message=message,
+                                  hardware_id=f"{(core.settings.backend if core.settings else '') or 'none'}:"
+                                              f"{(core.settings.scenario if core.settings else '') or 'none'}",
                                   values=[KeyValue(key=k, value=v) for k, v in values.items()])
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(arr)
-
-    def _summary(self, state: str, watchdog: str, window_misses: int) -> tuple[bytes, str]:
-        if self._fault:
-            return DiagnosticStatus.ERROR, self._fault + ": valve 0 V"
-        if self._sensor_fault:
-            return DiagnosticStatus.ERROR, self._sensor_fault + ": valve 0 V (latched)"
-        if self._limit_fault:
-            return DiagnosticStatus.ERROR, self._limit_fault + ": latched safe stop, valve 0 V"
-        if self._estop:
-            return DiagnosticStatus.ERROR, "e-stop latched: valve 0 V"
-        if self._sampling and self._reject_streak > REJECT_LIMIT:
-            return DiagnosticStatus.WARN, "rejecting valve commands: valve 0 V"
-        if watchdog == "tripped":
-            return DiagnosticStatus.WARN, (f"command watchdog tripped: valve {self._stall.state} (ramp to 0 V; missing: "
-                                           f"{self._wd_missing or '?'})")
-        if self._finished:
-            return DiagnosticStatus.OK, "duration reached: sampling stopped, valve 0 V"
-        if not self._sampling:
-            return DiagnosticStatus.OK, f"{state}: not sampling, valve 0 V"
-        if self._awaiting_peers:
-            return DiagnosticStatus.OK, ("lockstep: waiting for a controller (measurement reader + command writer)"
-                                         if self._mode == "lockstep" else
-                                         "realtime: waiting for min_measurement_readers measurement readers")
-        return DiagnosticStatus.OK, f"sampling ({self._mode})"
 
 
 # ----------------------------------------------------------------------------- entry point
@@ -1156,12 +767,12 @@ def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = 
     """Spin ``driver`` (and ``others``, the composed loop) until SIGINT/SIGTERM; return the exit code.
 
     ``executor_kind``: rclpy's EventsExecutor (~100 us per message against the SingleThreadedExecutor's
-    ~400 us, ../shared/rt_probe; ``LEPEX_EXECUTOR=single`` forces the latter). An earlier measurement
-    blamed it for a recorder that lost realtime samples; those were samples published before DDS had
-    matched the recorder's readers, which the sampling thread now waits for.
+    ~400 us, ../shared/rt_probe; ``LEPEX_EXECUTOR=single`` forces the latter).
     The valve goes safe before anything is torn down: the signal handler only asks the driver to
     stop (no lock taken in the handler), the loop ends within one 0.1 s spin, then make_safe,
     the lifecycle shutdown transition, and the nodes are destroyed. Autostart failure exits 1.
+    (Not ``node_utils.run_node``: that one builds and spins a single plain node; this one owns a
+    lifecycle node's autostart and its safe shutdown order.)
     """
     freeze_heap()                    # ros.gc_pauses: no full collection walks the start-up heap
     executor = make_executor(prefer=executor_kind)

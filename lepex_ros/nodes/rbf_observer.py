@@ -56,6 +56,7 @@ response says the seeded ones were used).
 """
 from __future__ import annotations
 
+import threading
 import time
 
 from rclpy.node import Node
@@ -68,9 +69,10 @@ from lepex_ros.core.params import ParameterError
 from lepex_ros.core.scenarios import Scenario
 from lepex_ros.interfaces import ESTIMATE_NAMES, MEASUREMENT_NAMES
 from lepex_ros.ros.codecs import JointStateCodec, encode_estimate, encode_estimate_invalid
+from lepex_ros.core.checks import check_measurement, checked
 from lepex_ros.ros.conversions import BadMessage, parse_measurement
 from lepex_ros.ros.node_utils import (ESTIMATE_TOPIC, INPUT_CHECK_SPECS, KEEP_WEIGHTS_SPEC, LOOP_QOS, LOOP_WRITER_QOS,
-                                      MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, DiagnosticsPublisher, TimingStats,
+                                      MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, DiagnosticsPublisher, TimingStats, component_log,
                                       declare_node_parameters, declare_scenario, input_bounds, node_spec, run_node)
 from lepex_ros.ros.params import declare_schema
 
@@ -88,9 +90,15 @@ SAFETY_SPECS = (MAX_REJECTS_SPEC, KEEP_WEIGHTS_SPEC) + INPUT_CHECK_SPECS + DIVER
 
 
 class RbfObserverNode(Node):
-    def __init__(self, **node_kwargs):
+    """``stepped``: built for the loop manager (``ros.loop_manager``): no subscription, :meth:`step` per
+    sample; ``lock``: the lock the manager's tick holds (parameter changes, ``~/reset`` and diagnostics
+    take it); ``outbox``: where :meth:`step` hands its estimates to be published."""
+
+    def __init__(self, stepped: bool = False, lock=None, outbox=None, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
-        self.core = ObserverComponent(log=self._log)
+        self._lock = lock if lock is not None else threading.RLock()
+        self.stepped = stepped
+        self.core = ObserverComponent(log=component_log(self))
         self.params = declare_schema(self)
         self.scenario = declare_scenario(self, self._set_scenario)
         self.safety = declare_node_parameters(self, SAFETY_SPECS, self._set_safety, check=self.core.check_safety)
@@ -109,24 +117,15 @@ class RbfObserverNode(Node):
         self._est_codec = JointStateCodec(ESTIMATE_NAMES, "estimate")
         self._msg = encode_estimate(self.core.estimator.est, 0, self._est_codec)   # the last published (re-sent on a repeat)
         self._pub = self.create_publisher(JointState, ESTIMATE_TOPIC, LOOP_WRITER_QOS)
-        self._sub = self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement, LOOP_QOS,
-                                             raw=True)
+        self._outbox = outbox
+        self._sub = None if stepped else self.create_subscription(JointState, MEASUREMENT_TOPIC, self._on_measurement,
+                                                                  LOOP_QOS, raw=True)
         self._reset_srv = self.create_service(Trigger, "~/reset", self._on_reset)
         self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
 
     @property
     def estimator(self) -> Estimator:
         return self.core.estimator
-
-    def _log(self, level: str, text: str) -> None:
-        """The component's events. One call site per severity: rclpy refuses a second severity from one line."""
-        logger = self.get_logger()
-        if level == "error":
-            logger.error(text)
-        elif level == "warning":
-            logger.warning(text)
-        else:
-            logger.info(text)
 
     # ------------------------------------------------------------ parameters
     def _set_scenario(self, scenario: Scenario) -> None:
@@ -146,7 +145,8 @@ class RbfObserverNode(Node):
         """After an accepted change (the value is stored): configure the component; if it cannot use
         the values it keeps the previous ones, which is logged."""
         try:
-            self._configure_now(rebuild)
+            with self._lock:
+                self._configure_now(rebuild)
         except ValueError as exc:
             self.get_logger().error(f"parameter change not applied, the observer keeps its previous values: {exc}")
 
@@ -180,16 +180,47 @@ class RbfObserverNode(Node):
         self._pub.publish(self._msg)
         self.timing.add(time.perf_counter() - t0)
 
+    # ------------------------------------------------------------ stepped by the loop manager
+    @property
+    def loop_publisher(self):
+        return self._pub
+
+    def step(self, stamp_ns: int, m: Measurement):
+        """The loop manager's call (its tick, the lock held): the measurement the driver just read,
+        checked with this node's bounds as its topic callback checks a message, then the component.
+        Returns the component's answer (an Estimate, ``FAULT_FLAG``, ``REPEAT`` or None: rejected);
+        the estimate (or the fault flag) is queued for publishing at the stamp."""
+        t0 = time.perf_counter()
+        out = self.core.step(stamp_ns, checked(check_measurement, m, self.bounds))
+        if out is None or out is REPEAT:
+            return out
+        if out is FAULT_FLAG:
+            self._outbox.put(self._pub, encode_estimate_invalid(stamp_ns, self._est_codec))
+            return out
+        self._outbox.put(self._pub, encode_estimate(out, stamp_ns, self._est_codec))
+        self.timing.add(time.perf_counter() - t0)
+        return out
+
+    def restart_stepped(self) -> None:
+        """A new activation of the manager's driver: latches and stamps cleared, the observer rebuilt as
+        at start-up (the next measurement initialises it, the spool at the scenario's holding opening)."""
+        self.core.reset(keep_weights=False)
+        self._configure_now(rebuild=True)
+
     # ------------------------------------------------------------ ~/reset
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success = True
-        response.message = self.core.reset(keep_weights=self.safety["keep_weights_on_reset"])   # logged by the core
+        with self._lock:
+            response.message = self.core.reset(keep_weights=self.safety["keep_weights_on_reset"])   # logged by the core
         return response
 
     # ------------------------------------------------------------ 1 Hz
     def _diagnostics(self):
-        level, message, values = self.core.status()
-        values.update(self.timing.report())
+        with self._lock:
+            level, message, values = self.core.status()
+            values.update(self.timing.report())
+        if self.stepped:
+            values["stepped_by"] = "lepex_loop (loop manager: no subscription)"
         return level, message, values
 
 

@@ -23,7 +23,6 @@ are all NaN says "the observer has no valid estimate for this stamp" (its diverg
 """
 from __future__ import annotations
 
-import math
 import struct
 import sys
 
@@ -33,8 +32,6 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..core.loop import Estimate, Measurement
-from ..core.model import coefficients
-from ..core.params import PlantParams
 
 from ..interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES
 from ..interfaces import (PREVIEW_MAX_POINTS, Preview, PreviewEncoder, PreviewError, check_preview,  # noqa: F401
@@ -47,76 +44,12 @@ _BIG = sys.float_info.max
 # one class for the nodes' parse functions and the components' stamp gate
 from ..core.checks import (LAYOUT, NON_FINITE, OBSERVER_FAULT, OUT_OF_RANGE, REASONS, STAMP_FUTURE,  # noqa: F401,E402
                            STAMP_PAST, BadMessage)
+# the plausibility bounds and the value checks are ROS-free too (the loop manager and the offline
+# re-run apply them to core objects, the parse functions here to message fields)
+from ..core.checks import (FINITE, InputBounds, _fault, check_estimate_values,  # noqa: F401,E402
+                           check_measurement_values)
 
 
-class InputBounds:
-    """Closed plausibility intervals of every value the loop reads from a message.
-
-    The default instance (``InputBounds()``) only requires finiteness (the bounds are the largest
-    finite floats). :meth:`from_plant` derives physical bounds from the rig's parameters.
-    Attributes (all floats): ``force_N`` (|F_L|, |F_L_hat|, |r|), ``pressure_min_Pa``,
-    ``pressure_max_Pa``, ``angle_rad`` (|phi|), ``cylinder_min_m``/``cylinder_max_m`` (x_c),
-    ``joint_velocity_rad_s``, ``cylinder_velocity_m_s``, ``valve_V`` (|u| of the measurement),
-    ``spool_A`` (|x_v_hat|), ``force_rate_N_s`` (|residual of dF_L/dt|, |r'|), ``spool_rate_A_s``
-    (|residual of dx_v/dt|).
-    """
-
-    __slots__ = ("force_N", "pressure_min_Pa", "pressure_max_Pa", "angle_rad", "cylinder_min_m",
-                 "cylinder_max_m", "joint_velocity_rad_s", "cylinder_velocity_m_s", "valve_V", "spool_A",
-                 "force_rate_N_s", "spool_rate_A_s")
-
-    def __init__(self, **bounds: float):
-        for name in self.__slots__:
-            default = -_BIG if name in ("pressure_min_Pa", "cylinder_min_m") else _BIG
-            setattr(self, name, float(bounds.pop(name, default)))
-        if bounds:
-            raise TypeError(f"unknown bounds {sorted(bounds)}")
-
-    @classmethod
-    def from_plant(cls, plant: PlantParams, range_factor: float = 3.0, pressure_min_Pa: float = -1e6,
-                   pressure_max_factor: float = 2.0, angle_margin_rad: float = 0.2, stroke_margin_m: float = 0.01,
-                   max_joint_velocity_rad_s: float = 50.0, max_cylinder_velocity_m_s: float = 5.0) -> "InputBounds":
-        """Bounds for the rig ``plant`` (f = ``range_factor``):
-
-        - |F_L|, |F_L_hat|, |r| <= f A1 p_s (the stall force at supply pressure, 1787.5 N on the
-          paper rig: 5362.5 N with f = 3);
-        - p_A, p_B in [pressure_min_Pa, pressure_max_factor p_s] ([-1, 11] MPa on the paper rig);
-        - |phi| <= joint_angle_limit_rad + angle_margin_rad; x_c within the stroke
-          [dead - l0, dead - l0 + stroke] widened by stroke_margin_m on each side;
-        - |phi'| <= max_joint_velocity_rad_s, |x_c'| <= max_cylinder_velocity_m_s;
-        - |u| <= valve_voltage_limit_V (the driver saturates there; relative tolerance 1e-9);
-        - |x_v_hat| <= f k_s u_max; |residual of dx_v/dt| <= f 2 k_s u_max / tau (the spool's
-          fastest slew);
-        - |residual of dF_L/dt|, |r'| <= f (n1 k_s u_max + n3 A1 p_s) (eq. (1) at full opening and
-          stall force: 1.69e7 N/s on the paper rig).
-        """
-        c = coefficients(plant)
-        stall = plant.area_A_m2 * plant.supply_pressure_Pa
-        spool = c.ks * plant.valve_voltage_limit_V
-        lo = plant.dead_length_m - plant.neutral_length_m
-        return cls(
-            force_N=range_factor * stall,
-            pressure_min_Pa=pressure_min_Pa,
-            pressure_max_Pa=pressure_max_factor * plant.supply_pressure_Pa,
-            angle_rad=plant.joint_angle_limit_rad + angle_margin_rad,
-            cylinder_min_m=lo - stroke_margin_m,
-            cylinder_max_m=lo + plant.stroke_m + stroke_margin_m,
-            joint_velocity_rad_s=max_joint_velocity_rad_s,
-            cylinder_velocity_m_s=max_cylinder_velocity_m_s,
-            valve_V=plant.valve_voltage_limit_V * (1.0 + 1e-9),
-            spool_A=range_factor * spool,
-            force_rate_N_s=range_factor * (c.n1 * spool + c.n3 * stall),
-            spool_rate_A_s=range_factor * 2.0 * spool / c.tau,
-        )
-
-    def as_dict(self) -> dict[str, float]:
-        return {name: getattr(self, name) for name in self.__slots__}
-
-    def __repr__(self) -> str:
-        return "InputBounds(" + ", ".join(f"{k}={v:.6g}" for k, v in self.as_dict().items()) + ")"
-
-
-FINITE = InputBounds()   # finiteness only: the default of every parse_*
 
 
 def stamp_to_ns(stamp: Time) -> int:
@@ -216,16 +149,6 @@ def _layout(msg: JointState, names: list[str], what: str, fields: tuple[str, ...
             raise BadMessage(f"{what}: {f} has {len(values)} values, expected {len(names)}", LAYOUT)
 
 
-def _fault(what: str, checks) -> None:
-    """Raise the BadMessage of the first failing ``(name, value, lo, hi)`` (called once a check failed)."""
-    for name, v, lo, hi in checks:
-        if not math.isfinite(v):
-            raise BadMessage(f"{what}: {name} is not finite ({v})", NON_FINITE)
-        if not lo <= v <= hi:
-            raise BadMessage(f"{what}: {name} = {v:.6g} is outside the plausible [{lo:.6g}, {hi:.6g}]", OUT_OF_RANGE)
-    raise AssertionError("a failed check did not name its value")  # pragma: no cover
-
-
 def parse_measurement(msg: JointState, sample: int, time_s: float, out: Measurement,
                       bounds: InputBounds = FINITE) -> Measurement:
     """Fill ``out`` from a measurement message (the sample index and time come from the stamp).
@@ -238,19 +161,7 @@ def parse_measurement(msg: JointState, sample: int, time_s: float, out: Measurem
         _layout(msg, MEASUREMENT_NAMES, "measurement", ("position", "velocity"))
     a, xc, f, pa, pb, u = pos
     w, v = vel[0], vel[1]
-    b = bounds
-    if not (-b.angle_rad <= a <= b.angle_rad and b.cylinder_min_m <= xc <= b.cylinder_max_m
-            and -b.force_N <= f <= b.force_N and b.pressure_min_Pa <= pa <= b.pressure_max_Pa
-            and b.pressure_min_Pa <= pb <= b.pressure_max_Pa and -b.valve_V <= u <= b.valve_V
-            and -b.joint_velocity_rad_s <= w <= b.joint_velocity_rad_s
-            and -b.cylinder_velocity_m_s <= v <= b.cylinder_velocity_m_s):
-        n = MEASUREMENT_NAMES
-        _fault("measurement", (
-            (n[0], a, -b.angle_rad, b.angle_rad), (n[1], xc, b.cylinder_min_m, b.cylinder_max_m),
-            (n[2], f, -b.force_N, b.force_N), (n[3], pa, b.pressure_min_Pa, b.pressure_max_Pa),
-            (n[4], pb, b.pressure_min_Pa, b.pressure_max_Pa), (n[5], u, -b.valve_V, b.valve_V),
-            (n[0] + " velocity", w, -b.joint_velocity_rad_s, b.joint_velocity_rad_s),
-            (n[1] + " velocity", v, -b.cylinder_velocity_m_s, b.cylinder_velocity_m_s)))
+    check_measurement_values(a, xc, f, pa, pb, u, w, v, bounds)
     out.sample, out.time_s = sample, time_s
     out.joint_angle_rad, out.cylinder_position_m, out.force_N = a, xc, f
     out.pressure_A_Pa, out.pressure_B_Pa, out.valve_command_V = pa, pb, u
@@ -271,18 +182,7 @@ def parse_estimate(msg: JointState, out: Estimate, bounds: InputBounds = FINITE)
     f, x = pos
     rf, rx = vel
     innov, accel = eff
-    b = bounds
-    if not (-b.force_N <= f <= b.force_N and -b.spool_A <= x <= b.spool_A
-            and -b.force_rate_N_s <= rf <= b.force_rate_N_s and -b.spool_rate_A_s <= rx <= b.spool_rate_A_s
-            and -_BIG <= innov <= _BIG and (-_BIG <= accel <= _BIG or accel != accel)):
-        if f != f and x != x:
-            raise BadMessage("estimate: flagged invalid by the observer (all NaN: observer fault)", OBSERVER_FAULT)
-        _fault("estimate", (
-            ("load_force", f, -b.force_N, b.force_N), ("spool", x, -b.spool_A, b.spool_A),
-            ("load_force residual", rf, -b.force_rate_N_s, b.force_rate_N_s),
-            ("spool residual", rx, -b.spool_rate_A_s, b.spool_rate_A_s),
-            ("innovation", innov, -_BIG, _BIG),
-            ("load_force residual rate", 0.0 if accel != accel else accel, -_BIG, _BIG)))
+    check_estimate_values(f, x, rf, rx, innov, accel, bounds)
     out.force_N, out.spool_A = f, x
     out.residual_force_N_s, out.residual_spool_A_s = rf, rx
     out.innovation_N = innov

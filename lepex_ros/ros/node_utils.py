@@ -220,6 +220,21 @@ def spin_until_stopped(executor, node: Node, stop: threading.Event, poll_s: floa
         node.destroy_timer(timer)
 
 
+def component_log(node: Node) -> Callable[[str, str], None]:
+    """The ``log(level, text)`` a ROS-free component reports its events to, on ``node``'s logger
+    (``level``: ``"error"``, ``"warning"``, else info). One call site per severity: rclpy refuses a
+    second severity from one line."""
+    def log(level: str, text: str) -> None:
+        logger = node.get_logger()
+        if level == "error":
+            logger.error(text)
+        elif level == "warning":
+            logger.warning(text)
+        else:
+            logger.info(text)
+    return log
+
+
 def run_node(node_factory: Callable[[], Node], args: list[str] | None = None) -> int:
     """Run one node until SIGINT/SIGTERM; the body of every node's ``main()``.
 

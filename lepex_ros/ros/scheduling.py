@@ -50,7 +50,8 @@ CHAIN_PRIORITY = {"hydraulic_driver": 80, "rbf_observer": 79, "force_controller"
 # CHAIN_PRIORITY is the design, selected per node with rt_priority (lepex run --rt-chain).
 DEFAULT_PRIORITY: dict[str, int] = {}
 CHAIN_NICE = {"bag_recorder": 19}
-DEFAULT_NICE: dict[str, int] = {}      # bag_recorder: 19 is the design (issue 11), see below
+DEFAULT_NICE: dict[str, int] = {"foxglove_bridge": 19}   # bag_recorder: 19 is the design (issue 11), see below;
+# foxglove_bridge (the live view, issue 14): a display may lag, the loop must not feel it
 REAPPLY_AFTER_S = 1.0
 OWN_SCHEDULING_TIDS: set[int] = set()   # threads that set their own (the driver's sampling thread): left alone
 
@@ -201,3 +202,32 @@ def declare_scheduling(node, name: str | None = None, apply: bool = True) -> Sch
 
     timer = node.create_timer(REAPPLY_AFTER_S, reapply)
     return sched
+
+
+SCHED_KEYS = ("rt_priority", "cpu_affinity", "nice")
+
+
+def parse_sched(entries: list[str]) -> dict:
+    """The ``--sched NODE.KEY=VALUE`` option of ``lepex run`` and ``lepex bench``: ``["hydraulic_driver.rt_priority=70", ...]`` -> ``{"hydraulic_driver": {"rt_priority": 70}}``."""
+    out: dict = {}
+    for entry in entries:
+        key, sep, value = entry.partition("=")
+        node, dot, field = key.strip().rpartition(".")
+        if not sep or not dot or field not in SCHED_KEYS:
+            raise ValueError(f"--sched {entry!r}: expected NODE.KEY=VALUE with KEY one of {', '.join(SCHED_KEYS)}")
+        if field == "cpu_affinity":
+            try:
+                parse_cpus(value)
+            except ValueError as exc:
+                raise ValueError(f"--sched {entry!r}: {exc}") from None
+            out.setdefault(node, {})[field] = value.strip()
+            continue
+        try:
+            number = int(value)
+        except ValueError:
+            raise ValueError(f"--sched {entry!r}: {field} must be an integer") from None
+        lo, hi = (0, 99) if field == "rt_priority" else (-20, 19)
+        if not lo <= number <= hi:
+            raise ValueError(f"--sched {entry!r}: {field} {number} outside [{lo}, {hi}]")
+        out.setdefault(node, {})[field] = number
+    return out
