@@ -476,6 +476,14 @@ class HydraulicDriver(LifecycleNode):
             c = self._clock_msg
             conv.set_stamp_ns(c.clock, stamp_ns)
             self._pubs["clock"].publish(c)
+        if self._local is not None:     # the loop manager's outbox publishes them off the tick, with the rest
+            box = self._local.outbox
+            box.put(self._pubs["measurement"], codecs.encode_measurement(m, stamp_ns, self._meas_codec))
+            if "truth" in self._pubs:
+                box.put(self._pubs["truth"], codecs.encode_truth(m, stamp_ns, self._truth_codec))
+            if not self.core.sampling:       # the last sample: no answer (and no flush) follows it
+                box.flush()
+            return
         self._pubs["measurement"].publish(codecs.encode_measurement(m, stamp_ns, self._meas_codec))
         if "truth" in self._pubs:
             self._pubs["truth"].publish(codecs.encode_truth(m, stamp_ns, self._truth_codec))
@@ -763,7 +771,8 @@ class HydraulicDriver(LifecycleNode):
 
 
 # ----------------------------------------------------------------------------- entry point
-def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = "events") -> int:
+def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = "events",
+                     before_destroy=None) -> int:
     """Spin ``driver`` (and ``others``, the composed loop) until SIGINT/SIGTERM; return the exit code.
 
     ``executor_kind``: rclpy's EventsExecutor (~100 us per message against the SingleThreadedExecutor's
@@ -800,6 +809,8 @@ def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = 
             except Exception as exc:  # noqa: BLE001 - best effort; the valve is already safe
                 driver.get_logger().warning(f"lifecycle shutdown transition failed: {exc!r}")
         executor.shutdown(timeout_sec=1.0)
+        if before_destroy is not None:       # e.g. the loop manager's outbox: publish what is queued first
+            before_destroy()
         for n in (*others, driver):
             n.destroy_node()
         rclpy.try_shutdown()

@@ -26,8 +26,10 @@ What this process adds:
   every executor-thread callback of the four nodes (parameter changes, ``~/reset``, ``~/estop``,
   diagnostics) takes it, so a parameter change is applied between two ticks, never inside one.
   A rebuild (e.g. a new controller) delays the next tick by the time it takes.
-- **Outputs off the tick.** Estimates, previews and commands are handed to an :class:`Outbox`
-  (a deque); its thread publishes them for the recorder. The tick never waits on DDS.
+- **Outputs off the tick.** Measurements, truth, estimates, previews and commands are handed to an
+  :class:`Outbox` (a deque); its thread publishes them for the recorder once the tick has answered
+  its sample. The tick never waits on DDS (measured, 20 s runs: deadline misses 0.92 -> 0.82 %,
+  latency p50 0.45 -> 0.30 ms against publishing the measurement in the tick).
 - **A step that raises** puts the valve safe at that tick (0 V for it, and the e-stop latched
   from the next commit on) and reports ERROR on the driver's /diagnostics naming the node and the
   exception (``loop_fault``); ``~/reset_estop`` clears it. Stepping goes on, so each node's own
@@ -214,9 +216,9 @@ def main(args=None) -> int:
         rclpy.try_shutdown()
         return 2
     try:
-        return spin_with_driver(driver, manager.nodes, executor_kind="events")
+        return spin_with_driver(driver, manager.nodes, executor_kind="events", before_destroy=manager.outbox.close)
     finally:
-        manager.outbox.close()
+        manager.outbox.close()          # idempotent; covers a failure before the spin
 
 
 if __name__ == "__main__":
