@@ -51,7 +51,7 @@ import numpy as np
 from .core.mismatch import PLANT_FIELDS, Mismatch
 from .core.params import SCHEMA, Config, ParameterError, load_config, parse_set_overrides, read_yaml_mapping, validate_value
 from .core.references import ReferenceSpecError, parse_reference_spec
-from .core.scenarios import SCENARIOS, get_scenario
+from .core.scenarios import SCENARIOS, check_overrides, get_scenario
 
 __all__ = ["ABLATIONS", "Box", "VARIANTS", "cmd_campaign", "draw_samples", "load_box", "register", "run_campaign",
            "summarize"]
@@ -501,8 +501,10 @@ def build(args: argparse.Namespace) -> tuple[dict, list[Sample], list[RunTask]]:
     if not (0.0 <= args.saturation_fraction < 1.0):
         raise ValueError(f"--saturation-fraction: got {args.saturation_fraction}; allowed: [0, 1)")
     box = load_box(args.box)
-    cfg = load_config(args.config, overrides=parse_set_overrides(args.set))
+    overrides = parse_set_overrides(args.set)
+    cfg = load_config(args.config, overrides=overrides)
     scenario = args.scenario or box.scenario or "robust"
+    check_overrides(get_scenario(scenario), overrides)
     duration = args.duration if args.duration is not None else box.duration_s
     threshold = args.threshold if args.threshold is not None else (box.threshold_N or DEFAULT_THRESHOLD_N)
     if not (math.isfinite(threshold) and threshold > 0):

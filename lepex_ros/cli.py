@@ -13,7 +13,7 @@ import signal
 from .core.metrics import format_metric_rows
 from .core.params import ParameterError, load_config, parse_set_overrides as _parse_set  # noqa: F401
 from .core.references import ReferenceSpecError, parse_reference_spec
-from .core.scenarios import SCENARIOS, get_scenario
+from .core.scenarios import SCENARIOS, check_overrides, get_scenario
 from .ros.scheduling import parse_sched  # noqa: F401 (the --sched option; lepex bench too)
 
 CONTROLLERS = ("adaptive", "pid", "literal")
@@ -43,8 +43,10 @@ def _mismatch_record(mm) -> dict:
 def cmd_sim(args: argparse.Namespace) -> int:
     from .core.sim import run_closed_loop
 
-    cfg = load_config(args.config, overrides=_parse_set(args.set))
+    overrides = _parse_set(args.set)
+    cfg = load_config(args.config, overrides=overrides)
     scenario = get_scenario(args.scenario)
+    check_overrides(scenario, overrides)
     mm = _mismatch(args, cfg, scenario)
     cfg, scenario = mm.cfg, mm.scenario      # the truth; the scenario whose model_params is the model
     reference = parse_reference_spec(args.reference) if args.reference else None
@@ -91,8 +93,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .launch_spec import stack_spec
     from .run import ros_env, run_stack
 
-    cfg = load_config(args.config, overrides=_parse_set(args.set))
+    overrides = _parse_set(args.set)
+    cfg = load_config(args.config, overrides=overrides)
     scenario = get_scenario(args.scenario)
+    check_overrides(scenario, overrides)
     mm = _mismatch(args, cfg, scenario)
     if mm.mismatch.truth_set and args.backend == "daq":
         raise ValueError("--truth-set: only with --backend sim (the rig, or its emulator, is its own truth)")
@@ -310,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     __import__("lepex_ros.bench.run", fromlist=["register"]).register(sub)
     __import__("lepex_ros.sweep", fromlist=["register"]).register(sub)   # lepex sweep
     __import__("lepex_ros.campaign", fromlist=["register"]).register(sub)   # lepex campaign (issue 13)
+    __import__("lepex_ros.soak", fromlist=["register"]).register(sub)   # lepex soak (not in CI)
     return parser
 
 

@@ -327,10 +327,26 @@ def format_markdown(report: dict, *, heading_level: int = 2) -> str:
     return "\n".join(lines) + "\n"
 
 
+DESCRIPTION = ("Soak benchmark: the realtime stack for a long run; RSS trend per process, deadline misses, late "
+               "commands, watchdog trips.")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m lepex_ros.soak",
-                                description="Soak benchmark: the realtime stack for a long run; RSS trend per "
-                                            "process, deadline misses, late commands, watchdog trips.")
+    """``python -m lepex_ros.soak``'s parser (the same options as ``lepex soak``)."""
+    p = argparse.ArgumentParser(prog="python -m lepex_ros.soak", description=DESCRIPTION)
+    _add_options(p)
+    return p
+
+
+def register(sub) -> None:
+    """``lepex soak`` (the CLI's subcommand; ``python -m lepex_ros.soak`` takes the same options)."""
+    p = sub.add_parser("soak", help="soak benchmark: the realtime stack for a long run (not in CI)",
+                       description=DESCRIPTION)
+    _add_options(p)
+    p.set_defaults(func=lambda args: run_args(args, "lepex soak"))
+
+
+def _add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=1800.0, help="run length [s] (default 1800)")
     p.add_argument("--json", type=Path, help="write the report JSON here")
     p.add_argument("--markdown", type=Path, metavar="PATH",
@@ -346,11 +362,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: the environment's, else random)")
     p.add_argument("--no-bag-metrics", action="store_true", help="skip the metrics from the bag (memory, time)")
     p.add_argument("--delete-bag", action="store_true", help="remove the bag at the end (the logs stay)")
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return run_args(args, "python -m lepex_ros.soak", argv)
+
+
+def run_args(args: argparse.Namespace, prog: str, argv: list[str] | None = None) -> int:
+    """Run the soak for parsed ``args``; the exit code (2: bad options, 1: the run failed)."""
     if args.config is None:
         print("lepex soak: error: --config is required (no config/paper_rig.yaml next to the package)", file=sys.stderr)
         return 2
@@ -365,7 +385,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"lepex soak: error: {exc}", file=sys.stderr)
         return 2
-    report["command"] = "python -m lepex_ros.soak " + " ".join(sys.argv[1:] if argv is None else argv)
+    report["command"] = " ".join([prog, *(sys.argv[2 if prog == "lepex soak" else 1:] if argv is None else argv)])
     text = format_markdown(report)
     print(text, end="")
     if args.json:

@@ -81,7 +81,7 @@ from typing import Any
 
 from .core.params import Config, ParameterError, SCHEMA, load_config, read_yaml_mapping, validate_value
 from .core.references import ReferenceSpecError, parse_reference_spec
-from .core.scenarios import SCENARIOS, get_scenario
+from .core.scenarios import SCENARIOS, check_overrides, get_scenario
 
 __all__ = ["METRIC_COLUMNS", "GridSpec", "PointTask", "cmd_sweep", "format_csv", "format_markdown", "load_grid",
            "register", "run_point", "run_sweep"]
@@ -226,6 +226,8 @@ def load_grid(path: str | Path) -> GridSpec:
 
     fixed = _flat_section(data.get("fixed"), source, "fixed", lists=False)
     grid = _flat_section(data["grid"], source, "grid", lists=True)
+    check_overrides(get_scenario(scenario), fixed, f"{source} (fixed)")
+    check_overrides(get_scenario(scenario), {k: v[0] for k, v in grid.items()}, f"{source} (grid)")
     both = [k for k in grid if k in fixed]
     if both:
         raise ParameterError(source, both[0], grid[both[0]], "a key in either fixed or grid, not both",

@@ -296,3 +296,16 @@ def test_every_subcommand_has_a_description():
     assert not missing, f"subcommands without a description (--help): {missing}"
     helps = {name: p.format_help() for name, p in sub.choices.items()}
     assert not [n for n, h in helps.items() if "[5/6]" in h]
+
+
+def test_a_sensors_override_the_scenario_sets_itself_is_refused(repo_root, capsys):
+    """`--set sensors.X` on a scenario with its own sensor model (robust) would be ignored (its
+    sensors win): refused, exit 2, naming the key, the scenario's value and what to do; on paper
+    (no own sensors) it applies."""
+    cfg = str(repo_root / "config" / "paper_rig.yaml")
+    rc = main(["sim", "--config", cfg, "--scenario", "robust", "--duration", "0.05",
+               "--set", "sensors.pressure_noise_std_Pa=0"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "sensors.pressure_noise_std_Pa" in err and "420.0" in err and "ignored by scenario 'robust'" in err
+    assert main(["sim", "--config", cfg, "--scenario", "paper", "--duration", "0.05",
+                 "--set", "sensors.pressure_noise_std_Pa=0"]) == 0

@@ -70,3 +70,20 @@ def test_soak_5s_report_structure(tmp_path):
     assert f"## Soak {r['started'][:10]}" in text and all(f"| {n} |" in text for n in STACK)
     assert "Command: `python -m lepex_ros.soak --duration 5" in text
     assert format_markdown(r) in text
+
+
+def test_lepex_soak_is_the_same_command():
+    """`lepex soak` (issue 12: the orchestration commands under one CLI) takes exactly the options of
+    `python -m lepex_ros.soak` and runs the same function."""
+    import argparse
+
+    from lepex_ros import soak
+    from lepex_ros.cli import build_parser
+
+    def options(p: argparse.ArgumentParser) -> set:
+        return {s for a in p._actions for s in a.option_strings}
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert options(sub.choices["soak"]) == options(soak.build_parser())
+    args = build_parser().parse_args(["soak", "--duration", "0"])
+    assert args.func(args) == 2            # refused before anything starts: --duration must be positive

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from .params import Config, PlantParams, SensorParams
+from .params import Config, ParameterError, PlantParams, SensorParams
 from .references import Reference, SineReference
 
 
@@ -55,3 +55,17 @@ def get_scenario(name: str) -> Scenario:
         return SCENARIOS[name]
     except KeyError:
         raise ValueError(f"unknown scenario {name!r}; allowed: {', '.join(SCENARIOS)}") from None
+
+
+def check_overrides(scenario: Scenario, overrides, source: str = "--set") -> None:
+    """Refuse a ``sensors.*`` override the scenario sets itself: its own sensor model wins
+    (:meth:`Scenario.sensor_params`), so the value would be ignored without a word (found
+    2026-12-18: ``--set sensors.pressure_noise_std_Pa=0 --scenario robust`` changed nothing).
+    ParameterError names the key, the scenario's value and what to do instead."""
+    for key, value in dict(overrides).items():
+        group, _, name = str(key).partition(".")
+        if group == "sensors" and name in scenario.sensors:
+            raise ParameterError(source, key, value, f"a sensors key scenario {scenario.name!r} does not set "
+                                 f"(it sets {', '.join(sorted(scenario.sensors))} itself)",
+                                 f"ignored by scenario {scenario.name!r}, which sets {name} = "
+                                 f"{scenario.sensors[name]!r}; use --scenario paper or a scenario of your own")
