@@ -452,3 +452,30 @@ def test_analysis_runs_without_ros(syn, tmp_path):
     cfg = Path(__file__).resolve().parent.parent / "config" / "paper_rig.yaml"
     subprocess.run([sys.executable, "-c", code, str(syn[1]), str(tmp_path), str(cfg)], check=True,
                    capture_output=True)
+
+
+def test_rerun_observer_applies_the_nodes_input_checks(repo_root):
+    """`lepex analyze --rerun observer` steps the node's own component with the node's value checks
+    (issue 12): implausible recorded measurements are rejected and counted by reason as the node would
+    (|F_L| beyond 3 A1 p_s: out_of_range), and more than max_consecutive_rejects in a row restart the
+    observer as the node does; the other samples are re-run exactly as recorded."""
+    from lepex_ros.analysis.rerun import rerun_observer
+    from lepex_ros.core.params import load_config
+
+    run = analysis.load(repo_root / "bags" / "paper_lockstep")
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    clean = rerun_observer(run, cfg, "paper")
+    assert clean.summary["n_rejected_measurements"] == 0 and clean.summary["reproduced"]
+    bad = slice(1500, 1505)
+    run.fields["force_meas_N"][bad] = 1e5                 # 5 samples of an implausible force
+    res = rerun_observer(run, cfg, "paper")
+    s = res.summary
+    assert s["n_rejected_measurements"] == 5 and s["rejected_by_reason"] == {"out_of_range": 5}
+    assert not res.computed[bad].any() and res.computed[:1500].all() and res.computed[1505:].all()
+    np.testing.assert_array_equal(res.fields["force_hat_N"][:1500], clean.fields["force_hat_N"][:1500])
+    # the streak (5 > 3) restarts the observer at the next valid sample, as the node does
+    assert s["observer_restarts"] == 1 and clean.summary["observer_restarts"] == 0
+    three = analysis.load(repo_root / "bags" / "paper_lockstep")
+    three.fields["force_meas_N"][1500:1503] = 1e5          # 3 in a row, not more than 3: no restart
+    s3 = rerun_observer(three, cfg, "paper").summary
+    assert s3["n_rejected_measurements"] == 3 and s3["observer_restarts"] == 0

@@ -16,9 +16,13 @@ nodes were fed, rebuilt from the bag the way ``lepex_ros.ros.conversions`` parse
   observer missed (x_v_hat 8e-6 A off), feeding the answered ones reproduces it bit for bit. The price:
   a sample the node answered but whose answer the recorder lost is skipped too. ``"all"``: every
   recorded sample with valid inputs (in lockstep, where every sample is answered, the two agree);
-* observer: :meth:`Estimator.update` on each fed measurement. The first one re-initialises it (as
-  at node start), so a bag whose recorder missed the first samples, or a run whose parameters were
-  changed while it ran (the nodes rebuild their cores then), is not reproduced from the start;
+* observer: the node's own component (:class:`~lepex_ros.core.components.observer.ObserverComponent`)
+  steps each fed measurement, checked with the node's value checks (``core.checks.check_measurement``
+  with the default ``input_check.*`` bounds, or the ``safety`` given): a rejected one is counted by
+  reason as the node counts it, a reject streak restarts the observer as in the node, a divergence
+  latches its fault flag. The first one re-initialises it (as at node start), so a bag whose
+  recorder missed the first samples, or a run whose parameters were changed while it ran (the nodes
+  rebuild their cores then), is not reproduced from the start;
 * controller: :meth:`ForceLoop.compute` on each fed sample that has a measurement, an estimate and a
   reference (the node answers only complete samples), with the **recorded** estimate (``parse_estimate``:
   position and velocity finite, a non-finite ``effort[1]`` read as 0) and the reference the
@@ -47,7 +51,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.loop import Estimate, Estimator, ForceLoop, Measurement
+from ..core.checks import check_measurement, checked, input_bounds, spec_defaults
+from ..core.components.observer import FAULT_FLAG as OBSERVER_FAULT_FLAG, SAFETY_SPECS as OBSERVER_SAFETY_SPECS
+from ..core.components.observer import ObserverComponent
+from ..core.loop import Estimate, ForceLoop, Measurement
 from ..core.metrics import observer_metrics
 from ..core.params import Config
 from ..core.scenarios import Scenario, get_scenario
@@ -160,22 +167,35 @@ def _feed_mask(run: RunData, feed: str, answered: np.ndarray) -> np.ndarray:
 
 
 def rerun_observer(run: RunData, cfg: Config, scenario: str | Scenario = "paper", *, feed: str = "answered",
-                   eval_start_s: float | None = None, progress: Progress | None = None) -> RerunResult:
-    """Run the observer core on the recorded measurements (see the module docstring)."""
+                   eval_start_s: float | None = None, progress: Progress | None = None,
+                   safety: dict | None = None) -> RerunResult:
+    """Run the observer node's component on the recorded measurements (see the module docstring);
+    ``safety``: its fault-handling parameters over the node's defaults (``input_check.*``,
+    ``max_consecutive_rejects``, ``divergence.*``)."""
     fed = _feed_mask(run, feed, run.has_estimate).tolist()
     sc = _scenario(scenario)
     T = cfg.loop.sample_period_s
     N = len(run)
-    est = Estimator(sc.model_params(cfg.plant), cfg, sc.initial_force_N)
+    # the node's own policy (core.components.observer: stamp gate, rejects and their streak, restart,
+    # divergence latch) with the node's default fault-handling parameters, and the node's value checks
+    safety = {**spec_defaults(OBSERVER_SAFETY_SPECS), **(safety or {})}
+    comp = ObserverComponent()
+    comp.configure(cfg, sc, safety)
+    bounds = input_bounds(cfg.plant, safety)
     out = np.full((N, len(OBSERVER_FIELDS)), np.nan)
     computed = np.zeros(N, dtype=bool)
+    flagged = 0
     m = Measurement()
+    stamps = run.samples.tolist()
     for k, (valid, sample, time_s, values) in enumerate(_measurement_rows(run, T)):
-        if valid and fed[k]:
-            e = est.update(_fill(m, sample, time_s, values))
-            out[k] = (e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
-                      e.residual_force_accel_N_s2)
-            computed[k] = True
+        if fed[k]:
+            e = comp.step(int(stamps[k]), checked(check_measurement, _fill(m, sample, time_s, values), bounds))
+            if isinstance(e, Estimate):
+                out[k] = (e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
+                          e.residual_force_accel_N_s2)
+                computed[k] = True
+            elif e is OBSERVER_FAULT_FLAG:
+                flagged += 1
         if progress is not None and (k + 1) % 1000 == 0:
             progress(1000)
     if progress is not None and N % 1000:
@@ -215,7 +235,11 @@ def rerun_observer(run: RunData, cfg: Config, scenario: str | Scenario = "paper"
         "n_samples": N,
         "n_rerun": int(computed.sum()),
         "n_not_fed": int(N - sum(fed)),
-        "n_rejected_measurements": int(sum(fed) - computed.sum()),
+        "n_rejected_measurements": int(comp.rejects.total),
+        "rejected_by_reason": {r: int(n) for r, n in comp.rejects.by_reason.items() if n},
+        "n_fault_flagged": flagged,
+        "observer_restarts": int(comp.restarts),      # after more than max_consecutive_rejects in a row
+        "observer_fault": comp.fault or None,
         "n_compared": stats["force_hat_N"]["n"],
         "max_abs_diff_force_N": stats["force_hat_N"]["max_abs"],
         "rms_diff_force_N": stats["force_hat_N"]["rms"],

@@ -21,7 +21,7 @@ import time
 from typing import Any, Mapping
 
 from .model import coefficients
-from .params import PlantParams
+from .params import PlantParams, Spec
 from ..interfaces import MEASUREMENT_NAMES
 
 __all__ = ["LAYOUT", "NON_FINITE", "OUT_OF_RANGE", "STAMP_PAST", "STAMP_FUTURE", "OBSERVER_FAULT", "REASONS",
@@ -351,3 +351,64 @@ def check_safety_values(safety: Mapping[str, Any], keys: tuple[str, ...], what: 
         if not (is_number(s[k]) and s[k] > 0):        # NaN fails too (every check would then fault)
             raise ValueError(f"{k}: {s[k]!r} is not a number > 0")
     return s
+
+
+# ------------------------------------------------------------------ the input-check parameters
+def node_spec(key: str, default: Any, unit: str, lo: float | None = None, hi: float | None = None, doc: str = "",
+              lo_open: bool = False) -> Spec:
+    """A :class:`~lepex_ros.core.params.Spec` for a node's own parameter (not a schema key); the type is
+    ``type(default)``. The nodes declare them (``ros.node_utils.declare_node_parameters``); the offline
+    re-run reads their defaults (:func:`spec_defaults`)."""
+    return Spec(key, type(default), default, unit, lo, hi, lo_open, None, doc, "", False, True)
+
+
+def spec_defaults(specs) -> dict[str, Any]:
+    """``{key: default}`` of ``specs``."""
+    return {s.key: s.default for s in specs}
+
+
+MAX_REJECTS_SPEC = node_spec(
+    "max_consecutive_rejects", 3, "", 0, 1_000_000,
+    "more consecutive rejected input messages than this: the controller publishes the safe 0 V for every "
+    "further rejected sample until a sample is valid again (0: from the first); the observer and the "
+    "reference report ERROR")
+KEEP_WEIGHTS_SPEC = node_spec(
+    "keep_weights_on_reset", False, "",
+    doc="~/reset keeps the NN weights (if finite and within divergence.max_weight_norm) instead of "
+        "restarting from the seeded initial weights")
+
+STAMP_CHECK_SPECS = (
+    node_spec("input_check.max_stamp_jump_samples", 100, "samples", 1, 1_000_000_000,
+              "a stamp more than this many sample periods after the previous stamp received is rejected "
+              "(stamp_future); the stamp after it is judged against it, so a genuine jump costs one sample"),
+    node_spec("input_check.max_clock_lead_s", 1.0, "s", 0.0, 1e6,
+              "a stamp more than this ahead of this host's wall clock is rejected (stamp_future); lockstep "
+              "stamps k*T are far behind it", lo_open=True),
+)
+PLAUSIBILITY_SPECS = (
+    node_spec("input_check.range_factor", 3.0, "", 1.0, 1000.0,
+              "f: |F_L|, |F_L_hat|, |r| <= f A1 p_s; |x_v_hat| <= f k_s u_max; rates <= f x the model's fastest"),
+    node_spec("input_check.pressure_min_Pa", -1e6, "Pa", -1e8, 0.0, "lowest plausible chamber pressure"),
+    node_spec("input_check.pressure_max_factor", 2.0, "", 1.0, 1000.0,
+              "highest plausible chamber pressure, times plant.supply_pressure_Pa"),
+    node_spec("input_check.angle_margin_rad", 0.2, "rad", 0.0, 3.2,
+              "|phi| <= plant.joint_angle_limit_rad + this"),
+    node_spec("input_check.stroke_margin_m", 0.01, "m", 0.0, 1.0, "x_c within the stroke widened by this on each side"),
+    node_spec("input_check.max_joint_velocity_rad_s", 50.0, "rad/s", 0.0, 1e4, "|phi'| bound", lo_open=True),
+    node_spec("input_check.max_cylinder_velocity_m_s", 5.0, "m/s", 0.0, 1e3, "|x_c'| bound", lo_open=True),
+)
+INPUT_CHECK_SPECS = STAMP_CHECK_SPECS + PLAUSIBILITY_SPECS
+
+
+def input_bounds(plant: PlantParams, values: Mapping[str, Any]) -> InputBounds:
+    """:meth:`InputBounds.from_plant` with the ``input_check.*`` values of :data:`PLAUSIBILITY_SPECS`."""
+    p = "input_check."
+    return InputBounds.from_plant(
+        plant, range_factor=values[p + "range_factor"], pressure_min_Pa=values[p + "pressure_min_Pa"],
+        pressure_max_factor=values[p + "pressure_max_factor"], angle_margin_rad=values[p + "angle_margin_rad"],
+        stroke_margin_m=values[p + "stroke_margin_m"],
+        max_joint_velocity_rad_s=values[p + "max_joint_velocity_rad_s"],
+        max_cylinder_velocity_m_s=values[p + "max_cylinder_velocity_m_s"])
+
+
+

@@ -63,7 +63,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from lepex_ros.core.components.observer import FAULT_FLAG, REPEAT, ObserverComponent
+from lepex_ros.core.components.observer import DIVERGENCE_SPECS, FAULT_FLAG, REPEAT, SAFETY_SPECS, ObserverComponent  # noqa: F401
 from lepex_ros.core.loop import Estimator, Measurement
 from lepex_ros.core.params import ParameterError
 from lepex_ros.core.scenarios import Scenario
@@ -71,22 +71,13 @@ from lepex_ros.interfaces import ESTIMATE_NAMES, MEASUREMENT_NAMES
 from lepex_ros.ros.codecs import JointStateCodec, encode_estimate, encode_estimate_invalid
 from lepex_ros.core.checks import check_measurement, checked
 from lepex_ros.ros.conversions import BadMessage, parse_measurement
-from lepex_ros.ros.node_utils import (ESTIMATE_TOPIC, INPUT_CHECK_SPECS, KEEP_WEIGHTS_SPEC, LOOP_QOS, LOOP_WRITER_QOS,
-                                      MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, DiagnosticsPublisher, TimingStats, component_log,
-                                      declare_node_parameters, declare_scenario, input_bounds, node_spec, run_node)
+from lepex_ros.ros.node_utils import (ESTIMATE_TOPIC, LOOP_QOS, LOOP_WRITER_QOS, MEASUREMENT_TOPIC, DiagnosticsPublisher,
+                                      TimingStats, component_log, declare_node_parameters, declare_scenario, input_bounds,
+                                      run_node)
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "rbf_observer"
 
-DIVERGENCE_SPECS = (
-    node_spec("divergence.max_innovation_N", 2000.0, "N", 0.0, 1e9,
-              "observer fault when |innovation| exceeds this", lo_open=True),
-    node_spec("divergence.max_residual_force_N_s", 1e8, "N/s", 0.0, 1e15,
-              "observer fault when |force residual (NN term + disturbance state)| exceeds this", lo_open=True),
-    node_spec("divergence.max_weight_norm", 1000.0, "", 0.0, 1e12,
-              "observer fault when the NN weight norm exceeds this", lo_open=True),
-)
-SAFETY_SPECS = (MAX_REJECTS_SPEC, KEEP_WEIGHTS_SPEC) + INPUT_CHECK_SPECS + DIVERGENCE_SPECS
 
 
 class RbfObserverNode(Node):

@@ -39,10 +39,10 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy_i
 RCLError = _rclpy_impl.RCLError
 
 from lepex_ros.core import checks as _checks
-from lepex_ros.core.params import ParameterError, PlantParams, Spec, check_spec_value
+from lepex_ros.core.params import ParameterError, Spec, check_spec_value
 from lepex_ros.core.scenarios import SCENARIOS, Scenario, get_scenario
 
-from .conversions import BadMessage, InputBounds, stamp_to_ns  # noqa: F401 (BadMessage re-exported)
+from .conversions import BadMessage, InputBounds, stamp_to_ns  # noqa: F401 (BadMessage, InputBounds re-exported)
 from .params import descriptor
 from .gc_pauses import freeze_heap, monitor as gc_monitor
 from .scheduling import declare_scheduling
@@ -416,12 +416,6 @@ class TimingStats:
 
 
 # ------------------------------------------------------------------ node parameters with a schema Spec
-def node_spec(key: str, default: Any, unit: str, lo: float | None = None, hi: float | None = None, doc: str = "",
-              lo_open: bool = False) -> Spec:
-    """A :class:`Spec` for a node's own parameter (not a schema key); the type is ``type(default)``."""
-    return Spec(key, type(default), default, unit, lo, hi, lo_open, None, doc, "", False, True)
-
-
 def declare_node_parameters(node: Node, specs: Sequence[Spec],
                             on_change: Callable[[dict[str, Any]], None] | None = None,
                             check: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
@@ -480,49 +474,10 @@ def declare_node_parameters(node: Node, specs: Sequence[Spec],
     return dict(values)
 
 
-# ------------------------------------------------------------------ input checks (observer, controller, reference)
-MAX_REJECTS_SPEC = node_spec(
-    "max_consecutive_rejects", 3, "", 0, 1_000_000,
-    "more consecutive rejected input messages than this: the controller publishes the safe 0 V for every "
-    "further rejected sample until a sample is valid again (0: from the first); the observer and the "
-    "reference report ERROR")
-KEEP_WEIGHTS_SPEC = node_spec(
-    "keep_weights_on_reset", False, "",
-    doc="~/reset keeps the NN weights (if finite and within divergence.max_weight_norm) instead of "
-        "restarting from the seeded initial weights")
-
-STAMP_CHECK_SPECS = (
-    node_spec("input_check.max_stamp_jump_samples", 100, "samples", 1, 1_000_000_000,
-              "a stamp more than this many sample periods after the previous stamp received is rejected "
-              "(stamp_future); the stamp after it is judged against it, so a genuine jump costs one sample"),
-    node_spec("input_check.max_clock_lead_s", 1.0, "s", 0.0, 1e6,
-              "a stamp more than this ahead of this host's wall clock is rejected (stamp_future); lockstep "
-              "stamps k*T are far behind it", lo_open=True),
-)
-PLAUSIBILITY_SPECS = (
-    node_spec("input_check.range_factor", 3.0, "", 1.0, 1000.0,
-              "f: |F_L|, |F_L_hat|, |r| <= f A1 p_s; |x_v_hat| <= f k_s u_max; rates <= f x the model's fastest"),
-    node_spec("input_check.pressure_min_Pa", -1e6, "Pa", -1e8, 0.0, "lowest plausible chamber pressure"),
-    node_spec("input_check.pressure_max_factor", 2.0, "", 1.0, 1000.0,
-              "highest plausible chamber pressure, times plant.supply_pressure_Pa"),
-    node_spec("input_check.angle_margin_rad", 0.2, "rad", 0.0, 3.2,
-              "|phi| <= plant.joint_angle_limit_rad + this"),
-    node_spec("input_check.stroke_margin_m", 0.01, "m", 0.0, 1.0, "x_c within the stroke widened by this on each side"),
-    node_spec("input_check.max_joint_velocity_rad_s", 50.0, "rad/s", 0.0, 1e4, "|phi'| bound", lo_open=True),
-    node_spec("input_check.max_cylinder_velocity_m_s", 5.0, "m/s", 0.0, 1e3, "|x_c'| bound", lo_open=True),
-)
-INPUT_CHECK_SPECS = STAMP_CHECK_SPECS + PLAUSIBILITY_SPECS
-
-
-def input_bounds(plant: PlantParams, values: Mapping[str, Any]) -> InputBounds:
-    """:meth:`InputBounds.from_plant` with the ``input_check.*`` values of :data:`PLAUSIBILITY_SPECS`."""
-    p = "input_check."
-    return InputBounds.from_plant(
-        plant, range_factor=values[p + "range_factor"], pressure_min_Pa=values[p + "pressure_min_Pa"],
-        pressure_max_factor=values[p + "pressure_max_factor"], angle_margin_rad=values[p + "angle_margin_rad"],
-        stroke_margin_m=values[p + "stroke_margin_m"],
-        max_joint_velocity_rad_s=values[p + "max_joint_velocity_rad_s"],
-        max_cylinder_velocity_m_s=values[p + "max_cylinder_velocity_m_s"])
+# the input-check parameters (specs), node_spec and input_bounds are ROS-free (core.checks: the offline
+# re-run applies them too); re-exported here for the nodes
+from lepex_ros.core.checks import (INPUT_CHECK_SPECS, KEEP_WEIGHTS_SPEC, MAX_REJECTS_SPEC,  # noqa: E402,F401
+                                   PLAUSIBILITY_SPECS, STAMP_CHECK_SPECS, input_bounds, node_spec)
 
 
 # StampGate, stamp_gate, RejectStats and BadMessage are ROS-free: lepex_ros.core.checks, re-exported

@@ -38,12 +38,14 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ..checks import COMMON_SAFETY_KEYS, LAYOUT, BadMessage, RejectStats, StampGate, check_safety_values, is_number, stamp_gate
+from ..checks import (COMMON_SAFETY_KEYS, INPUT_CHECK_SPECS, KEEP_WEIGHTS_SPEC, LAYOUT, MAX_REJECTS_SPEC, BadMessage,
+                      RejectStats, StampGate, check_safety_values, is_number, node_spec, stamp_gate)
 from ..loop import Estimate, Estimator, Measurement
 from ..params import Config
 from ..scenarios import Scenario
 
-__all__ = ["ObserverComponent", "Output", "REPEAT", "FAULT_FLAG", "OK", "WARN", "ERROR", "SAFETY_KEYS"]
+__all__ = ["ObserverComponent", "Output", "REPEAT", "FAULT_FLAG", "OK", "WARN", "ERROR", "SAFETY_KEYS", "SAFETY_SPECS",
+           "DIVERGENCE_SPECS"]
 
 # diagnostic_msgs/DiagnosticStatus levels (= lepex_ros.ros.node_utils.OK, WARN, ERROR)
 OK, WARN, ERROR = 0, 1, 2
@@ -66,6 +68,17 @@ FAULT_FLAG = Output("FAULT_FLAG")   # the divergence latch: publish the all-NaN 
 
 # the node parameters the component reads (the node's SAFETY_SPECS; the other input_check.* keys
 # are the plausibility bounds, which the node's parse applies)
+# the node's fault-handling parameters (rbf_observer declares them; the offline re-run takes their defaults)
+DIVERGENCE_SPECS = (
+    node_spec("divergence.max_innovation_N", 2000.0, "N", 0.0, 1e9,
+              "observer fault when |innovation| exceeds this", lo_open=True),
+    node_spec("divergence.max_residual_force_N_s", 1e8, "N/s", 0.0, 1e15,
+              "observer fault when |force residual (NN term + disturbance state)| exceeds this", lo_open=True),
+    node_spec("divergence.max_weight_norm", 1000.0, "", 0.0, 1e12,
+              "observer fault when the NN weight norm exceeds this", lo_open=True),
+)
+SAFETY_SPECS = (MAX_REJECTS_SPEC, KEEP_WEIGHTS_SPEC) + INPUT_CHECK_SPECS + DIVERGENCE_SPECS
+
 SAFETY_KEYS = COMMON_SAFETY_KEYS + ("divergence.max_innovation_N", "divergence.max_residual_force_N_s",
                                     "divergence.max_weight_norm")
 _DIVERGENCE_KEYS = SAFETY_KEYS[4:]
