@@ -1,7 +1,7 @@
 """``lepex replay``: publish a recorded bag onto its topics with the recorded timing, as ``ros2 bag play`` does.
 
 ```sh
-lepex replay BAG [--rate R] [--loop] [--topics T ...] [--start S] [--clock [HZ]] [--domain-id N]
+lepex replay BAG [--rate R] [--min-interval S] [--loop] [--topics T ...] [--start S] [--clock [HZ]] [--domain-id N]
                  [--wait-for-subscribers N] [--wait-timeout S] [--delay S]
 ```
 
@@ -18,6 +18,9 @@ Timing
     never accumulates). ``log`` is the bag's log time (the recorder's receive time). ``--start S``
     skips the first S seconds of the bag (counted from the bag's first message on any topic).
     ``--loop`` replays the same span again and again (``--start`` applies to every pass).
+    ``--min-interval S`` publishes no two messages closer than S: a burst of the recording (the
+    recorder logs a drained backlog microseconds apart) is spread out and the rest of the schedule is
+    shifted by what that cost (deadlines stay absolute, so lateness still does not accumulate).
 Publishing
     The recorded CDR bytes go out as they are (``Publisher.publish(bytes)`` is rclpy's raw publish on
     a publisher created for the message class); nothing is deserialized. A topic whose type cannot be
@@ -234,6 +237,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "timing (log times), scaled by --rate, so that nodes can run live against recorded data.")
     p.add_argument("bag", type=Path, metavar="BAG", help="rosbag2 directory (MCAP storage) or .mcap file")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (2 = twice as fast; default 1)")
+    p.add_argument("--min-interval", type=float, default=0.0, metavar="S",
+                   help="publish no two messages closer than S seconds: a burst of the recording (a recorder "
+                        "that drained a backlog logs messages microseconds apart) is spread out and the schedule "
+                        "after it shifted by what that cost (default 0: the recorded timing)")
     p.add_argument("--loop", action="store_true", help="replay again and again until SIGINT/SIGTERM")
     p.add_argument("--topics", nargs="+", metavar="T", default=None,
                    help="replay only these topics (default: every topic whose type is installed)")
@@ -261,6 +268,8 @@ def _warn(text: str) -> None:
 def _check_args(args) -> None:
     if not (math.isfinite(args.rate) and args.rate > 0):
         raise ReplayError(f"--rate: got {args.rate}; allowed: finite number > 0")
+    if not (math.isfinite(args.min_interval) and 0 <= args.min_interval <= 10.0):
+        raise ReplayError(f"--min-interval: got {args.min_interval}; allowed: finite number in [0, 10] s")
     if not (math.isfinite(args.start) and args.start >= 0):
         raise ReplayError(f"--start: got {args.start}; allowed: finite number >= 0 s")
     if args.clock is not None and not (math.isfinite(args.clock) and args.clock >= 0):
@@ -399,6 +408,8 @@ def _play(args, src: BagSource, topics: list[str], classes: dict, stop: dict) ->
             last_clock_ns = None
             next_tick_ns = start_ns
             last_ns = None
+            shift = 0.0                        # --min-interval: how far bursts pushed the schedule back (s)
+            last_deadline = -math.inf
             for topic, log_ns, data in itertools.chain((head,), stream):
                 if clock_pub is not None:
                     ticks = []
@@ -409,13 +420,17 @@ def _play(args, src: BagSource, topics: list[str], classes: dict, stop: dict) ->
                     elif last_clock_ns is None or log_ns > last_clock_ns:
                         ticks.append(log_ns)
                     for tick_ns in ticks:
-                        if not sleep_until(t0 + (tick_ns - start_ns) / 1e9 / args.rate):
+                        if not sleep_until(t0 + (tick_ns - start_ns) / 1e9 / args.rate + shift):
                             break
                         clock_msg.clock.sec, clock_msg.clock.nanosec = divmod(tick_ns, 1_000_000_000)
                         clock_pub.publish(clock_msg)
                         last_clock_ns = tick_ns
                         n_clock += 1
-                deadline = t0 + (log_ns - start_ns) / 1e9 / args.rate
+                deadline = t0 + (log_ns - start_ns) / 1e9 / args.rate + shift
+                if deadline < last_deadline + args.min_interval:
+                    shift += last_deadline + args.min_interval - deadline
+                    deadline = last_deadline + args.min_interval
+                last_deadline = deadline
                 if not sleep_until(deadline):
                     break
                 pubs[topic].publish(data)

@@ -155,9 +155,11 @@ def test_replayed_measurements_into_a_live_observer_reproduce_the_recorded_estim
     procs.append(obs)
     assert listener.spin_until(lambda: listener.subs[ESTIMATE].get_publisher_count() >= 1, 30.0), \
         "the observer's estimate publisher never matched"
-    # rate 0.25: 4 ms between samples, slack for a stalled observer with its keep-last-10 reader
-    rep, out, err = _replay(procs, env, bag, "--topics", MEASUREMENT, "--rate", 0.25, "--start", start_s,
-                            "--wait-for-subscribers", 1, tmp_path=tmp_path)
+    # --min-interval 2 ms: the re-recorded lockstep bags (2026-12-18) log bursts of measurements tens of
+    # microseconds apart (the recorder drained a backlog); at --rate 0.25 alone 4 of 3001 were lost now
+    # and then (keep-last-10 reader, ~0.3 ms per callback). 2 ms apart, a lost one needs a 20 ms stall.
+    rep, out, err = _replay(procs, env, bag, "--topics", MEASUREMENT, "--rate", 0.5, "--min-interval", 0.002,
+                            "--start", start_s, "--wait-for-subscribers", 1, tmp_path=tmp_path)
 
     recorded = load_run(bag)
     want = set(recorded.samples.tolist())
@@ -337,3 +339,11 @@ def test_clock_publishes_the_recorded_log_time(procs, ros_env, tmp_path, monkeyp
         period = int(1e9 / hz)
         assert clock == list(range(logs[0], valve_logs[-1] + 1, period))
     assert _summary_counts(out.read_text())["/clock"] == len(clock)
+
+
+@pytest.mark.parametrize("value", ["-0.001", "nan", "11"])
+def test_bad_min_interval_is_refused_naming_it(repo_root, value, capsys):
+    from lepex_ros.cli import main
+    assert main(["replay", str(repo_root / "bags" / "paper_lockstep"), "--min-interval", value]) == 2
+    err = capsys.readouterr().err
+    assert "--min-interval" in err and "[0, 10] s" in err
