@@ -479,3 +479,21 @@ def test_rerun_observer_applies_the_nodes_input_checks(repo_root):
     three.fields["force_meas_N"][1500:1503] = 1e5          # 3 in a row, not more than 3: no restart
     s3 = rerun_observer(three, cfg, "paper").summary
     assert s3["n_rejected_measurements"] == 3 and s3["observer_restarts"] == 0
+
+
+def test_rerun_controller_applies_the_nodes_value_checks(repo_root):
+    """`--rerun controller`: a sample whose recorded measurement or estimate the controller node would
+    reject (an implausible force, a non-finite estimate) is counted by reason and not answered; the
+    rest is computed as before (the clean re-run reproduces the recording)."""
+    from lepex_ros.analysis.rerun import rerun_controller
+    from lepex_ros.core.params import load_config
+
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    run = analysis.load(repo_root / "bags" / "paper_lockstep")
+    clean = rerun_controller(run, cfg, "paper")
+    assert clean.summary["n_rejected_inputs"] == 0 and clean.summary["reproduced"]
+    run.fields["force_meas_N"][1200] = 1e5
+    run.fields["innovation_N"][1300] = float("inf")
+    s = rerun_controller(run, cfg, "paper")
+    assert s.summary["rejected_by_reason"] == {"out_of_range": 1, "non_finite": 1}
+    assert not s.computed[1200] and not s.computed[1300] and s.computed[1201] and s.computed[1299]

@@ -51,7 +51,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.checks import check_measurement, checked, input_bounds, spec_defaults
+from ..core.checks import (INPUT_CHECK_SPECS, BadMessage, RejectStats, check_estimate, check_measurement, checked,
+                           input_bounds, spec_defaults)
 from ..core.components.observer import FAULT_FLAG as OBSERVER_FAULT_FLAG, SAFETY_SPECS as OBSERVER_SAFETY_SPECS
 from ..core.components.observer import ObserverComponent
 from ..core.loop import Estimate, ForceLoop, Measurement
@@ -259,8 +260,11 @@ def rerun_observer(run: RunData, cfg: Config, scenario: str | Scenario = "paper"
 
 def rerun_controller(run: RunData, cfg: Config, scenario: str | Scenario = "paper", kind: str = "adaptive", *,
                      feed: str = "answered", eval_start_s: float | None = None,
-                     progress: Progress | None = None) -> RerunResult:
-    """Run the controller core on the recorded measurement + estimate + reference (open loop)."""
+                     progress: Progress | None = None, safety: dict | None = None) -> RerunResult:
+    """Run the controller core on the recorded measurement + estimate + reference (open loop), each
+    sample's measurement and estimate checked with the controller node's value checks (``input_check.*``
+    defaults, or ``safety``'s): a rejected sample is counted by reason and not answered, as in the node
+    (its reject-streak 0 V and the preview rules are the component's, not re-run here)."""
     fed_mask = _feed_mask(run, feed, run.has_command)
     sc = _scenario(scenario)
     T = cfg.loop.sample_period_s
@@ -276,14 +280,22 @@ def rerun_controller(run: RunData, cfg: Config, scenario: str | Scenario = "pape
     usable = (est_ok & ref_ok & fed_mask).tolist()
     u = np.full(N, np.nan)
     computed = np.zeros(N, dtype=bool)
+    # the controller node's value checks of measurement and estimate, its default bounds (or ``safety``'s)
+    bounds = input_bounds(cfg.plant, {**spec_defaults(INPUT_CHECK_SPECS), **(safety or {})})
+    rejects = RejectStats(0)
     m, e = Measurement(), Estimate()
     for k, (valid, sample, time_s, values) in enumerate(_measurement_rows(run, T)):
-        if valid and usable[k]:
+        if usable[k]:
             e.sample, e.time_s = sample, time_s
             (e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
              accel) = (c[k] for c in est_cols)
             e.residual_force_accel_N_s2 = accel if math.isfinite(accel) else 0.0
-            u[k] = loop.compute(_fill(m, sample, time_s, values), e, tuple(c[k] for c in ref_cols))
+            bad = checked(check_measurement, _fill(m, sample, time_s, values), bounds)
+            bad = bad if isinstance(bad, BadMessage) else checked(check_estimate, e, bounds)
+            if isinstance(bad, BadMessage):
+                rejects.reject(bad)            # the node: rejected, counted by reason, not answered
+                continue
+            u[k] = loop.compute(m, e, tuple(c[k] for c in ref_cols))
             computed[k] = True
         if progress is not None and (k + 1) % 1000 == 0:
             progress(1000)
@@ -320,6 +332,8 @@ def rerun_controller(run: RunData, cfg: Config, scenario: str | Scenario = "pape
         "n_rerun": int(computed.sum()),
         "n_not_fed": int(N - fed_mask.sum()),
         "n_fed_without_inputs": int((fed_mask & ~(est_ok & ref_ok)).sum()),
+        "n_rejected_inputs": int(rejects.total),
+        "rejected_by_reason": {r: int(n) for r, n in rejects.by_reason.items() if n},
         "n_compared": st["n"],
         "max_abs_diff_u_V": st["max_abs"],
         "rms_diff_u_V": st["rms"],
