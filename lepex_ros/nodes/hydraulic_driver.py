@@ -639,10 +639,7 @@ class HydraulicDriver(LifecycleNode):
                 if taken is None:
                     return
                 data, info = taken
-                if not core.sampling:
-                    core.ignored_inactive += 1
-                    continue
-                item, stamp = self._parse(data)
+                item, stamp = self._parse(data)      # the component drops it if inactive (ignored_inactive)
                 received = info.get("received_timestamp", 0) or wall      # DDS arrival, system clock
                 core.realtime_command(stamp, item, now_ns - max(0, wall - received),   # arrival, monotonic clock
                                       received - stamp if stamp >= 0 else -1)
@@ -661,11 +658,8 @@ class HydraulicDriver(LifecycleNode):
     def _on_command(self, data: bytes) -> None:
         """lockstep: the command answering the current sample advances the sim by one sample."""
         core = self.core
-        if not core.sampling:
-            core.ignored_inactive += 1
-            return
         item, stamp = self._parse(data)
-        with self._lock:
+        with self._lock:                             # the component drops it if inactive (ignored_inactive)
             if core.lockstep_command(stamp, item):
                 self._publish_sample(core.hw.k * core.period_ns, time.monotonic_ns())
 
