@@ -9,7 +9,7 @@ PACKAGE_NAME = 'lepex_ros'
 # Executables, installed into lib/lepex_ros so `ros2 run lepex_ros <name>` works.
 # Add new ones here as "name = module:function".
 CONSOLE_SCRIPTS = [
-    'lepex = lepex_ros.cli:main',
+    'lepex = lepex_ros.app.cli:main',
     'hydraulic_driver = lepex_ros.nodes.hydraulic_driver:main',
     'rbf_observer = lepex_ros.nodes.rbf_observer:main',
     'force_controller = lepex_ros.nodes.force_controller:main',

@@ -13,7 +13,7 @@ replacing earlier outputs of the same NAME (the other node logs are deleted once
 
 ``paper_lockstep``, ``paper_realtime`` and ``step_lockstep`` are plain ``lepex run`` invocations (the exact
 command is printed). ``fault_estop`` cannot be one: it runs the stack with ``lepex run``'s own sequence
-(``lepex_ros.run.run_stack``) and, through its ``during`` hook, calls ``/hydraulic_driver/estop`` (std_srvs/Trigger) from an rclpy client once the
+(``lepex_ros.app.run.run_stack``) and, through its ``during`` hook, calls ``/hydraulic_driver/estop`` (std_srvs/Trigger) from an rclpy client once the
 driver's ``/clock`` reaches 1.0 s of sim time, lets the run end at 2.5 s and computes the metrics from the
 bag exactly as ``lepex run`` does.
 
@@ -87,13 +87,13 @@ def make_fault(name: str, domain_id: int) -> None:
 
     from lepex_ros.analysis.bagdata import load_run
     from lepex_ros.analysis.run_metrics import metrics_for_config
-    from lepex_ros.cli import RUN_SUMMARY_KEYS, _summary_rows
+    from lepex_ros.app.cli import RUN_SUMMARY_KEYS, _summary_rows
     from lepex_ros.core.params import load_config
     from lepex_ros.core.scenarios import get_scenario
-    from lepex_ros.launch_spec import stack_spec
+    from lepex_ros.app.launch_spec import stack_spec
     from lepex_ros.ros.conversions import stamp_to_ns
     from lepex_ros.ros.node_utils import CLOCK_QOS
-    from lepex_ros.run import ros_env, run_stack
+    from lepex_ros.app.run import ros_env, run_stack
 
     cfg = load_config(REPO / CONFIG)
     scenario = get_scenario("paper")

@@ -1,6 +1,6 @@
 """Launch the ankle stack on a full ROS 2 install: ``ros2 launch lepex_ros ankle.launch.py``.
 
-Built from ``lepex_ros.launch_spec.stack_spec``, the same list of nodes and parameters that
+Built from ``lepex_ros.app.launch_spec.stack_spec``, the same list of nodes and parameters that
 ``lepex run`` starts, so the two cannot drift apart (test/test_launch_spec.py checks it).
 
 Arguments: ``config`` (rig YAML, default the installed paper_rig.yaml), ``scenario`` (paper),
@@ -25,7 +25,7 @@ import tempfile
 from lepex_ros.core.params import load_config
 from lepex_ros.core.references import parse_reference_spec
 from lepex_ros.core.scenarios import get_scenario
-from lepex_ros.launch_spec import stack_spec
+from lepex_ros.app.launch_spec import stack_spec
 
 ARGUMENTS = {"config": "", "scenario": "paper", "controller": "adaptive", "mode": "lockstep", "duration": "10.0",
              "record": "", "reference": "", "backend": "sim", "device": "", "daq_config": "", "emulator_socket": "",

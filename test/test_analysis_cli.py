@@ -22,7 +22,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from lepex_ros import analysis
-from lepex_ros.cli import main
+from lepex_ros.app.cli import main
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -444,7 +444,7 @@ def test_export_csv_round_trips_the_arrays(syn, tmp_path):
 def test_analysis_runs_without_ros(syn, tmp_path):
     """`lepex analyze` / `export` with rclpy made unimportable (the analysis must run where ROS is not)."""
     code = ("import sys; sys.modules['rclpy'] = None\n"
-            "from lepex_ros.cli import main\n"
+            "from lepex_ros.app.cli import main\n"
             "assert main(['analyze', sys.argv[1], '--json', sys.argv[2] + '/a.json', '--no-progress']) == 0\n"
             "assert main(['export', sys.argv[1], '--csv', sys.argv[2] + '/csv', '--no-progress']) == 0\n"
             "assert main(['analyze', sys.argv[1], '--rerun', 'observer', '--config', sys.argv[3],"

@@ -13,12 +13,12 @@ import sys
 
 import pytest
 
-from lepex_ros.bench import run as bench
-from lepex_ros.bench.core import bench_core, numpy_vs_floats
-from lepex_ros.bench.floor import run_floor
-from lepex_ros.cli import build_parser, main
+from lepex_ros.app.bench import run as bench
+from lepex_ros.app.bench.core import bench_core, numpy_vs_floats
+from lepex_ros.app.bench.floor import run_floor
+from lepex_ros.app.cli import build_parser, main
 from lepex_ros.core.scenarios import get_scenario
-from lepex_ros.run import ros_env
+from lepex_ros.app.run import ros_env
 
 
 def _domain() -> int:
@@ -205,7 +205,7 @@ def test_driver_view_from_final_diagnostics():
 def test_sampling_options_reach_the_driver(tmp_path, cfg, monkeypatch, kind):
     import yaml
 
-    import lepex_ros.run as run_mod
+    import lepex_ros.app.run as run_mod
 
     seen = {}
 
@@ -228,7 +228,7 @@ def test_sampling_options_reach_the_driver(tmp_path, cfg, monkeypatch, kind):
 def test_sched_option_reaches_the_nodes(tmp_path, cfg, monkeypatch):
     import yaml
 
-    import lepex_ros.run as run_mod
+    import lepex_ros.app.run as run_mod
 
     seen = {}
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import yaml
 
-from lepex_ros.campaign import ABLATIONS, VARIANTS, draw_samples, load_box, quantiles
-from lepex_ros.cli import main
+from lepex_ros.app.campaign import ABLATIONS, VARIANTS, draw_samples, load_box, quantiles
+from lepex_ros.app.cli import main
 from lepex_ros.core.mismatch import Mismatch, apply
 from lepex_ros.core.params import ParameterError, load_config
 from lepex_ros.core.scenarios import get_scenario

@@ -1,4 +1,4 @@
-"""Tests for the ``lepex`` command line (lepex_ros.cli), run in-process and once as a subprocess.
+"""Tests for the ``lepex`` command line (lepex_ros.app.cli), run in-process and once as a subprocess.
 
 The simulations are short (about 0.2 s of wall time per simulated second).
 """
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from lepex_ros.cli import _parse_set, build_parser, main
+from lepex_ros.app.cli import _parse_set, build_parser, main
 from lepex_ros.core.params import dump_config, load_config
 from lepex_ros.core.references import REFERENCE_KINDS
 
@@ -277,7 +277,7 @@ def test_installed_lepex_exit_code_2_on_bad_reference(paper_path):
 
 
 def test_parameters_doc_is_generated_from_the_schema(repo_root):
-    from lepex_ros.cli import schema_markdown
+    from lepex_ros.app.cli import schema_markdown
     assert (repo_root / "docs" / "parameters.md").read_text() == schema_markdown(), \
         "docs/parameters.md is stale: regenerate with `.venv/bin/lepex params > docs/parameters.md`"
 

@@ -5,7 +5,7 @@ No ROS, no wall clock: the order is checked with recording fakes, the results bi
 import numpy as np
 import pytest
 
-from lepex_ros.bench.stall import stall_error_N
+from lepex_ros.app.bench.stall import stall_error_N
 from lepex_ros.core.closed_loop import ClosedLoop
 from lepex_ros.core.loop import Measurement, SimDriver
 from lepex_ros.core.scenarios import get_scenario

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lepex_ros.analysis.bagdata import load_run
-from lepex_ros.cli import main
+from lepex_ros.app.cli import main
 from lepex_ros.core.params import load_config, yaml_load
 from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.core.sim import run_closed_loop

@@ -67,7 +67,7 @@ def test_stamp_ns_reads_the_stamp_of_every_served_type():
 
 
 def test_stack_spec_adds_the_bridge_before_the_loop_in_every_variant(cfg, tmp_path):
-    from lepex_ros.launch_spec import stack_spec
+    from lepex_ros.app.launch_spec import stack_spec
 
     for kw in ({}, {"composed": True}, {"in_process": True, "mode": "realtime"}):
         plain = stack_spec(cfg, scenario="paper", record_dir=tmp_path / "b", **kw)
@@ -92,7 +92,7 @@ def test_stack_spec_adds_the_bridge_before_the_loop_in_every_variant(cfg, tmp_pa
 
 
 def test_lepex_run_foxglove_option_and_launch_argument(repo_root, tmp_path):
-    from lepex_ros.cli import build_parser
+    from lepex_ros.app.cli import build_parser
 
     parser = build_parser()
     base = ["run", "--config", "config/paper_rig.yaml", "--scenario", "paper", "--record", str(tmp_path / "bag")]

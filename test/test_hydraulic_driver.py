@@ -660,7 +660,7 @@ def test_transitions_during_a_sensor_fault(start_driver, harness, tmp_path):
     """daq on the emulator: an open wire latches a sensor fault; deactivate/activate keeps it (valve
     0 V), cleanup + configure with a healthy sensor clears it."""
     sock = tmp_path / "rig.sock"
-    emu = subprocess.Popen([sys.executable, "-m", "lepex_ros.cli", "rig-emulator", "--config", str(CONFIG),
+    emu = subprocess.Popen([sys.executable, "-m", "lepex_ros.app.cli", "rig-emulator", "--config", str(CONFIG),
                             "--scenario", "robust", "--socket", str(sock), "--clock", "scan",
                             "--fault", "open:pressure_B@100+50"], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     try:

@@ -16,8 +16,8 @@ import pytest
 
 from lepex_ros.analysis.bagdata import MEASUREMENT_TOPIC, load_run
 from lepex_ros.core.params import load_config
-from lepex_ros.launch_spec import stack_spec
-from lepex_ros.run import ros_env, run_stack
+from lepex_ros.app.launch_spec import stack_spec
+from lepex_ros.app.run import ros_env, run_stack
 
 pytestmark = pytest.mark.timeout(240)
 TIMEOUT_S = 0.05          # the watchdog hold of this test (longer than the default: no spontaneous trips here)

@@ -6,7 +6,7 @@ import yaml
 
 from lepex_ros.core.params import dump_config, load_config
 from lepex_ros.core.scenarios import get_scenario
-from lepex_ros.launch_spec import stack_spec
+from lepex_ros.app.launch_spec import stack_spec
 
 
 @pytest.fixture()

@@ -1,4 +1,4 @@
-"""Tests for lepex_ros.core.metrics and lepex_ros.plots."""
+"""Tests for lepex_ros.core.metrics and lepex_ros.app.plots."""
 
 import json
 
@@ -234,7 +234,7 @@ def _assert_pngs(paths, names):
 def test_plot_paper_figures_smoke(tmp_path):
     import matplotlib.pyplot as plt
 
-    from lepex_ros.plots import default_zoom_window_s, plot_paper_figures
+    from lepex_ros.app.plots import default_zoom_window_s, plot_paper_figures
 
     t_s = np.arange(0.0, 2.0, 1e-3)
     ref_N = 200 * np.sin(3 * np.pi * t_s)
@@ -259,7 +259,7 @@ def test_plot_paper_figures_smoke(tmp_path):
 
 
 def test_plot_histograms_smoke(tmp_path):
-    from lepex_ros.plots import plot_histograms
+    from lepex_ros.app.plots import plot_histograms
 
     rng = np.random.default_rng(0)
     paths = plot_histograms(tmp_path / "h", latency_ms=rng.gamma(4, 0.02, 500),
@@ -275,7 +275,7 @@ def test_plot_histograms_smoke(tmp_path):
 
 
 def test_error_axis_is_the_evaluation_windows():
-    from lepex_ros.plots import error_axis_limits_N
+    from lepex_ros.app.plots import error_axis_limits_N
 
     lo, hi = error_axis_limits_N(np.array([-0.03, 0.01, 0.028, np.nan]))
     assert lo < -0.03 and hi > 0.028 and hi - lo < 0.1      # +-0.03 N visible, not a -2..0.5 N axis

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import yaml
 
-from lepex_ros.cli import main
+from lepex_ros.app.cli import main
 from lepex_ros.core.closed_loop import ClosedLoop
 from lepex_ros.core.mismatch import Mismatch, apply, parse_model_scale, parse_truth_set
 from lepex_ros.core.params import ParameterError, load_config
 from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.core.sim import run_closed_loop
-from lepex_ros.launch_spec import MISMATCH_SECTION, stack_spec, with_plant_overrides
+from lepex_ros.app.launch_spec import MISMATCH_SECTION, stack_spec, with_plant_overrides
 
 MODEL = "bulk_modulus_Pa=0.5,flow_gain_m3_per_s_A=1.5,valve_time_constant_s=1.5"
 TRUTH = "coulomb_friction_N=300,mass_kg=120"

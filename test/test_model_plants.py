@@ -354,7 +354,7 @@ def test_end_stop_pushes_back_past_the_stroke(p, geom):
 def test_default_substeps_converged(cfg, kind, tol_N):
     # the configured sub-steps against 200, over 2 s of a random-walk voltage (range ~700-1100 N):
     # measured 1.0e-4 N (eq1), 5.4e-4 N (two_chamber) at 10; 5 sub-steps would give 2.1e-3 / 1.2e-2 N
-    from lepex_ros.bench.plant import substep_error_N
+    from lepex_ros.app.bench.plant import substep_error_N
     assert cfg.loop.plant_substeps == 10
     assert substep_error_N(kind, cfg.plant, cfg.loop.plant_substeps) < tol_N
     assert substep_error_N(kind, cfg.plant, 3) > tol_N     # the check can fail: too few sub-steps do

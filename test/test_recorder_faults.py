@@ -32,7 +32,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from lepex_ros.cli import main as lepex_main
+from lepex_ros.app.cli import main as lepex_main
 from lepex_ros.interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, LOOP_TOPIC_TYPES, MEASUREMENT_NAMES,
                                   RECORDED_TOPICS, TRUTH_NAMES)
 from lepex_ros.bag import writer as bagmod
@@ -450,8 +450,8 @@ def test_recorder_node_enospc_stops_recording_reports_error_and_stays_alive(tmp_
 
 def _stack(tmp_path: Path, record_dir: Path, duration_s: float, domain: int):
     from lepex_ros.core.params import load_config
-    from lepex_ros.launch_spec import stack_spec
-    from lepex_ros.run import ros_env as stack_env
+    from lepex_ros.app.launch_spec import stack_spec
+    from lepex_ros.app.run import ros_env as stack_env
 
     cfg = load_config(Path(__file__).resolve().parent.parent / "config" / "paper_rig.yaml")
     spec = stack_spec(cfg, scenario="paper", mode="realtime", duration_s=duration_s, record_dir=record_dir)
@@ -509,7 +509,7 @@ def _check_driver_kept_running(status: dict, diag: DiagLog, after_s: float, dura
 
 @pytest.mark.timeout(240)
 def test_kill_9_recorder_mid_run_stack_keeps_running_bag_recoverable(tmp_path, capsys):
-    from lepex_ros.run import run_stack
+    from lepex_ros.app.run import run_stack
 
     duration = 5.0
     bag = tmp_path / "bag"
@@ -564,7 +564,7 @@ def test_kill_9_recorder_mid_run_stack_keeps_running_bag_recoverable(tmp_path, c
 
 @pytest.mark.timeout(240)
 def test_disk_full_mid_run_recorder_stops_stays_alive_stack_unaffected(tmp_path, small_tmpfs, capsys):
-    from lepex_ros.run import run_stack
+    from lepex_ros.app.run import run_stack
 
     duration = 6.0
     disk = small_tmpfs("768k")   # a realtime recording is ~0.3 MB/s: full after ~2.5 s of the 6 s

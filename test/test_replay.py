@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from lepex_ros.analysis.bagdata import load_run
-from lepex_ros.replay import BagSource
+from lepex_ros.app.replay import BagSource
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -343,7 +343,7 @@ def test_clock_publishes_the_recorded_log_time(procs, ros_env, tmp_path, monkeyp
 
 @pytest.mark.parametrize("value", ["-0.001", "nan", "11"])
 def test_bad_min_interval_is_refused_naming_it(repo_root, value, capsys):
-    from lepex_ros.cli import main
+    from lepex_ros.app.cli import main
     assert main(["replay", str(repo_root / "bags" / "paper_lockstep"), "--min-interval", value]) == 2
     err = capsys.readouterr().err
     assert "--min-interval" in err and "[0, 10] s" in err

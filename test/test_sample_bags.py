@@ -66,7 +66,7 @@ def test_shipped_bags_carry_the_diagnostics_keys_the_nodes_publish_now(repo_root
     # shorter): every node's status carries the same keys, so the bags are not older than the code
     import os
 
-    from lepex_ros.cli import main
+    from lepex_ros.app.cli import main
     argv = ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper", "--duration", "0.3",
             "--mode", "lockstep", "--record", str(tmp_path / "bag"), "--domain-id", str(150 + os.getpid() % 10)]
     assert main(argv) == 0

@@ -9,7 +9,7 @@ import textwrap
 
 import pytest
 
-from lepex_ros.cli import parse_sched
+from lepex_ros.app.cli import parse_sched
 from lepex_ros.ros.scheduling import CHAIN_NICE, CHAIN_PRIORITY, DEFAULT_NICE, DEFAULT_PRIORITY, Scheduling, parse_cpus
 
 
@@ -29,7 +29,7 @@ def test_chain_order_and_defaults():
 
 
 def test_stack_spec_scheduling(cfg):
-    from lepex_ros.launch_spec import stack_spec
+    from lepex_ros.app.launch_spec import stack_spec
     chain = stack_spec(cfg, scenario="paper", mode="realtime", record_dir="/tmp/x", rt_chain=True,
                        scheduling={"hydraulic_driver": {"cpu_affinity": "1"}})
     assert chain.node("hydraulic_driver").parameters["rt_priority"] == 80

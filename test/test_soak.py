@@ -1,4 +1,4 @@
-"""lepex_ros.soak (the soak benchmark, not run in CI at length): its report structure, from a 5 s
+"""lepex_ros.app.soak (the soak benchmark, not run in CI at length): its report structure, from a 5 s
 realtime run of the real stack (ROS_DOMAIN_ID 230, localhost-only discovery; run_stack stops
 every process by PID), and the RSS trend arithmetic."""
 from __future__ import annotations
@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from lepex_ros.soak import format_markdown, read_rss_kib, rss_trend
+from lepex_ros.app.soak import format_markdown, read_rss_kib, rss_trend
 
 DOMAIN_ID = 230      # Fast DDS's highest usable ids are <= 232; 230..232 are this work's (see test_recorder_faults)
 STACK = ("bag_recorder", "rbf_observer", "force_reference", "force_controller", "hydraulic_driver")
@@ -32,7 +32,7 @@ def test_soak_5s_report_structure(tmp_path):
     out_json, md = tmp_path / "soak.json", tmp_path / "BENCH.md"
     md.write_text("# Benchmarks\n\nkept as is\n")
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
-    proc = subprocess.run([sys.executable, "-m", "lepex_ros.soak", "--duration", "5", "--interval", "1", "--warmup", "1",
+    proc = subprocess.run([sys.executable, "-m", "lepex_ros.app.soak", "--duration", "5", "--interval", "1", "--warmup", "1",
                            "--json", str(out_json), "--markdown", str(md), "--out", str(tmp_path / "run"),
                            "--domain-id", str(DOMAIN_ID)],
                           env=env, capture_output=True, text=True, timeout=200)
@@ -68,17 +68,17 @@ def test_soak_5s_report_structure(tmp_path):
     text = md.read_text()
     assert text.startswith("# Benchmarks\n\nkept as is\n")
     assert f"## Soak {r['started'][:10]}" in text and all(f"| {n} |" in text for n in STACK)
-    assert "Command: `python -m lepex_ros.soak --duration 5" in text
+    assert "Command: `python -m lepex_ros.app.soak --duration 5" in text
     assert format_markdown(r) in text
 
 
 def test_lepex_soak_is_the_same_command():
     """`lepex soak` (issue 12: the orchestration commands under one CLI) takes exactly the options of
-    `python -m lepex_ros.soak` and runs the same function."""
+    `python -m lepex_ros.app.soak` and runs the same function."""
     import argparse
 
-    from lepex_ros import soak
-    from lepex_ros.cli import build_parser
+    from lepex_ros.app import soak
+    from lepex_ros.app.cli import build_parser
 
     def options(p: argparse.ArgumentParser) -> set:
         return {s for a in p._actions for s in a.option_strings}

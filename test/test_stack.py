@@ -15,11 +15,11 @@ from mcap.reader import make_reader
 from rosbags.rosbag2 import Reader
 
 from lepex_ros.analysis.bagdata import load_run
-from lepex_ros.cli import main
+from lepex_ros.app.cli import main
 from lepex_ros.core.params import load_config
 from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.core.sim import run_closed_loop
-from lepex_ros.launch_spec import RECORDED_TOPICS, stack_spec
+from lepex_ros.app.launch_spec import RECORDED_TOPICS, stack_spec
 from ros_test_utils import diagnostics_keys
 
 
@@ -192,7 +192,7 @@ def test_composed_lockstep_is_exact_through_resends_and_a_recorder_stall(tmp_pat
       for 1.88 N, was this at the start, a recorder that had not matched a writer yet.)"""
     from rosgraph_msgs.msg import Clock as ClockMsg
 
-    from lepex_ros.run import ros_env, run_stack
+    from lepex_ros.app.run import ros_env, run_stack
 
     cfg = load_config(repo_root / "config" / "paper_rig.yaml")
     spec = stack_spec(cfg, scenario="paper", mode="lockstep", duration_s=duration, record_dir=tmp_path / "bag",

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lepex_ros.cli import main
+from lepex_ros.app.cli import main
 from lepex_ros.core import sim
 from lepex_ros.core.params import ParameterError, load_config
 from lepex_ros.core.scenarios import get_scenario
-from lepex_ros.sweep import PointTask, load_grid, run_sweep
+from lepex_ros.app.sweep import PointTask, load_grid, run_sweep
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -1,7 +1,7 @@
 """core.watchdog.StallPolicy: hold, then ramp to the safe state (issue 11, item 6). No ROS, no wall clock."""
 import pytest
 
-from lepex_ros.bench.stall import stall_error_N
+from lepex_ros.app.bench.stall import stall_error_N
 from lepex_ros.core.watchdog import HOLD, OK, RAMP, SAFE, StallPolicy
 
 MS = 1_000_000

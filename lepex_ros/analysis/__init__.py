@@ -12,7 +12,7 @@ For notebooks::
     cfg = load_config("config/paper_rig.yaml")  # lepex_ros.core.params.load_config
     r = analysis.rerun_observer(run, cfg, "paper")  # what-if re-run (lepex analyze --rerun observer)
 
-``lepex analyze`` / ``lepex export`` are in :mod:`lepex_ros.analysis.commands`, the offline
+``lepex analyze`` / ``lepex export`` are in :mod:`lepex_ros.app.analyze`, the offline
 re-runs in :mod:`lepex_ros.analysis.rerun`.
 """
 from .bagdata import (
@@ -22,7 +22,7 @@ from .bagdata import (
     RunData,
     load_run,
 )
-from .commands import analysis_metrics
+from .summary import analysis_metrics
 from .rerun import RerunResult, rerun, rerun_controller, rerun_observer
 from .run_metrics import run_metrics
 

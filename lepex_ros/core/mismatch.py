@@ -34,6 +34,8 @@ import yaml
 from .params import Config, ParameterError, PlantParams, SCHEMA, validate_value, yaml_load
 from .scenarios import Scenario
 
+MISMATCH_SECTION = "lepex_mismatch"    # the recorded params file's section holding --model-scale / --truth-set
+
 __all__ = ["PLANT_FIELDS", "AppliedMismatch", "Mismatch", "apply", "node_plant_overrides", "parse_model_scale",
            "parse_truth_set"]
 

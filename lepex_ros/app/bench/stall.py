@@ -1,6 +1,6 @@
 """What a stall of the valve commands costs in force error: the driver's reaction policies compared.
 
-``python -m lepex_ros.bench.stall [--config FILE] [--scenario paper] [--at 1.6667] [--json PATH]``
+``python -m lepex_ros.app.bench.stall [--config FILE] [--scenario paper] [--at 1.6667] [--json PATH]``
 
 The offline loop of ``lepex sim`` (``core.closed_loop.ClosedLoop``, no ROS), in which the commands
 of ``n`` consecutive samples starting at ``at_s`` do not reach the driver; the driver applies its
@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.closed_loop import ClosedLoop
-from ..core.params import Config, load_config
-from ..core.scenarios import get_scenario
-from ..core.watchdog import StallPolicy
+from ...core.closed_loop import ClosedLoop
+from ...core.params import Config, load_config
+from ...core.scenarios import get_scenario
+from ...core.watchdog import StallPolicy
 
 STALLS = (1, 5, 10, 20, 33, 50, 100)
 
@@ -72,7 +72,7 @@ def compare(cfg: Config, scenario: str = "paper", at_s: float = 1.6667, stalls=S
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m lepex_ros.bench.stall", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m lepex_ros.app.bench.stall", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", type=Path, default=Path("config/paper_rig.yaml"))
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--at", type=float, default=1.6667, help="stall start, s")

@@ -20,9 +20,9 @@ from operator import mul
 
 import numpy as np
 
-from ..core.closed_loop import ClosedLoop
-from ..core.loop import Estimator, ForceLoop
-from ..core.metrics import latency_stats_ms
+from ...core.closed_loop import ClosedLoop
+from ...core.loop import Estimator, ForceLoop
+from ...core.metrics import latency_stats_ms
 
 __all__ = ["bench_core", "numpy_vs_floats"]
 

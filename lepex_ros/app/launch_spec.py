@@ -10,11 +10,12 @@ from pathlib import Path
 
 import yaml
 
-from .core.params import Config, dump_config
-from .core.watchdog import DEFAULT_HOLD_S
-from .ros.scheduling import CHAIN_NICE, CHAIN_PRIORITY
-from .core.references import Reference, format_reference_spec
-from .interfaces import RECORDED_TOPICS
+from ..core.mismatch import MISMATCH_SECTION
+from ..core.params import Config, dump_config
+from ..core.watchdog import DEFAULT_HOLD_S
+from ..ros.scheduling import CHAIN_NICE, CHAIN_PRIORITY
+from ..core.references import Reference, format_reference_spec
+from ..interfaces import RECORDED_TOPICS
 
 
 
@@ -155,7 +156,6 @@ def with_foxglove_bridge(spec: StackSpec, port: int, scheduling: dict | None = N
     return replace(spec, nodes=tuple(nodes[:at] + [bridge] + nodes[at:]))
 
 MODEL_NODES = ("rbf_observer", "force_controller")   # the nodes that run the model of the plant
-MISMATCH_SECTION = "lepex_mismatch"                  # the params file's record of --model-scale / --truth-set
 
 
 def with_plant_overrides(spec: StackSpec, model: dict, truth: dict, record: dict | None = None) -> StackSpec:

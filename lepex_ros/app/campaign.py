@@ -48,10 +48,10 @@ from typing import Any
 
 import numpy as np
 
-from .core.mismatch import PLANT_FIELDS, Mismatch
-from .core.params import SCHEMA, Config, ParameterError, load_config, parse_set_overrides, read_yaml_mapping, validate_value
-from .core.references import ReferenceSpecError, parse_reference_spec
-from .core.scenarios import SCENARIOS, check_overrides, get_scenario
+from ..core.mismatch import PLANT_FIELDS, Mismatch
+from ..core.params import SCHEMA, Config, ParameterError, load_config, parse_set_overrides, read_yaml_mapping, validate_value
+from ..core.references import ReferenceSpecError, parse_reference_spec
+from ..core.scenarios import SCENARIOS, check_overrides, get_scenario
 
 __all__ = ["ABLATIONS", "Box", "VARIANTS", "cmd_campaign", "draw_samples", "load_box", "register", "run_campaign",
            "summarize"]
@@ -275,8 +275,8 @@ def _command(task: RunTask, config_path: str) -> str:
 
 def run_one(task: RunTask) -> dict:
     """One run's figures (top level, so spawned workers can import it); never raises for a failing run."""
-    from .core.mismatch import apply
-    from .core.sim import run_closed_loop
+    from ..core.mismatch import apply
+    from ..core.sim import run_closed_loop
 
     out = {"sample": task.sample.index, "variant": task.variant, "max_abs_error_N": None, "rms_error_N": None,
            "peak_abs_u_V": None, "saturation_fraction_eval": None, "stable": False, "saturated": False,
@@ -488,7 +488,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def build(args: argparse.Namespace) -> tuple[dict, list[Sample], list[RunTask]]:
     """Validate everything and make the tasks (nothing is run): (settings, samples, tasks)."""
-    from .core.mismatch import apply
+    from ..core.mismatch import apply
     from .sweep import default_jobs
 
     if args.samples < 1:

@@ -79,9 +79,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .core.params import Config, ParameterError, SCHEMA, load_config, read_yaml_mapping, validate_value
-from .core.references import ReferenceSpecError, parse_reference_spec
-from .core.scenarios import SCENARIOS, check_overrides, get_scenario
+from ..core.params import Config, ParameterError, SCHEMA, load_config, read_yaml_mapping, validate_value
+from ..core.references import ReferenceSpecError, parse_reference_spec
+from ..core.scenarios import SCENARIOS, check_overrides, get_scenario
 
 __all__ = ["METRIC_COLUMNS", "GridSpec", "PointTask", "cmd_sweep", "format_csv", "format_markdown", "load_grid",
            "register", "run_point", "run_sweep"]
@@ -261,14 +261,14 @@ def load_grid(path: str | Path) -> GridSpec:
 
 def run_point(task: PointTask) -> dict:
     """Run one point (top level, so that spawned workers can import it); never raises for a failing run."""
-    from .core import sim
+    from ..core import sim
 
     t0 = time.perf_counter()
     try:
         reference = parse_reference_spec(task.reference) if task.reference else None
         cfg, scenario = task.cfg, get_scenario(task.scenario)
         if task.mismatch is not None:
-            from .core.mismatch import apply
+            from ..core.mismatch import apply
 
             mm = apply(cfg, scenario, task.mismatch)
             cfg, scenario = mm.cfg, mm.scenario
@@ -441,7 +441,7 @@ def with_mismatch(spec: GridSpec, mismatch) -> GridSpec:
     """
     import dataclasses
 
-    from .core.mismatch import apply
+    from ..core.mismatch import apply
 
     if mismatch is None or mismatch.empty:
         return spec
@@ -460,7 +460,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     jobs = default_jobs() if args.jobs is None else args.jobs
     if jobs < 1:
         raise ValueError(f"--jobs: got {args.jobs}; allowed: integer >= 1")
-    from .core.mismatch import Mismatch
+    from ..core.mismatch import Mismatch
 
     mismatch = Mismatch.parse(getattr(args, "model_scale", None), getattr(args, "truth_set", None))
     spec = with_mismatch(load_grid(args.grid), mismatch)

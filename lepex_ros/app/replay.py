@@ -62,7 +62,7 @@ from pathlib import Path
 
 import yaml
 
-from .analysis.bagdata import has_footer
+from ..analysis.bagdata import has_footer
 
 __all__ = ["BagSource", "ReplayError", "register", "cmd_replay"]
 
@@ -130,7 +130,7 @@ class BagSource:
 
     @classmethod
     def _open_tolerant(cls, bag: Path, meta: dict | None, files: list[Path]) -> BagSource:
-        from .analysis.bagdata import scan_mcap
+        from ..analysis.bagdata import scan_mcap
 
         messages: list[tuple[str, int, bytes]] = []
         types: dict[str, str] = {}
@@ -297,7 +297,7 @@ def _select(src: BagSource, wanted: list[str] | None, clock: bool) -> tuple[list
             _warn(f"the bag's own {CLOCK_TOPIC} is not replayed (--clock publishes it)")
             continue
         try:
-            from .ros.node_utils import message_class   # rclpy: only when replaying
+            from ..ros.node_utils import message_class   # rclpy: only when replaying
             classes[topic] = message_class(src.types[topic])
         except ImportError as exc:
             _warn(f"skipping topic {topic}: {exc}")

@@ -1,13 +1,13 @@
 """Soak benchmark: the realtime stack for a long run, watching for memory growth and loop decay.
 
-``python -m lepex_ros.soak --duration 1800 --json PATH [--markdown PATH] [--config FILE]
+``python -m lepex_ros.app.soak --duration 1800 --json PATH [--markdown PATH] [--config FILE]
 [--scenario NAME] [--controller KIND] [--interval S] [--warmup S] [--out DIR] [--domain-id N]
 [--no-bag-metrics] [--delete-bag]``
 
 Not run in CI (a 30 min realtime run; test/test_soak.py checks the structure with a 5 s run).
 
-What it does: the ``lepex run`` machinery (:func:`~lepex_ros.launch_spec.stack_spec` +
-:func:`~lepex_ros.run.run_stack`: every node its own process, the recorder included, realtime mode)
+What it does: the ``lepex run`` machinery (:func:`~lepex_ros.app.launch_spec.stack_spec` +
+:func:`~lepex_ros.app.run.run_stack`: every node its own process, the recorder included, realtime mode)
 for ``--duration`` seconds. A thread started from run_stack's ``during`` callback samples the
 resident set size (``VmRSS`` of ``/proc/PID/status``) of every stack process, and of this process
 (the monitor), every ``--interval`` seconds (10), together with the driver's diagnostics counters.
@@ -45,7 +45,7 @@ from pathlib import Path
 
 __all__ = ["RssSampler", "format_markdown", "main", "read_rss_kib", "rss_trend", "soak"]
 
-REPO_CONFIG = Path(__file__).resolve().parent.parent / "config" / "paper_rig.yaml"
+REPO_CONFIG = Path(__file__).resolve().parents[2] / "config" / "paper_rig.yaml"
 MONITOR_NAME = "soak_monitor"   # this process (the run_stack monitor), sampled as well
 DRIVER_COUNTERS = ("sample", "deadline_misses", "late_commands", "watchdog_trips", "overruns",
                    "applied_commands", "missed_scans")
@@ -166,8 +166,8 @@ def bag_metrics(bag: Path, cfg, duration_s: float) -> dict:
     """Loop counters from the recorded bag alone (run_metrics), plus its last driver diagnostics."""
     import numpy as np
 
-    from .analysis.bagdata import load_run
-    from .analysis.run_metrics import metrics_for_config
+    from ..analysis.bagdata import load_run
+    from ..analysis.run_metrics import metrics_for_config
 
     t0 = time.monotonic()
     run = load_run(bag)
@@ -203,8 +203,8 @@ def soak(*, duration_s: float, config: Path, scenario: str = "paper", controller
          interval_s: float = 10.0, warmup_s: float = 60.0, out_dir: Path | None = None,
          domain_id: int | None = None, bag_metrics_on: bool = True, delete_bag: bool = False) -> dict:
     """One soak run; returns the report (what ``--json`` writes)."""
-    from .core.params import load_config
-    from .core.scenarios import get_scenario
+    from ..core.params import load_config
+    from ..core.scenarios import get_scenario
     from .launch_spec import stack_spec
     from .run import ros_env, run_stack
 
@@ -332,14 +332,14 @@ DESCRIPTION = ("Soak benchmark: the realtime stack for a long run; RSS trend per
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """``python -m lepex_ros.soak``'s parser (the same options as ``lepex soak``)."""
-    p = argparse.ArgumentParser(prog="python -m lepex_ros.soak", description=DESCRIPTION)
+    """``python -m lepex_ros.app.soak``'s parser (the same options as ``lepex soak``)."""
+    p = argparse.ArgumentParser(prog="python -m lepex_ros.app.soak", description=DESCRIPTION)
     _add_options(p)
     return p
 
 
 def register(sub) -> None:
-    """``lepex soak`` (the CLI's subcommand; ``python -m lepex_ros.soak`` takes the same options)."""
+    """``lepex soak`` (the CLI's subcommand; ``python -m lepex_ros.app.soak`` takes the same options)."""
     p = sub.add_parser("soak", help="soak benchmark: the realtime stack for a long run (not in CI)",
                        description=DESCRIPTION)
     _add_options(p)
@@ -366,7 +366,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return run_args(args, "python -m lepex_ros.soak", argv)
+    return run_args(args, "python -m lepex_ros.app.soak", argv)
 
 
 def run_args(args: argparse.Namespace, prog: str, argv: list[str] | None = None) -> int:

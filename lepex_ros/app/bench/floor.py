@@ -3,7 +3,7 @@
 What the stack's sample-to-command latency cannot go below with rclpy on this machine: the same
 message types, QoS, executors and threading as the stack, without any of its computation.
 
-``ping`` (driver-like, ``python -m lepex_ros.bench.floor ping``)
+``ping`` (driver-like, ``python -m lepex_ros.app.bench.floor ping``)
     A dedicated thread ticks every T on absolute ``clock_nanosleep`` deadlines (the driver's
     :class:`~lepex_ros.rt.timing.AbsoluteSleeper`), stamps a measurement-shaped JointState with the wall clock
     (``time.time_ns``), and publishes it as raw CDR (``ros.codecs``) with the driver's writer QoS,
@@ -13,7 +13,7 @@ message types, QoS, executors and threading as the stack, without any of its com
     the driver's EventsExecutor serving a second, raw reply
     subscription that logs each reply with the node clock in its callback, exactly as
     ``bag_recorder`` logs the command (same QoS, ``raw=True``, ``get_clock().now()``).
-``echo`` (controller-like, ``python -m lepex_ros.bench.floor echo``)
+``echo`` (controller-like, ``python -m lepex_ros.app.bench.floor echo``)
     A node run by :func:`lepex_ros.ros.node_utils.run_node`, i.e. the controller's executor
     (``make_executor()``: the EventsExecutor unless ``LEPEX_EXECUTOR=single``), that answers each
     measurement with a command-shaped JointState carrying the same header stamp, raw CDR both ways,
@@ -57,14 +57,14 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
     from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import JointState
 
-    from ..core.loop import Measurement
-    from ..interfaces import COMMAND_NAMES, MEASUREMENT_NAMES
-    from ..nodes.bag_recorder import SUBSCRIPTION_QOS
-    from ..rt.timing import AbsoluteSleeper
-    from ..ros import conversions as conv
-    from ..ros.codecs import JointStateCodec, encode_measurement
-    from ..ros.node_utils import COMMAND_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor
-    from ..ros.scheduling import CHAIN_PRIORITY, apply_scheduling
+    from ...core.loop import Measurement
+    from ...interfaces import COMMAND_NAMES, MEASUREMENT_NAMES
+    from ...nodes.bag_recorder import SUBSCRIPTION_QOS
+    from ...rt.timing import AbsoluteSleeper
+    from ...ros import conversions as conv
+    from ...ros.codecs import JointStateCodec, encode_measurement
+    from ...ros.node_utils import COMMAND_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor
+    from ...ros.scheduling import CHAIN_PRIORITY, apply_scheduling
 
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
@@ -186,9 +186,9 @@ def run_echo() -> int:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from ..ros.codecs import COMMAND, stamp_ns
-    from ..ros.node_utils import COMMAND_WRITER_QOS, LOOP_QOS, run_node
-    from ..ros.scheduling import CHAIN_PRIORITY
+    from ...ros.codecs import COMMAND, stamp_ns
+    from ...ros.node_utils import COMMAND_WRITER_QOS, LOOP_QOS, run_node
+    from ...ros.scheduling import CHAIN_PRIORITY
 
     class EchoNode(Node):
         """Answers each measurement with a command of the same stamp (the controller without its core),
@@ -214,7 +214,7 @@ def floor_metrics(npz_path: str | Path, delay_samples: int = 1) -> dict:
     after the stamp of sample k+d, the stack's ``late_command_ratio``), and the tick periods."""
     import numpy as np
 
-    from ..core.metrics import latency_stats_ms, period_stats
+    from ...core.metrics import latency_stats_ms, period_stats
 
     z = np.load(npz_path)
     meta = json.loads(str(z["meta"]))
@@ -277,7 +277,7 @@ def run_floor(duration_s: float, env: dict, work_dir: Path, *, delay_samples: in
         npz.unlink()
     timeout_s = timeout_s or (MATCH_TIMEOUT_S + SETTLE_S + 30.0 + 2.0 * duration_s)
     procs: dict[str, subprocess.Popen] = {}
-    base = [sys.executable, "-m", "lepex_ros.bench.floor"]
+    base = [sys.executable, "-m", "lepex_ros.app.bench.floor"]
     try:
         for name, args in (("floor_echo", ["echo"]),
                            ("floor_ping", ["ping", "--duration", repr(float(duration_s)), "--out", str(npz)])):
@@ -304,7 +304,7 @@ def run_floor(duration_s: float, env: dict, work_dir: Path, *, delay_samples: in
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m lepex_ros.bench.floor", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m lepex_ros.app.bench.floor", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="role", required=True)
     ping = sub.add_parser("ping", help="the driver-like side: 1 kHz measurements, replies logged")
     ping.add_argument("--duration", type=float, required=True, help="seconds of 1 kHz sampling")

@@ -1,6 +1,6 @@
 """What the truth plant costs per sample, and how many RK4 sub-steps it needs.
 
-``python -m lepex_ros.bench.plant [--config FILE] [--json PATH]``
+``python -m lepex_ros.app.bench.plant [--config FILE] [--json PATH]``
 
 The sim driver steps the truth plant in its 1 kHz sampling thread, so its cost per sample is CPU
 the separate-process stack does not have for the loop (docs/BENCHMARKS.md, issue 11). Reported per
@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.model import coefficients, holding_spool_A
-from ..core.params import PlantParams, load_config
-from ..core.plants import PLANTS, make_plant
+from ...core.model import coefficients, holding_spool_A
+from ...core.params import PlantParams, load_config
+from ...core.plants import PLANTS, make_plant
 
 SUBSTEPS = (2, 3, 5, 10, 20, 40)
 REFERENCE_SUBSTEPS = 200
@@ -59,7 +59,7 @@ def step_cost_us(kind: str, p: PlantParams, substeps: int, calls: int = 500, rep
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m lepex_ros.bench.plant", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m lepex_ros.app.bench.plant", description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="config/paper_rig.yaml", help="rig YAML (its plant section)")
     ap.add_argument("--json", help="write the table as JSON here")
     a = ap.parse_args(argv)

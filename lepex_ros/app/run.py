@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .launch_spec import StackSpec
-from .interfaces import MEASUREMENT_TOPIC
+from ..interfaces import MEASUREMENT_TOPIC
 
 STOP_TIMEOUT_S = 10.0
 
@@ -105,7 +105,7 @@ class Monitor:
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
 
-        from .ros.node_utils import DIAGNOSTICS_QOS
+        from ..ros.node_utils import DIAGNOSTICS_QOS
 
         self._rclpy = rclpy
         self.ctx = Context()
@@ -243,7 +243,7 @@ class EmulatorProcess:
     def __init__(self, socket_path: Path, log_dir: Path, *, config: Path, daq_config: Path | None, scenario: str,
                  clock: str, faults: list[str] = (), env: dict | None = None):
         self.socket_path, self.log_path = Path(socket_path), Path(log_dir) / "rig_emulator.npz"
-        self.cmd = [sys.executable, "-m", "lepex_ros.cli", "rig-emulator", "--config", str(config),
+        self.cmd = [sys.executable, "-m", "lepex_ros.app.cli", "rig-emulator", "--config", str(config),
                     "--scenario", scenario, "--socket", str(self.socket_path), "--clock", clock,
                     "--log", str(self.log_path)]
         if daq_config is not None:
@@ -251,7 +251,7 @@ class EmulatorProcess:
         for f in faults:
             self.cmd += ["--fault", f]
         if clock == "wall":       # the stand-in for hardware must not be starved by the SCHED_FIFO loop
-            from .daq.emulator import EMULATOR_RT_PRIORITY
+            from ..daq.emulator import EMULATOR_RT_PRIORITY
             self.cmd += ["--rt-priority", str(EMULATOR_RT_PRIORITY)]
         self.log_dir, self.env = Path(log_dir), env
         self.proc: subprocess.Popen | None = None

@@ -280,3 +280,36 @@ def plot_histograms(out_dir, latency_ms=None, period_ms=None,
         ax.legend(fontsize=8)
         paths.append(_save(plt, fig, out / "period_hist.png"))
     return paths
+
+
+def plot_rerun(result, out_dir, *, title: str = "") -> list:
+    """A :class:`~lepex_ros.analysis.rerun.RerunResult` drawn: ``rerun_observer.png`` (F_L_hat and x_v_hat, recorded vs re-run, and their differences) or
+    ``rerun_controller.png`` (u recorded vs re-run, and the difference)."""
+    plt = _pyplot()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    run, t = result.run, result.run.t_s
+    prefix = f"{title}: " if title else ""
+    if result.component == "observer":
+        rows = [("force_hat_N", r"$\hat F_L$ [N]"), ("spool_hat_A", r"$\hat x_v$ [A]")]
+    else:
+        rows = [("u_cmd_V", "command $u$ [V]")]
+    fig, axes = plt.subplots(2 * len(rows), 1, figsize=(8, 2.6 * 2 * len(rows)), sharex=True, squeeze=False)
+    for i, (name, label) in enumerate(rows):
+        ax = axes[2 * i, 0]
+        ax.plot(t, run.fields[name], color="tab:blue", lw=1.0, label="recorded")
+        ax.plot(t, result.fields[name], "--", color="tab:orange", lw=1.0, label="re-run")
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.4)
+        ax.legend(fontsize=8, loc="upper right")
+        ax = axes[2 * i + 1, 0]
+        ax.plot(t, result.diff[name], color="tab:red", lw=1.0)
+        ax.set_ylabel(f"difference {label.split(' [')[0]}\n[{label.split('[')[-1]}")
+        ax.grid(True, alpha=0.4)
+    axes[0, 0].set_title(f"{prefix}{result.component} re-run vs recorded")
+    axes[-1, 0].set_xlabel("time $t$ [s]")
+    fig.tight_layout()
+    path = out / f"rerun_{result.component}.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return [path]
