@@ -33,6 +33,7 @@
   <exec_depend>python3-mcap-pip</exec_depend>
   <exec_depend>python3-foxglove-sdk-pip</exec_depend>
   <exec_depend>python3-websockets</exec_depend>
+  <exec_depend>python3-dask-distributed-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>

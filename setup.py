@@ -28,6 +28,7 @@ INSTALL_REQUIRES = [
     'mcap>=1.1',
     'rosbags>=0.10',
     'tqdm>=4.60',
+    'distributed>=2024.1',
     'foxglove-sdk>=0.30,<0.31',
     'websockets>=15',
 ]

@@ -25,3 +25,14 @@ python3-foxglove-sdk-pip:
   osx:
     pip:
       packages: [foxglove-sdk]
+# dask + distributed (lepex campaign|sweep --engine dask, issue 15): rosdistro 8468e88 has no key for either.
+python3-dask-distributed-pip:
+  debian:
+    pip:
+      packages: [dask, distributed]
+  ubuntu:
+    pip:
+      packages: [dask, distributed]
+  osx:
+    pip:
+      packages: [dask, distributed]

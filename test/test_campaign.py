@@ -19,7 +19,7 @@ from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.core.sim import run_closed_loop
 
 ISSUE_KEYS = ("samples", "seed", "threshold_N", "success_ratio", "max_abs_error_N", "rms_error_N", "worst", "ablations")
-TIMING_KEYS = ("wall_s", "workers")
+TIMING_KEYS = ("wall_s", "workers", "engine", "scheduler", "batch", "chunks", "resumed_runs")
 
 
 @pytest.fixture(scope="module")

@@ -24,11 +24,13 @@ ROSDEP_KEYS = {
     "matplotlib": "python3-matplotlib", "tqdm": "python3-tqdm", "rosbags": "python3-rosbags-pip",
     "mcap": "python3-mcap-pip",
     "foxglove": "python3-foxglove-sdk-pip", "websockets": "python3-websockets",
+    "distributed": "python3-dask-distributed-pip",
     "pytest": "python3-pytest", "hypothesis": "python3-hypothesis",
 }
 # import name -> distribution name on PyPI, for the non-ROS imports of the package
 PIP_NAMES = {"numpy": "numpy", "scipy": "scipy", "yaml": "PyYAML", "matplotlib": "matplotlib", "tqdm": "tqdm",
-             "rosbags": "rosbags", "mcap": "mcap", "foxglove": "foxglove-sdk", "websockets": "websockets"}
+             "rosbags": "rosbags", "mcap": "mcap", "foxglove": "foxglove-sdk", "websockets": "websockets",
+             "distributed": "distributed"}
 ROS_MODULES = {k for k, v in ROSDEP_KEYS.items() if not v.startswith("python3-")}
 # imported inside a try whose ImportError is handled: not a dependency
 OPTIONAL = {"pandas": "RunData.to_dataframe (lepex_ros/analysis/bagdata.py) only"}

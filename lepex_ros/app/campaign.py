@@ -35,13 +35,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing
 import shlex
-import signal
 import sys
 import time
 from collections.abc import Mapping
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,9 +46,10 @@ from typing import Any
 import numpy as np
 
 from ..core.mismatch import PLANT_FIELDS, Mismatch
-from ..core.params import SCHEMA, Config, ParameterError, load_config, parse_set_overrides, read_yaml_mapping, validate_value
+from ..core.params import SCHEMA, Config, ParameterError, dump_config, load_config, parse_set_overrides, read_yaml_mapping, validate_value
 from ..core.references import ReferenceSpecError, parse_reference_spec
 from ..core.scenarios import SCENARIOS, check_overrides, get_scenario
+from .engine import ChunkStore, EngineSpec, add_engine_options, engine_from_args, run_tasks
 
 __all__ = ["ABLATIONS", "Box", "VARIANTS", "cmd_campaign", "draw_samples", "load_box", "register", "run_campaign",
            "summarize"]
@@ -305,41 +303,28 @@ def run_one(task: RunTask) -> dict:
     return out
 
 
-def _worker_init() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+RESULT_COLUMNS = ("sample", "variant", "max_abs_error_N", "rms_error_N", "peak_abs_u_V", "saturation_fraction_eval",
+                  "stable", "saturated", "success", "error")
 
 
-def run_campaign(tasks: list[RunTask], workers: int, progress: bool = True) -> list[dict]:
-    """Every run (in the pool when ``workers`` > 1), results in task order."""
-    from tqdm import tqdm
+def _failed(task: RunTask, exc: BaseException) -> dict:
+    """The result of a run whose worker died."""
+    return {"sample": task.sample.index, "variant": task.variant, "max_abs_error_N": None, "rms_error_N": None,
+            "peak_abs_u_V": None, "saturation_fraction_eval": None, "stable": False, "saturated": False,
+            "success": False, "error": f"{type(exc).__name__}: {exc}"}
 
-    results: dict[int, dict] = {}
-    bar = tqdm(total=len(tasks), desc=PROG, unit="run", disable=None if progress else True, leave=False,
-               file=sys.stderr, dynamic_ncols=True)
-    try:
-        if workers <= 1:
-            for i, t in enumerate(tasks):
-                results[i] = run_one(t)
-                bar.update(1)
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
-                                     initializer=_worker_init) as pool:
-                futures = {pool.submit(run_one, t): i for i, t in enumerate(tasks)}
-                for fut in as_completed(futures):
-                    i = futures[fut]
-                    try:
-                        results[i] = fut.result()
-                    except Exception as exc:   # the worker itself died
-                        t = tasks[i]
-                        results[i] = {"sample": t.sample.index, "variant": t.variant, "max_abs_error_N": None,
-                                      "rms_error_N": None, "peak_abs_u_V": None, "saturation_fraction_eval": None,
-                                      "stable": False, "saturated": False, "success": False,
-                                      "error": f"{type(exc).__name__}: {exc}"}
-                    bar.update(1)
-    finally:
-        bar.close()
-    return [results[i] for i in range(len(tasks))]
+
+def _plant_seconds(task: RunTask) -> float:
+    return task.duration_s if task.duration_s is not None else get_scenario(task.scenario).duration_s
+
+
+def run_campaign(tasks: list[RunTask], engine: EngineSpec | int, progress: bool = True, *,
+                 store: ChunkStore | None = None, done: dict[int, dict] | None = None) -> tuple[list[dict | None], bool]:
+    """Every run on ``engine`` (an :class:`EngineSpec`, or a worker count for the local engine);
+    (results in task order, interrupted). The bar's rate is in plant-seconds per second."""
+    spec = engine if isinstance(engine, EngineSpec) else EngineSpec("local", int(engine))
+    return run_tasks(run_one, tasks, spec, on_error=_failed, done=done, store=store, weight=_plant_seconds,
+                     unit="plant-s", desc=PROG, progress=progress)
 
 
 # --------------------------------------------------------------------------- figures
@@ -475,8 +460,12 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--saturation-fraction", type=float, default=DEFAULT_SATURATION_FRACTION, metavar="F",
                    help="saturated: the valve at its limit on more than this fraction of the evaluation window "
                         f"(default {DEFAULT_SATURATION_FRACTION:g})")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="worker processes (default: the CPUs available; 1: in this process)")
+    add_engine_options(p)
+    p.add_argument("--chunks", type=Path, default=None, metavar="DIR",
+                   help="where finished results are written as they finish (CSV + JSON parts; default: "
+                        "the --json path with _chunks instead of its suffix)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the campaign whose parts are in the --chunks directory (same options)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one parameter for every run (repeatable)")
     p.add_argument("--json", required=True, type=Path, metavar="PATH", help="write the campaign JSON here")
@@ -489,15 +478,11 @@ def register(subparsers) -> argparse.ArgumentParser:
 def build(args: argparse.Namespace) -> tuple[dict, list[Sample], list[RunTask]]:
     """Validate everything and make the tasks (nothing is run): (settings, samples, tasks)."""
     from ..core.mismatch import apply
-    from .sweep import default_jobs
-
     if args.samples < 1:
         raise ValueError(f"--samples: got {args.samples}; allowed: integer >= 1")
     if args.seed < 0:
         raise ValueError(f"--seed: got {args.seed}; allowed: integer >= 0")
-    workers = default_jobs() if args.workers is None else args.workers
-    if workers < 1:
-        raise ValueError(f"--workers: got {args.workers}; allowed: integer >= 1")
+    engine = engine_from_args(args)
     if not (0.0 <= args.saturation_fraction < 1.0):
         raise ValueError(f"--saturation-fraction: got {args.saturation_fraction}; allowed: [0, 1)")
     box = load_box(args.box)
@@ -520,8 +505,8 @@ def build(args: argparse.Namespace) -> tuple[dict, list[Sample], list[RunTask]]:
     samples = draw_samples(box, args.samples, args.seed)
     tasks = [RunTask(s, v, cfg, scenario, duration, args.saturation_fraction) for s in samples for v in VARIANTS]
     settings = {"scenario": scenario, "duration_s": duration if duration is not None else
-                get_scenario(scenario).duration_s, "threshold_N": float(threshold), "workers": min(workers, len(tasks)),
-                "box": box, "cfg": cfg}
+                get_scenario(scenario).duration_s, "threshold_N": float(threshold),
+                "workers": min(engine.n_workers, len(tasks)), "engine": engine, "box": box, "cfg": cfg}
     return settings, samples, tasks
 
 
@@ -530,10 +515,24 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     box, cfg = settings["box"], settings["cfg"]
     print(f"{PROG}: {len(samples)} samples x {len(VARIANTS)} variants ({', '.join(VARIANTS)}), box {args.box} "
           f"({len(box.dims)} fields), scenario {settings['scenario']}, {settings['duration_s']:g} s per run, seed "
-          f"{args.seed}, workers {settings['workers']}", flush=True)
+          f"{args.seed}, engine {settings['engine'].describe()}", flush=True)
+    chunks = args.chunks if args.chunks is not None else args.json.with_name(args.json.stem + "_chunks")
+    identity = {"config": dump_config(cfg), "box": box.raw, "samples": len(samples), "seed": int(args.seed),
+                "scenario": settings["scenario"], "duration_s": settings["duration_s"],
+                "saturation_fraction": float(args.saturation_fraction), "variants": VARIANTS}
+    store = ChunkStore(chunks, identity, RESULT_COLUMNS)
+    done = store.open(resume=args.resume)
+    if done:
+        print(f"{PROG}: --resume: {len(done)} of {len(tasks)} runs already in {chunks}", flush=True)
     t0 = time.perf_counter()
-    results = run_campaign(tasks, settings["workers"], progress=not args.no_progress)
+    results, interrupted = run_campaign(tasks, settings["engine"], progress=not args.no_progress, store=store,
+                                        done=done)
     wall = time.perf_counter() - t0
+    if interrupted:
+        n = sum(r is not None for r in results)
+        print(f"{PROG}: interrupted: {n} of {len(tasks)} runs finished, kept in {chunks}; the same command with "
+              f"--resume continues", file=sys.stderr)
+        return 130
     by = {v: [r for r in results if r["variant"] == v] for v in VARIANTS}
     threshold = settings["threshold_N"]
     full = summarize(by["full"], samples, threshold)
@@ -566,7 +565,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
            "duration_s": float(settings["duration_s"]), "config": config_path, "box": str(args.box),
            "box_contents": box.raw, "sampling": "scipy.stats.qmc.LatinHypercube over the box's fields, "
            "numpy.random.default_rng(seed); references and noise seeds by Generator.integers",
-           "workers": settings["workers"], "wall_s": wall, "rows": rows}
+           "workers": settings["workers"], **{k: v for k, v in settings["engine"].as_dict().items() if k != "workers"},
+           "resumed_runs": len(done), "chunks": str(chunks), "wall_s": wall, "rows": rows}
     for path, text in ((args.json, json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n"),
                        (args.markdown, format_markdown(doc))):
         Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,7 @@
 """``lepex sweep``: run a parameter grid of offline closed-loop simulations across processes.
 
 ```sh
-lepex sweep --grid FILE [--jobs N] [--out PATH.csv] [--json PATH] [--markdown PATH] [--no-progress]
+lepex sweep --grid FILE [--jobs N] [--engine local|dask] [--scheduler ADDRESS] [--batch B] [--out PATH.csv] [--json PATH] [--markdown PATH] [--no-progress]
             [--model-scale FIELD=FACTOR,...] [--truth-set FIELD=VALUE,...]
 ```
 
@@ -31,7 +31,9 @@ Validation
     allowed range; an invalid combination is named with all its grid values (and how many points
     are invalid). A refused grid runs nothing (``lepex`` exits 2).
 Running
-    Each point is one :func:`lepex_ros.core.sim.run_closed_loop` call. ``--jobs N`` (default: the
+    Each point is one :func:`lepex_ros.core.sim.run_closed_loop` call, run by the engine of
+    :mod:`lepex_ros.app.engine` (``--engine dask``, ``--scheduler``, ``--batch``: docs/campaign.md;
+    ``--workers`` is another name for ``--jobs``). With the local engine ``--jobs N`` (default: the
     CPUs this process may use) runs them in a :class:`concurrent.futures.ProcessPoolExecutor` with
     the ``spawn`` start method (fresh interpreters, no forked threads); ``--jobs 1`` runs them one
     after the other in this process. A point whose run raises (e.g. a diverging loop's non-finite
@@ -67,14 +69,11 @@ import csv
 import io
 import itertools
 import json
+import dataclasses
 import math
-import multiprocessing
-import os
-import signal
 import sys
 import time
 from collections.abc import Mapping
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -82,6 +81,7 @@ from typing import Any
 from ..core.params import Config, ParameterError, SCHEMA, load_config, read_yaml_mapping, validate_value
 from ..core.references import ReferenceSpecError, parse_reference_spec
 from ..core.scenarios import SCENARIOS, check_overrides, get_scenario
+from .engine import EngineSpec, add_engine_options, default_workers, engine_from_args, run_tasks
 
 __all__ = ["METRIC_COLUMNS", "GridSpec", "PointTask", "cmd_sweep", "format_csv", "format_markdown", "load_grid",
            "register", "run_point", "run_sweep"]
@@ -280,74 +280,43 @@ def run_point(task: PointTask) -> dict:
             "point_wall_s": time.perf_counter() - t0, "metrics": metrics}
 
 
-def _worker_init() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's: it lets running points finish
-
-
 def _not_run(task: PointTask, status: str, error: str) -> dict:
     return {"point": task.index, "values": dict(task.values), "status": status, "error": error,
             "point_wall_s": None, "metrics": {}}
 
 
 def default_jobs() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+    return default_workers()
 
 
-def run_sweep(spec: GridSpec, jobs: int, progress: bool = True) -> tuple[list[dict], float, bool]:
-    """Run every point; returns (rows in grid order, total wall seconds, interrupted)."""
+def _plant_seconds(task: PointTask) -> float:
+    return task.duration_s if task.duration_s is not None else get_scenario(task.scenario).duration_s
+
+
+def run_sweep(spec: GridSpec, jobs: EngineSpec | int, progress: bool = True) -> tuple[list[dict], float, bool]:
+    """Run every point on ``jobs`` (an :class:`EngineSpec`, or a worker count for the local engine);
+    returns (rows in grid order, total wall seconds, interrupted)."""
     from tqdm import tqdm
 
-    tasks = spec.points
-    rows: dict[int, dict] = {}
-    bar = tqdm(total=len(tasks), desc=PROG, unit="run", disable=None if progress else True, leave=False,
-               file=sys.stderr, dynamic_ncols=True)
+    engine = jobs if isinstance(jobs, EngineSpec) else EngineSpec("local", int(jobs))
     best = math.inf
 
     def done(row: dict) -> None:
         nonlocal best
-        rows[row["point"]] = row
         if row["status"] == "ok":
             best = min(best, row["metrics"]["max_abs_error_N"])
-            bar.set_postfix_str(f"best {best:.4g} N", refresh=False)
         else:
             tqdm.write(f"{PROG}: point {row['point']} ({_combo(row['values'])}): {row['status']}: {row['error']}",
                        file=sys.stderr)
-        bar.update(1)
 
-    interrupted = False
     t0 = time.perf_counter()
-    try:
-        if jobs <= 1:
-            for task in tasks:
-                done(run_point(task))
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx,
-                                     initializer=_worker_init) as pool:
-                futures = {pool.submit(run_point, t): t for t in tasks}
-                try:
-                    for fut in as_completed(futures):
-                        try:
-                            done(fut.result())
-                        except Exception as exc:   # the worker process itself died (BrokenProcessPool, ...)
-                            done(_not_run(futures[fut], "error", f"{type(exc).__name__}: {exc}"))
-                except KeyboardInterrupt:
-                    interrupted = True
-                    pool.shutdown(wait=True, cancel_futures=True)
-                    for fut, task in futures.items():
-                        if task.index not in rows and fut.done() and not fut.cancelled() and fut.exception() is None:
-                            rows[task.index] = fut.result()
-    except KeyboardInterrupt:
-        interrupted = True
+    results, interrupted = run_tasks(
+        run_point, spec.points, engine, weight=_plant_seconds, unit="plant-s", desc=PROG, progress=progress,
+        on_error=lambda t, exc: _not_run(t, "error", f"{type(exc).__name__}: {exc}"), on_result=done)
     total = time.perf_counter() - t0
-    bar.close()
-    for task in tasks:
-        if task.index not in rows:
-            rows[task.index] = _not_run(task, "cancelled", "not run (interrupted)")
-    return [rows[t.index] for t in tasks], total, interrupted
+    rows = [r if r is not None else _not_run(t, "cancelled", "not run (interrupted)")
+            for t, r in zip(spec.points, results)]
+    return rows, total, interrupted
 
 
 # --------------------------------------------------------------------------- tables
@@ -421,8 +390,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--grid", required=True, type=Path, metavar="FILE",
                    help="grid YAML (config, scenario, controller, duration_s, reference, fixed, grid); "
                         "see config/sweep_example.yaml")
-    p.add_argument("--jobs", type=int, default=None, metavar="N",
-                   help="worker processes (default: the CPUs available; 1: run in this process)")
+    add_engine_options(p, workers_aliases=("--jobs",))
     p.add_argument("--out", type=Path, metavar="PATH.csv", help="write the results CSV (one row per point, grid order)")
     p.add_argument("--json", type=Path, metavar="PATH", help="write the sweep and every point's full metrics as JSON")
     p.add_argument("--markdown", type=Path, metavar="PATH", help="write the sorted results table (Markdown)")
@@ -457,9 +425,10 @@ def with_mismatch(spec: GridSpec, mismatch) -> GridSpec:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    jobs = default_jobs() if args.jobs is None else args.jobs
-    if jobs < 1:
-        raise ValueError(f"--jobs: got {args.jobs}; allowed: integer >= 1")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--jobs/--workers: got {args.workers}; allowed: integer >= 1")
+    engine = engine_from_args(args)
+    jobs = engine.n_workers
     from ..core.mismatch import Mismatch
 
     mismatch = Mismatch.parse(getattr(args, "model_scale", None), getattr(args, "truth_set", None))
@@ -469,8 +438,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     shape = " x ".join(map(str, spec.shape))
     print(f"{PROG}: {args.grid}: {n} points ({shape}: {', '.join(spec.keys)}), scenario={spec.scenario} "
           f"controller={spec.controller} duration={'scenario default' if spec.duration_s is None else f'{spec.duration_s:g} s'}"
-          f", config {spec.config_path}, jobs {jobs}", flush=True)
-    rows, total, interrupted = run_sweep(spec, jobs, progress=not args.no_progress)
+          f", config {spec.config_path}, engine {dataclasses.replace(engine, workers=jobs).describe()}", flush=True)
+    rows, total, interrupted = run_sweep(spec, dataclasses.replace(engine, workers=jobs), progress=not args.no_progress)
     table = format_markdown(spec, rows)
     print(table, end="")
     t = _timing(rows, total)
@@ -497,7 +466,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.json:
         doc = {"grid_file": str(args.grid), "config": str(spec.config_path), "scenario": spec.scenario,
                "controller": spec.controller, "duration_s": spec.duration_s, "reference": spec.reference,
-               "fixed": spec.fixed, "grid": spec.grid, **mismatch.as_dict(), "jobs": jobs, "n_points": n, "n_ok": n_ok, "n_failed": n_err,
+               "fixed": spec.fixed, "grid": spec.grid, **mismatch.as_dict(), "jobs": jobs,
+               **{k: v for k, v in engine.as_dict().items() if k != "workers"}, "n_points": n, "n_ok": n_ok, "n_failed": n_err,
                "n_cancelled": n_cancel, "interrupted": interrupted, **t,
                "best_point": None if best is None else best["point"], "points": rows}
         _write(args.json, json.dumps(doc, indent=2, sort_keys=True, default=str, allow_nan=True) + "\n")
