@@ -885,6 +885,10 @@ def reproduce_command(args: argparse.Namespace) -> str:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.offline:
+        from .offline import cmd_offline
+
+        return cmd_offline(args)
     from ...core.params import load_config
     from ...core.scenarios import get_scenario
     from ..run import ros_env
@@ -976,4 +980,8 @@ def register(sub) -> None:
     p.add_argument("--note", default="", help="a remark printed with the results (e.g. 'measured while other work ran')")
     p.add_argument("--work-dir", type=Path, default=None,
                    help="keep bags and logs here (default: a temporary directory, removed after a successful run)")
+    p.add_argument("--offline", action="store_true",
+                   help="instead: the offline work (no ROS): the scalar loop's real-time factor per scenario and the "
+                        "throughput of the campaign/sweep engines (local vs dask, workers, batch), own Markdown section")
+    p.add_argument("--quick", action="store_true", help="with --offline: short runs (a smoke test, not figures)")
     p.set_defaults(func=cmd_bench)
