@@ -33,11 +33,13 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 	test -x $(VENV)/bin/lepex
 	touch $@
 
-# The main job: the paper scenario on the ROS 2 node stack (one process per node), realtime, 10 s,
+# The main job: the paper scenario on the ROS 2 node stack, realtime at 1 kHz, 10 s: the four loop nodes
+# stepped by the loop manager in one process (lepex_loop; one process per node misses the 1 ms budget
+# on this machine: docs/BENCHMARKS.md), the recorder in its own,
 # recorded under bags/, summary table printed, figures written.
 demo: $(STAMP)
 	rm -rf bags/demo_run bags/demo_run_logs bags/demo_figures
-	$(VENV)/bin/lepex run --config config/paper_rig.yaml --scenario paper --mode realtime \
+	$(VENV)/bin/lepex run --config config/paper_rig.yaml --scenario paper --mode realtime --in-process \
 		--duration 10 --record bags/demo_run --json bags/demo_run.json --plot bags/demo_figures
 
 test: $(STAMP)
