@@ -15,6 +15,7 @@ from lepex_ros.core.components.driver import (BACKENDS, DriverComponent, check_s
                                               open_hardware)
 from lepex_ros.core.hardware import HARDWARE_METHODS, Hardware
 from lepex_ros.core.loop import Measurement, SimDriver
+from lepex_ros.core.params import Config
 from lepex_ros.core.scenarios import get_scenario
 
 T = 1_000_000                 # ns
@@ -194,3 +195,12 @@ def test_status_values_name_every_counter(cfg):
     assert values["applied_commands"] == "1" and values["watchdog"] == "ok" and values["sampling"] == "true"
     assert values["command_latency_p50_s"] != "nan"
     assert rig.core.take_window()["samples"] == 0           # the window starts afresh
+
+
+def test_the_wearer_scenario_is_refused_on_the_node_stack():
+    """`wearer` needs the measured x_c'' (core.closed_loop.MeasuredAccel) the nodes do not have: the
+    driver refuses it, naming the scenario and where it runs, instead of running it wrong."""
+    cfg = Config()
+    s = check_settings({"scenario": "wearer", "mode": "lockstep"}, cfg)
+    with pytest.raises(ValueError, match=r"'wearer'.*offline only: lepex sim\|sweep\|campaign"):
+        open_hardware(cfg, s)

@@ -20,11 +20,63 @@ from __future__ import annotations
 from typing import Callable, Iterator, NamedTuple
 
 from .loop import Estimate, Estimator, ForceLoop, Measurement, SimDriver
-from .params import Config
+from .model import Geometry
+from .params import Config, ParameterError, PlantParams
 from .references import Reference
 from .scenarios import Scenario
+from .sensors import JointChannels
 
-__all__ = ["ClosedLoop", "Tick"]
+__all__ = ["ClosedLoop", "Tick", "KinematicSimDriver", "sim_driver"]
+
+JOINT_SENSING = ("truth", "kinematic")
+
+
+class KinematicSimDriver(SimDriver):
+    """A :class:`SimDriver` whose measurement carries the angle and position as the rig's A/D gives them
+    (config/rig_daq.yaml: 16-bit converters, the transducers' noise) and phi', x_c' from them by the
+    model-free :class:`~.sensors.KinematicFilter` (``scenario.joint_sensing == 'kinematic'``).
+
+    Why not ``daq.velocity.JointVelocity``: it predicts with the joint model, which has no wearer in it
+    (docs/results.md, "The wearer": what that costs)."""
+
+    def __init__(self, cfg: Config, scenario: Scenario):
+        from ..daq.calibration import default_daq_config_path, load_daq_config
+
+        super().__init__(cfg, scenario)
+        daq = load_daq_config(default_daq_config_path())
+        cal = (daq.inputs["joint_angle"], daq.inputs["cylinder_position"])
+        lsb = tuple(abs(c.gain) * (c.range_max_V - c.range_min_V) / (2**c.bits - 1) for c in cal)
+        self.joint = JointChannels(self.T, scenario.kinematic_bandwidth_hz, lsb, tuple(c.noise_std for c in cal))
+        self._sampled = -1
+
+    def sample(self) -> Measurement:
+        m = super().sample()
+        if self._sampled != self.k:         # the filters advance once per sample
+            self._sampled = self.k
+            self._joint = self.joint.measure(m.joint_angle_rad, m.cylinder_position_m)
+        m.joint_angle_rad, m.cylinder_position_m, m.joint_velocity_rad_s, m.cylinder_velocity_m_s = self._joint
+        return m
+
+
+class MeasuredAccel:
+    """(x_c'' m/s^2, M(phi) m) with x_c'' from the position channel's filter, in place of the joint
+    model's (``Estimator.accel`` / ``ForceLoop.accel``): a wearer's cuff torque is not in eq. (1) line 1."""
+
+    def __init__(self, model: PlantParams, channels: JointChannels):
+        self.geom, self.channels = Geometry.from_params(model), channels
+
+    def __call__(self, m: Measurement) -> tuple[float, float]:
+        _, arm, _, _ = self.geom.kinematics(m.joint_angle_rad, m.joint_velocity_rad_s)
+        return self.channels.cylinder_accel_m_s2, arm
+
+
+def sim_driver(cfg: Config, scenario: Scenario) -> SimDriver:
+    """The sim backend of ``scenario``: :class:`SimDriver`, or :class:`KinematicSimDriver` for
+    ``joint_sensing == 'kinematic'``."""
+    if scenario.joint_sensing not in JOINT_SENSING:
+        raise ParameterError(f"scenario {scenario.name!r}", "joint_sensing", scenario.joint_sensing,
+                             " | ".join(JOINT_SENSING))
+    return KinematicSimDriver(cfg, scenario) if scenario.joint_sensing == "kinematic" else SimDriver(cfg, scenario)
 
 
 def _no_clock() -> int:
@@ -46,7 +98,7 @@ class Tick(NamedTuple):
 class ClosedLoop:
     """Driver, estimator, reference and controller stepped in the order of the module docstring.
 
-    ``driver``: any backend with ``sample()`` / ``advance(u_V)`` (default a :class:`SimDriver` of
+    ``driver``: any backend with ``sample()`` / ``advance(u_V)`` (default :func:`sim_driver` of
     ``scenario``, e.g. a ``daq.driver.DaqDriver``). ``clock``: called around each of the three compute
     stages (``time.perf_counter_ns`` to time them; default none, the stamps are 0). The pieces are
     public: ``driver``, ``estimator``, ``loop`` (the :class:`ForceLoop`), ``reference``.
@@ -55,9 +107,12 @@ class ClosedLoop:
     def __init__(self, cfg: Config, scenario: Scenario, controller: str = "adaptive",
                  reference: Reference | None = None, driver=None, clock: Callable[[], float] | None = None):
         model = scenario.model_params(cfg.plant)
-        self.driver = driver if driver is not None else SimDriver(cfg, scenario)
+        self.driver = driver if driver is not None else sim_driver(cfg, scenario)
         self.estimator = Estimator(model, cfg, scenario.initial_force_N)
         self.loop = ForceLoop(controller, model, cfg)
+        if isinstance(self.driver, KinematicSimDriver):     # the measured x_c'', not the joint model's
+            self.estimator.accel = MeasuredAccel(model, self.driver.joint)
+            self.loop.accel = MeasuredAccel(model, self.driver.joint)
         self.reference = reference or scenario.reference
         self._clock = clock or _no_clock
 

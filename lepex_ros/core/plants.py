@@ -8,7 +8,7 @@ once, a right-hand side over plain float arguments with every constant bound in 
 step unrolls RK4 over the state's scalars (no lists, no attribute lookups in the inner loop). The
 joint terms are an inlined copy of :meth:`model.Geometry.kinematics` and
 :func:`model.joint_acceleration` (test/test_model_plants.py checks them equal at random states).
-Measured (``python -m lepex_ros.bench.plant``): the eq. (1) step at 20 sub-steps went from ~500 us
+Measured (``python -m lepex_ros.app.bench.plant``): the eq. (1) step at 20 sub-steps went from ~500 us
 to ~130 us.
 """
 from __future__ import annotations
@@ -278,8 +278,80 @@ PLANTS = {"eq1": Eq1Plant, "two_chamber": TwoChamberPlant}
 
 
 def make_plant(kind: str, p: PlantParams, **initial) -> _Plant:
-    """Plant by name: ``eq1`` (paper eq. (1)) or ``two_chamber`` (higher fidelity)."""
+    """Plant by name: ``eq1`` (paper eq. (1)), ``two_chamber`` (higher fidelity) or ``wearer`` (it, worn)."""
     try:
         return PLANTS[kind](p, **initial)
     except KeyError:
         raise ValueError(f"unknown plant {kind!r}; allowed: {', '.join(PLANTS)}") from None
+
+
+class WornTwoChamberPlant(TwoChamberPlant):
+    """:class:`TwoChamberPlant` on a person: the ankle driven by a :class:`~.wearer.Wearer` (issue 13, item 7).
+
+    The hydraulics are the parent's right-hand side unchanged; only the joint differs:
+    ``cuff``: the parent's phi'' plus tau_cuff / J, tau_cuff = k_c (phi_h - phi) + d_c (phi_h' - phi');
+    ``imposed``: the chambers see x_c, x_c' of phi_h(t), phi_h'(t) and the joint state is phi_h, phi_h'
+    (the cylinder force does not move the joint). Time-dependent, so it has its own RK4 step (the
+    parent's and Eq1Plant's loops are untouched: their numbers stay bit-for-bit).
+    """
+
+    def __init__(self, p: PlantParams, force_N: float = 0.0, phi_rad: float = 0.0, spool_A: float | None = None,
+                 wearer=None):
+        """``wearer`` None: the default :class:`~.wearer.Wearer` (cuff, 0.3 rad, 1 Hz gait)."""
+        from .wearer import Wearer
+
+        self.wearer = Wearer() if wearer is None else wearer
+        super().__init__(p, force_N=force_N, phi_rad=phi_rad, spool_A=spool_A)
+        if self.wearer.imposed:
+            self.x[0], self.x[1], _ = self.wearer.motion.sample(0.0)
+            self._fill()
+
+    def _make_rhs(self):
+        base, person = super()._make_rhs(), self.wearer.motion.sample
+        w = self.wearer
+        if w.imposed:
+            def f(t, phi, dphi, pa, pb, xv, u):
+                ph, dph, ddph = person(t)
+                _, _, dpa, dpb, dxv = base(ph, dph, pa, pb, xv, u)
+                return dph, ddph, dpa, dpb, dxv
+        else:
+            inv_j = 1.0 / (self.p.mass_kg * self.p.mass_center_m**2)
+            kc, dc = w.cuff_stiffness_Nm_per_rad * inv_j, w.cuff_damping_Nm_s_per_rad * inv_j
+
+            def f(t, phi, dphi, pa, pb, xv, u):
+                ph, dph, _ = person(t)
+                _, ddphi, dpa, dpb, dxv = base(phi, dphi, pa, pb, xv, u)
+                return dphi, ddphi + kc * (ph - phi) + dc * (dph - dphi), dpa, dpb, dxv
+        return f
+
+    def _rhs(self, x, u):
+        """State derivative at ``x`` and held ``u`` at the plant's current time (tests, analysis)."""
+        return list(self._f(self.time_s, *x, u))
+
+    def step(self, u_V: float, dt_s: float, substeps: int) -> PlantOutput:
+        """Advance ``dt_s`` with ``u_V`` held (saturated at the valve limit); return the new output."""
+        u, f = self._saturate(u_V), self._f
+        h = dt_s / substeps
+        hh, h6 = 0.5 * h, h / 6.0
+        t0 = self.time_s
+        x0, x1, x2, x3, x4 = self.x
+        for i in range(substeps):
+            t = t0 + i * h
+            a0, a1, a2, a3, a4 = f(t, x0, x1, x2, x3, x4, u)
+            b0, b1, b2, b3, b4 = f(t + hh, x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3, x4 + hh * a4, u)
+            c0, c1, c2, c3, c4 = f(t + hh, x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3, x4 + hh * b4, u)
+            d0, d1, d2, d3, d4 = f(t + h, x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4, u)
+            x0 += h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+            x1 += h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+            x2 = max(x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2), 0.0)
+            x3 = max(x3 + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3), 0.0)
+            x4 += h6 * (a4 + 2.0 * b4 + 2.0 * c4 + d4)
+        self.time_s = t0 + dt_s
+        if self.wearer.imposed:         # exact, not integrated: no drift of the imposed angle
+            x0, x1, _ = self.wearer.motion.sample(self.time_s)
+        self.x = [x0, x1, x2, x3, x4]
+        self._fill()
+        return self.out
+
+
+PLANTS["wearer"] = WornTwoChamberPlant

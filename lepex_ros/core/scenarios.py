@@ -5,6 +5,12 @@
 - ``robust``: the two-chamber plant as truth; the observer and controller use eq. (1) with beta 20 %
   lower, Kq 15 % higher, tau 20 % higher and leakage (Kc, Cin + Cec) half the plant's; F_L from two
   16-bit 0-21 MPa pressure sensors with 420 Pa white noise each; 10 s (stands in for Sec. 4.2).
+- ``wearer`` (issue 13, item 7): ``robust``'s model errors and sensors on the two-chamber plant worn by a
+  person (core/wearer.py: a gait-like ankle angle, +-0.3 rad, 1 Hz, 3.2 rad/s at push-off, imposed on
+  the joint); x_c', phi', x_c'' from the angle/position channels as the rig's A/D gives them
+  (``joint_sensing='kinematic'``, core.closed_loop.KinematicSimDriver); the controller tracks the `gait` assistive force (250 N peak) phase-locked to the motion: the
+  same 1 Hz cadence, stride phase 0 = heel strike in both, so the force peaks at push-off (50 % of
+  stride), where the ankle plantarflexes fastest; 10 s.
 """
 from __future__ import annotations
 
@@ -12,7 +18,8 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from .params import Config, ParameterError, PlantParams, SensorParams
-from .references import Reference, SineReference
+from .references import GaitReference, Reference, SineReference
+from .wearer import Wearer
 
 
 @dataclass(frozen=True)
@@ -28,6 +35,12 @@ class Scenario:
     # PlantParams field -> value the model starts from instead of the truth's (before model_scale);
     # empty for the shipped scenarios; set by core.mismatch.apply for --model-scale / --truth-set
     model_values: dict = field(default_factory=dict)
+    # x_c', phi' (and x_c'') the observer/controller get in the sim: 'truth' (the plant's velocity, the
+    # joint model's x_c''); 'kinematic' (the angle/position channels at the rig's A/D resolution and
+    # noise, differentiated by the model-free filter of core.sensors.KinematicFilter at
+    # kinematic_bandwidth_hz, whose x_c'' replaces the joint model's; core.closed_loop.sim_driver)
+    joint_sensing: str = "truth"
+    kinematic_bandwidth_hz: float = 20.0
 
     def model_params(self, truth: PlantParams) -> PlantParams:
         """The observer's and controller's model: the truth (with ``model_values`` in place of its own
@@ -48,6 +61,12 @@ SCENARIOS: dict[str, Scenario] = {
         sensors={"pressure_noise_std_Pa": 420.0, "pressure_range_Pa": 21e6, "adc_bits": 16},
         description="two-chamber plant, model errors, 16-bit noisy pressure sensors"),
 }
+# a person drives the ankle; the assistive force is phase-locked to their stride (module docstring)
+SCENARIOS["wearer"] = dataclasses.replace(
+    SCENARIOS["robust"], name="wearer", plant="wearer",
+    reference=GaitReference(peak_N=250.0, cadence_hz=Wearer().motion.cadence_hz),
+    joint_sensing="kinematic", kinematic_bandwidth_hz=40.0,   # 40 Hz: the best of 10-80 Hz (docs/results.md)
+    description="robust's model errors and sensors; the ankle driven by a walking person (imposed gait)")
 
 
 def get_scenario(name: str) -> Scenario:

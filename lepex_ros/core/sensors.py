@@ -1,5 +1,11 @@
-"""Pressure transducers and A/D: white noise and quantisation on p_A, p_B, then F_L = A1 p_A - A2 p_B."""
+"""Pressure transducers and A/D: white noise and quantisation on p_A, p_B, then F_L = A1 p_A - A2 p_B.
+
+Also the joint's angle and position channels and a model-free velocity/acceleration filter for them
+(:class:`JointChannels`, :class:`KinematicFilter`; the ``wearer`` scenario, issue 13 item 7).
+"""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -39,3 +45,74 @@ class PressureSensors:
         self._i += 1
         ma, mb = self._channel(pa, float(na)), self._channel(pb, float(nb))
         return ma, mb, self.a1 * ma - self.a2 * mb
+
+
+class KinematicFilter:
+    """Position, velocity and acceleration of one channel by a model-free alpha-beta-gamma filter.
+
+    For a joint driven by a person (core/wearer.py) the joint model's acceleration is wrong (the cuff
+    torque is not in eq. (1) line 1), so neither the prediction of ``daq.velocity.JointVelocity`` nor
+    the model's x_c'' can be used. This filter predicts with constant acceleration only,
+    x- = x + T v + T^2/2 a, v- = v + T a, a- = a, and corrects with the measured position y_k by the
+    gains (numerically, Ackermann) that put the error poles (I - K C) Phi at a triple pole
+    exp(-2 pi f_b T). Its errors come from jerk (lag ~ jerk / (2 pi f_b)^2 in velocity) and from the
+    position noise (amplified ~ (2 pi f_b)^k in the k-th derivative).
+    """
+
+    def __init__(self, period_s: float, bandwidth_hz: float):
+        from .discrete import ackermann
+        from .params import ParameterError
+
+        if not (isinstance(bandwidth_hz, (int, float)) and 0.0 < bandwidth_hz < 0.5 / period_s):
+            raise ParameterError("kinematic filter", "bandwidth_hz", bandwidth_hz,
+                                 f"(0, {0.5 / period_s:g}) Hz (below the Nyquist frequency)")
+        T = period_s
+        phi = np.array([[1.0, T, 0.5 * T * T], [0.0, 1.0, T], [0.0, 0.0, 1.0]])
+        c = np.array([1.0, 0.0, 0.0])
+        z = math.exp(-2.0 * math.pi * bandwidth_hz * T)
+        # observer of the pair (Phi, C Phi): eig(Phi - K C Phi) = eig((I - K C) Phi)
+        k = ackermann(phi.T, (c @ phi), [z, z, z])
+        self.T, self.gain = T, tuple(float(g) for g in k)
+        self.x = self.v = self.a = 0.0
+        self.started = False
+
+    def update(self, y: float) -> tuple[float, float]:
+        """Correct with the position ``y`` at this sample; return (velocity, acceleration)."""
+        if not self.started:
+            self.x, self.v, self.a, self.started = y, 0.0, 0.0, True
+            return 0.0, 0.0
+        T = self.T
+        x = self.x + T * self.v + 0.5 * T * T * self.a
+        v = self.v + T * self.a
+        r = y - x
+        kx, kv, ka = self.gain
+        self.x, self.v, self.a = x + kx * r, v + kv * r, self.a + ka * r
+        return self.v, self.a
+
+
+class JointChannels:
+    """The angle and position channels as the rig's A/D delivers them, and their model-free derivatives.
+
+    ``lsb``/``noise``: (angle rad, position m) quantum and white-noise std (from config/rig_daq.yaml's
+    joint_angle and cylinder_position channels: the rig's converters and transducers); the velocity
+    and x_c'' by :class:`KinematicFilter` at ``bandwidth_hz``.
+    """
+
+    def __init__(self, period_s: float, bandwidth_hz: float, lsb: tuple[float, float], noise: tuple[float, float],
+                 seed: int = 13):
+        self.phi = KinematicFilter(period_s, bandwidth_hz)
+        self.xc = KinematicFilter(period_s, bandwidth_hz)
+        self.lsb, self.noise = lsb, noise
+        self._rng = np.random.default_rng(seed)
+        self.cylinder_accel_m_s2 = 0.0
+
+    def measure(self, phi_rad: float, xc_m: float) -> tuple[float, float, float, float]:
+        """(phi rad, x_c m) as measured, and (phi' rad/s, x_c' m/s) from them."""
+        n = self._rng.standard_normal(2)
+        out = []
+        for val, q, s, z in ((phi_rad, self.lsb[0], self.noise[0], n[0]), (xc_m, self.lsb[1], self.noise[1], n[1])):
+            val += s * float(z)
+            out.append(round(val / q) * q if q else val)
+        dphi, _ = self.phi.update(out[0])
+        dxc, self.cylinder_accel_m_s2 = self.xc.update(out[1])
+        return out[0], out[1], dphi, dxc
