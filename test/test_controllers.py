@@ -93,7 +93,8 @@ def test_nn_disabled_is_inert(cfg, c):
 
 
 def test_nn_sigma_modification_constant_error_fixed_point(cfg, c):
-    nn, cp = _nn(cfg, c)
+    # eq. (20) itself: the projection (test_safe_adaptation.py) off, its fixed point is beyond the ball
+    nn, cp = _nn(cfg, c, **{"controller.nn_weight_radius_V": 0.0})
     rng_w0 = np.random.default_rng(cp.seed).uniform(0.0, cp.weight_init_max, cp.neurons)
     assert_allclose(nn.W, rng_w0, rtol=0, atol=0)      # W0 ~ U[0, 0.2], seeded
     nn.output(4e-3, 1500.0)          # sets the activations S that adapt() uses
@@ -123,7 +124,7 @@ def test_nn_sigma_modification_constant_error_fixed_point(cfg, c):
 
 
 def test_nn_sigma_modification_bounded_for_random_errors(cfg, c):
-    nn, cp = _nn(cfg, c)
+    nn, cp = _nn(cfg, c, **{"controller.nn_weight_radius_V": 0.0})   # eq. (20)'s own bound, no projection
     w0_norm = nn.weight_norm()
     rng = np.random.default_rng(2024)
     e_max = 2.0   # V

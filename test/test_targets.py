@@ -56,9 +56,10 @@ def test_paper_nn_term_is_on_by_default():
     assert m["controller_weight_norm"] > 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="measured 25 N (+-20 N oscillation): Table 1's W0 ~ U[0, 0.2] gives the "
-                   "NN random slopes along alpha_1 = -K1 z1 + x_r', a random extra feedback on z1 (docs/results.md)")
 def test_paper_with_table1_initial_weights_meets_the_papers_simulation_figure():
+    """Was a strict xfail (25 N, a +-20 N oscillation from W0's random slopes). Met since the NN's weight
+    projection (issue 13, safe adaptation): W0 is scaled onto norm(W) <= 0.1 V at the first update;
+    measured 0.0320 N (without the projection 0.0679 N, the monitor freezing it; neither: 51.5 N)."""
     m = metrics("paper", "adaptive", controller__weight_init_max=0.2)
     assert m["max_abs_error_N"] <= PAPER_SIM_MAX_ERROR_N
 

@@ -57,7 +57,7 @@ def _ref_ahead(inp: ControlInput, h: float) -> tuple[float, float]:
 
 
 class _NnCompensator:
-    """The adaptive NN term W_c^T S_2(Z) of eq. (18) with update law (20).
+    """The adaptive NN term W_c^T S_2(Z) of eq. (18) with update law (20), made safe (issue 13).
 
     Interpretation: eq. (20) is driven by z_hat_2 in the paper, in units that make Gamma = 100
     meaningless for a force loop in N (z_2 is in N/s and reaches 1e5). The update here is driven
@@ -65,21 +65,48 @@ class _NnCompensator:
     model says removes the error, so Gamma is in 1/s. W' = -Gamma (S_2 e_V + sigma W), the sigma
     part integrated exactly per sample. Inputs Z = [x_v_hat, alpha_1] on a square grid (16 x 16
     for 256 neurons). W0 ~ U[0, weight_init_max] as in Table 1.
+
+    Safe adaptation (not in the paper; docs/interpretation.md, "Safe adaptation"):
+    - noise: e_V is low-passed (``nn_error_filter_rad_s``: the learnable error is the slow,
+      state-dependent part; white sensor noise is mostly above it) and only the part of the
+      filtered |e_V| beyond the dead zone ``nn_dead_zone_N`` (in N of force error, continuous at
+      the edge) drives eq. (20), so sensor noise on F_L does not random-walk the weights;
+    - projection: after each update W is scaled back onto |W| <= ``nn_weight_radius_V``, so the
+      NN term never exceeds 1.8 x radius V (|S_2| <= 1.77 on the grid) whatever the error does;
+    - :meth:`freeze` (by the law's :class:`OscillationMonitor`): adaptation stops and W decays to
+      0 with ``nn_freeze_decay_s``, so the loop falls back to the NN-off law. Latched until a
+      reset without ``keep_weights``.
     """
 
-    def __init__(self, cp: ControllerParams, spool_range_A: float, period_s: float):
+    def __init__(self, cp: ControllerParams, spool_range_A: float, period_s: float, volts_per_N: float = 0.0):
         self.cp = cp
         self.basis = RbfLayer(cp.neurons, (spool_range_A, cp.alpha_range_N_s))
         self.W = np.zeros(cp.neurons)
         self._dW = np.zeros(cp.neurons)   # preallocated: no per-sample arrays in the update
         self.period_s = period_s
         self.output_V = 0.0
+        self._dead_V = cp.nn_dead_zone_N * volts_per_N   # the dead zone on e_V (V)
+        w = cp.nn_error_filter_rad_s
+        self._a_err = 1.0 - math.exp(-w * period_s) if w > 0.0 else 1.0
+        self.error_filtered_V = 0.0
+        self._radius2 = cp.nn_weight_radius_V ** 2 if cp.nn_weight_radius_V > 0.0 else math.inf
+        self._decay = math.exp(-period_s / cp.nn_freeze_decay_s) if cp.nn_freeze_decay_s > 0.0 else 1.0
+        self.frozen_reason = ""
+        self.freezes = 0
+        self.projections = 0              # samples at which the projection was active
 
     def reset(self, spool_A: float = 0.0, alpha_N_s: float = 0.0, keep_weights: bool = False) -> None:
-        """Output 0; the weights back to the seeded W0 unless ``keep_weights``."""
+        """Output 0; the weights back to the seeded W0 and the freeze cleared, unless ``keep_weights``
+        (then a frozen NN stays frozen: the weights it keeps are the frozen ones)."""
         if not keep_weights:
             self.W[:] = np.random.default_rng(self.cp.seed).uniform(0.0, self.cp.weight_init_max, self.W.size)
+            self.frozen_reason = ""
         self.output_V = 0.0
+        self.error_filtered_V = 0.0
+
+    @property
+    def frozen(self) -> bool:
+        return bool(self.frozen_reason)
 
     def output(self, spool_A: float, alpha_N_s: float) -> float:
         if not self.cp.nn_enabled:
@@ -88,12 +115,31 @@ class _NnCompensator:
         return self.output_V
 
     def adapt(self, error_V: float) -> None:
-        """Eq. (20) over one sample with the activations of the last :meth:`output`."""
+        """Eq. (20) over one sample with the activations of the last :meth:`output` (dead zone,
+        projection); when frozen, the weights decay instead."""
         if not self.cp.nn_enabled:
             return
+        if self.frozen_reason:
+            if self._decay < 1.0:
+                self.W *= self._decay
+            return
         g, s, T = self.cp.adaptation_gain, self.cp.sigma, self.period_s
-        self.W -= np.multiply(self.basis.out, g * T * error_V, out=self._dW)
+        ef = self.error_filtered_V = self.error_filtered_V + self._a_err * (error_V - self.error_filtered_V)
+        dead = self._dead_V
+        e = ef - dead if ef > dead else (ef + dead if ef < -dead else 0.0)
+        if e != 0.0:
+            self.W -= np.multiply(self.basis.out, g * T * e, out=self._dW)
         self.W *= math.exp(-g * s * T)
+        w2 = float(self.W @ self.W)
+        if w2 > self._radius2:     # projection onto the ball (NaN skips it: the divergence latch sees it)
+            self.W *= math.sqrt(self._radius2 / w2)
+            self.projections += 1
+
+    def freeze(self, reason: str) -> None:
+        """Stop adaptation from now on (latched until a reset without ``keep_weights``); W then decays."""
+        if not self.frozen_reason:
+            self.freezes += 1
+            self.frozen_reason = reason
 
     def weight_norm(self) -> float:
         return float(np.linalg.norm(self.W))
@@ -101,6 +147,53 @@ class _NnCompensator:
     def weight_norm_squared(self) -> float:
         """|W|^2 (one dot product; NaN/inf when a weight is)."""
         return float(self.W @ self.W)
+
+
+class OscillationMonitor:
+    """Detects a sustained oscillation of the force error, sample by sample (issue 13, safe adaptation).
+
+    Counts a sign change of the per-sample error step dz_k = z_k - z_k-1 when |dz_k| and |dz_k-1|
+    both exceed ``oscillation_step_N`` (white sensor noise makes steps far smaller, 0.23 N rms on
+    `robust`; a reference step gives one large step, not an alternating pair), averages the count
+    with time constant ``oscillation_window_s`` and trips when it exceeds 2 ``oscillation_min_hz`` T
+    (a sinusoid at f Hz alternates 2 f times a second). A few float operations per sample. Latched:
+    ``reason`` stays set until :meth:`reset` (``hard``).
+    """
+
+    def __init__(self, cp: ControllerParams, period_s: float):
+        self.step_N = cp.oscillation_step_N
+        self.cp, self.T = cp, period_s
+        self._a = period_s / cp.oscillation_window_s
+        self._rate_max = 2.0 * cp.oscillation_min_hz * period_s     # counted sign changes per sample
+        self.reason = ""
+        self.reset(hard=True)
+
+    def reset(self, hard: bool = False) -> None:
+        """Forget the error history; ``hard`` also clears a trip."""
+        self._z_prev = None
+        self._dz_prev = 0.0
+        self.rate = 0.0       # averaged counted sign changes per sample
+        if hard:
+            self.reason = ""
+
+    def __call__(self, error_N: float, time_s: float = math.nan) -> bool:
+        """Feed this sample's force error (N); True when tripped (now or before)."""
+        if self.reason or self.step_N <= 0.0:
+            return bool(self.reason)
+        zp = self._z_prev
+        self._z_prev = error_N
+        if zp is None:
+            return False
+        dz, dzp, step = error_N - zp, self._dz_prev, self.step_N
+        self._dz_prev = dz
+        hit = 1.0 if (dz * dzp < 0.0 and abs(dz) > step and abs(dzp) > step) else 0.0
+        self.rate += self._a * (hit - self.rate)
+        if self.rate > self._rate_max:
+            self.reason = (f"oscillation at t = {time_s:.4f} s: force-error steps > {step:g} N alternating in sign "
+                           f"at {self.rate / (2.0 * self.T):.1f} Hz (> {self.cp.oscillation_min_hz:g} Hz) averaged "
+                           f"over {self.cp.oscillation_window_s:g} s")
+            return True
+        return False
 
 
 def _first_non_finite(named) -> str:
@@ -154,18 +247,34 @@ class AdaptiveBackstepping:
             lam = np.linalg.eigvals(np.array([[-cp.K1, 1.0], [-1.0, -cp.K2]]))  # complex pair if |K1-K2| < 2
         self.error_poles_z = tuple(complex(z) if abs(complex(z).imag) > 0 else float(z.real) for z in np.exp(lam * period_s))
         k = state_feedback_gain(self.lin.phi, self.lin.gu, self.error_poles_z)
-        self._kf, self._kx = float(k[0]), float(k[1])
-        self.nn = _NnCompensator(cp, cp.spool_range_A, period_s)
+        self._k_nominal = (float(k[0]), float(k[1]))
+        # the robust fallback (docs/interpretation.md, "Safe adaptation"): slower feedback and residual
+        # filter, for a loop the oscillation monitor found oscillating
+        zf = np.exp(-np.array([cp.fallback_pole_fast_rad_s, cp.fallback_pole_slow_rad_s]) * period_s)
+        kf = state_feedback_gain(self.lin.phi, self.lin.gu, tuple(float(z) for z in zf))
+        self._k_fallback = (float(kf[0]), float(kf[1]))
+        wf = cp.fallback_residual_filter_rad_s
+        self._a_res_fallback = 1.0 - math.exp(-wf * period_s) if wf > 0.0 else 1.0
+        self.monitor = OscillationMonitor(cp, period_s)
+        self._volts_per_N = self.c.n3 / (self.c.n1 * self.c.ks)   # e_V per N of force error, eq. (20)
+        self.nn = _NnCompensator(cp, cp.spool_range_A, period_s, self._volts_per_N)
         w = cp.residual_filter_rad_s
-        self._a_res = 1.0 - math.exp(-w * period_s) if w > 0.0 else 1.0
+        self._a_res_nominal = 1.0 - math.exp(-w * period_s) if w > 0.0 else 1.0
         inertia = model.mass_kg * model.mass_center_m**2
         self._accel_per_force = 1.0 / inertia                       # x_c'' per N, times M^2
         self._accel_per_vel = model.viscous_friction_N_s_per_m / inertia
         self.reset()
 
     def reset(self, keep_weights: bool = False) -> None:
-        """Start afresh (as at construction); ``keep_weights`` keeps the NN weights learnt so far."""
+        """Start afresh (as at construction); ``keep_weights`` keeps the NN weights learnt so far, and
+        with them a freeze and the robust fallback (the rig that oscillated is the same rig)."""
         self.nn.reset(keep_weights=keep_weights)
+        self.monitor.reset(hard=not keep_weights)
+        if not keep_weights:
+            self.fallback = False
+            self.fallback_reason = ""
+            self._rearm_s = -math.inf     # the monitor is not fed before this time (after a freeze)
+            (self._kf, self._kx), self._a_res = self._k_nominal, self._a_res_nominal
         self.z1_N = self.z2_N_s = 0.0
         self._xi = None      # reference spool at t_k, A
         self._sent = deque(maxlen=max(self.delay - 1, 0) or None)  # voltages sent for [t_k+1, t_k+d)
@@ -250,11 +359,43 @@ class AdaptiveBackstepping:
         alpha0 = -self.cp.K1 * zh1 + inp.ref_rate_N_s
         zh2 = dfl0 - alpha0
         u = u_nom + self.nn.output(inp.spool_hat_A, alpha0)
-        self.nn.adapt(zh1 * c.n3 / (c.n1 * c.ks))
+        if not self.fallback and inp.time_s >= self._rearm_s and self.monitor(zh1, inp.time_s):
+            self._tripped(inp.time_s)
+        self.nn.adapt(zh1 * self._volts_per_N)
         if self.delay > 1:
             self._sent.append(saturate(u, self.u_limit_V))
         self.z1_N, self.z2_N_s = zh1, zh2
         return saturate(u, self.u_limit_V)
+
+    def _tripped(self, time_s: float) -> None:
+        """The monitor found an oscillation. First trip (NN on): freeze the NN, which decays to 0,
+        and watch again after 3 ``nn_freeze_decay_s`` (the NN-off law may be stable: the `paper`
+        mismatch case is). A trip with the NN frozen or off, with ``controller.robust_fallback``:
+        switch to the fallback feedback poles and residual filter (latched)."""
+        reason = self.monitor.reason
+        if self.cp.nn_enabled and not self.nn.frozen_reason:
+            self.nn.freeze(reason)
+            self.monitor.reset(hard=True)
+            self._rearm_s = time_s + 3.0 * self.cp.nn_freeze_decay_s
+            return
+        if self.cp.robust_fallback:
+            self.fallback, self.fallback_reason = True, reason
+            (self._kf, self._kx), self._a_res = self._k_fallback, self._a_res_fallback
+        self.monitor.reset(hard=True)
+        self._rearm_s = math.inf          # nothing more to fall back to
+
+    @property
+    def adaptation_frozen(self) -> bool:
+        return self.nn.frozen
+
+    @property
+    def freeze_reason(self) -> str:
+        """Why adaptation is frozen (``''``: it is not) and what the law did about it."""
+        r = self.nn.frozen_reason
+        if not r:
+            return ""
+        r += "; NN decaying to 0" if self.cp.nn_freeze_decay_s > 0.0 else "; NN output held"
+        return r + (f"; robust fallback feedback on after a second {self.fallback_reason}" if self.fallback else "")
 
     def divergence(self, max_weight_norm: float = math.inf) -> str:
         """``''`` while the law's state is finite and the NN weight norm within ``max_weight_norm``,
@@ -275,7 +416,8 @@ class LiteralBackstepping(AdaptiveBackstepping):
     """The paper's continuous-time law, eq. (16)/(18), sampled as it stands (mode ``literal``).
 
     Evaluated at t_k on the latest estimates and held (ZOH) from t_k+1: no delay compensation, no
-    discretisation. Eq. (16)'s f_hat prints alpha_1 where the derivation of eq. (15) needs alpha_1'
+    discretisation. No oscillation monitor either (it would freeze this law's NN within 0.25 s
+    on `paper`: the law as printed oscillates). Eq. (16)'s f_hat prints alpha_1 where the derivation of eq. (15) needs alpha_1'
     (dimensional check); alpha_1' is used. The NN term and eq. (20) are as in ``adaptive``.
     """
 
@@ -292,7 +434,9 @@ class LiteralBackstepping(AdaptiveBackstepping):
         g = c.tau / (c.n1 * c.ks)
         f_hat = inp.spool_hat_A / c.ks + g * (c.n2 * acc + c.n3 * dfl + dalpha1)   # eq. (16), alpha_1 -> alpha_1'
         u = -g * (z1 + K2 * z2) + f_hat + self.nn.output(inp.spool_hat_A, alpha1)  # eq. (18)
-        self.nn.adapt(z1 * c.n3 / (c.n1 * c.ks))
+        # no oscillation monitor: the law as printed oscillates by design (the comparator of ``adaptive``);
+        # the NN's dead zone, filter and projection apply (they are part of _NnCompensator)
+        self.nn.adapt(z1 * self._volts_per_N)
         self.z1_N, self.z2_N_s = z1, z2
         return saturate(u, self.u_limit_V)
 

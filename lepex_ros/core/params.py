@@ -113,6 +113,15 @@ class ObserverParams:
     disturbance_order: int = P(1, "", 1, 2, "1: residual held per sample; 2: residual and its rate (tracks ramps: lag error ~ (w/p)^2)", "extension")
     nn_output_scale: float = P(1e-3, "", 0.0, 1e3, "gain on the NN term of eq. (8) in normalised units (1 = as printed; W0 ~ U[0, 0.3] then biases x_v_hat by ~3e-5 A, i.e. ~10 N of force)", "interpretation of eq. (7)")
     force_range_N: float = P(400.0, "N", 1.0, 1e6, "half range of F_L spanned by the RBF centres", "", lo_open=True)
+    residual_learning_rate: float = P(0.0, "1/s", 0.0, 1e4, "> 0: the NN's force row learns the lumped residual state d instead of following eq. (11) (0, the default: eq. (11) as printed; measured not to earn its place, docs/results.md); the NLMS rate eta_r (RLS: any value > 0 switches it on). Needs disturbance_pole_rad_s > 0", "interpretation of eq. (8), (11) (issue 13 item 4)")
+    residual_dead_zone_N_s: float = P(100.0, "N/s", 0.0, 1e9, "no residual learning while |d| <= this (`paper`'s exact model leaves |d| <= 62 N/s after start-up)", "safe adaptation")
+    residual_weight_max: float = P(100.0, "", 0.0, 1e6, "projection bound on the norm of the NN's learnt force row (units of n3 * force_range_N)", "safe adaptation", lo_open=True)
+    residual_velocity_range_m_s: float = P(0.0, "m/s", 0.0, 10.0, "0: the NN's inputs are (F_L, x_v, u) as eq. (7); > 0: (F_L, x_v, x_c') with this half range of x_c' spanned by the RBF centres", "interpretation of eq. (7) (issue 13 item 4)")
+    residual_spool_range_A: float = P(0.0, "A", 0.0, 1.0, "half range of x_v spanned by the RBF centres (0: k_s u_max as eq. (11)'s normalisation)", "interpretation of eq. (7) (issue 13 item 4)")
+    residual_memory_s: float = P(0.0, "s", 0.0, 1e4, "0: the NN's force row learns by NLMS at residual_learning_rate; > 0: by recursive least squares with this forgetting time", "interpretation of eq. (11) (issue 13 item 4)")
+    residual_rls_p0: float = P(100.0, "", 0.0, 1e9, "initial (and cap of the mean) RLS weight covariance, normalised weights^2", "", lo_open=True)
+    measurement_noise_std_N: float = P(0.0, "N", 0.0, 1e4, "F_L measurement noise std the observer gain is designed for (robust's sensors: 0.1664 N, observer.force_noise_std_N): 0, the default: the configured poles; > 0: the steady-state Kalman gain (solve_discrete_are) for it and disturbance_walk (measured: quieter holds, worse tracking, docs/results.md)", "noise-aware bandwidth (issue 13 item 6)")
+    disturbance_walk: float = P(1e4, "N/s/sqrt(s)", 0.0, 1e12, "random-walk intensity of the lumped residual (order 2: of its rate, N/s^2/sqrt(s)) in the Kalman design (measurement_noise_std_N > 0)", "noise-aware bandwidth", lo_open=True)
     start_at_rest: bool = P(True, "", doc="the first measurement is taken at rest: x_v_hat = k_s u of the held voltage and the lumped residual from F_L' = 0 there (bumpless start); false: the model's holding opening and a zero residual", paper="interpretation (the paper starts at zero)")
 
 
@@ -134,6 +143,17 @@ class ControllerParams:
     residual_filter_rad_s: float = P(1500.0, "rad/s", 0.0, 1e6, "first-order filter on the observer's residual before the feedforward (0: off)", "sampled-data design")
     spool_range_A: float = P(0.0154, "A", 1e-6, 1.0, "half range of x_v_hat spanned by the RBF centres (default k_s * 10 V)", "")
     alpha_range_N_s: float = P(8000.0, "N/s", 1.0, 1e9, "half range of alpha_1 spanned by the RBF centres (8000: wide RBFs smooth the learned map, noise-free robust error 0.57 -> 0.42 N)", "", lo_open=True)
+    nn_weight_radius_V: float = P(0.1, "V", 0.0, 1e6, "projection of the NN weights onto the ball norm(W) <= radius after every update of eq. (20) (norm(S_2) <= 1.78, so the NN term stays within +-1.78 radius); 0: no projection", "safe adaptation (issue 13)")
+    nn_dead_zone_N: float = P(0.0, "N", 0.0, 1e5, "dead zone on the (filtered) force error driving eq. (20): the part of abs(z_1) below it does not learn; 0: off (measured: 0.1 N costs `robust` 0.753 -> 0.845 N, docs/results.md)", "safe adaptation (issue 13)")
+    nn_error_filter_rad_s: float = P(0.0, "rad/s", 0.0, 1e6, "first-order low-pass on the force error before the dead zone and eq. (20); 0: off (measured: 300 costs `paper` 0.0311 -> 0.0393 N)", "safe adaptation (issue 13)")
+    oscillation_step_N: float = P(2.0, "N", 0.0, 1e6, "oscillation monitor: a sign change of the per-sample force-error step counts when both steps exceed this; 0: monitor off", "safe adaptation (issue 13)")
+    oscillation_min_hz: float = P(40.0, "Hz", 0.0, 500.0, "oscillation monitor: adaptation freezes when counted sign changes exceed 2 x this rate, averaged over oscillation_window_s", "safe adaptation (issue 13)", lo_open=True)
+    oscillation_window_s: float = P(0.05, "s", 0.0, 10.0, "oscillation monitor: averaging time constant of the sign-change rate", "safe adaptation (issue 13)", lo_open=True)
+    robust_fallback: bool = P(True, "", doc="on a detected oscillation also switch the sampled law to the fallback feedback poles and residual filter below (latched until reset)", paper="safe adaptation (issue 13)")
+    fallback_pole_fast_rad_s: float = P(500.0, "rad/s", 1.0, 1e5, "faster closed-loop error pole of the robust fallback", "safe adaptation (issue 13)")
+    fallback_pole_slow_rad_s: float = P(286.0, "rad/s", 1.0, 1e5, "slower closed-loop error pole of the robust fallback (286: the valve's own 1/tau, no speed-up)", "safe adaptation (issue 13)")
+    fallback_residual_filter_rad_s: float = P(500.0, "rad/s", 0.0, 1e6, "residual filter of the robust fallback (see residual_filter_rad_s)", "safe adaptation (issue 13)")
+    nn_freeze_decay_s: float = P(0.05, "s", 0.0, 100.0, "after a freeze the NN weights decay to 0 with this time constant (0: keep the frozen output)", "safe adaptation (issue 13)")
 
 
 @dataclass(frozen=True)
@@ -154,7 +174,7 @@ class LoopParams:
 
     sample_period_s: float = P(1e-3, "s", 1e-5, 0.1, "sample period T (1 kHz in the paper)", "Sec. 4.1", lo_open=True)
     delay_samples: int = P(1, "", 1, 5, "computation delay: the command computed at t_k acts from t_{k+delay} (>= 1: it cannot act at the sample it answers)", "sampled-data design")
-    plant_substeps: int = P(10, "", 1, 10000, "RK4 sub-steps per sample for the plant (n3 T / substeps must stay below RK4's 2.78 stability limit)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2); 10: <= 6e-4 N from 200 sub-steps (python -m lepex_ros.bench.plant)")
+    plant_substeps: int = P(10, "", 1, 10000, "RK4 sub-steps per sample for the plant (n3 T / substeps must stay below RK4's 2.78 stability limit)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2); 10: <= 6e-4 N from 200 sub-steps (python -m lepex_ros.app.bench.plant)")
     eval_start_s: float = P(1.0, "s", 0.0, 1e6, "metrics window start")
 
 

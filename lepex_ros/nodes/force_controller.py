@@ -116,28 +116,22 @@ from trajectory_msgs.msg import JointTrajectory
 
 from lepex_ros.core.checks import OBSERVER_FAULT, check_estimate, check_measurement, checked
 from lepex_ros.core.components.observer import FAULT_FLAG
-from lepex_ros.core.components.controller import (CONTROLLER_KINDS, PENDING_SAMPLES, PREVIEW_RING,  # noqa: F401
-                                                  RUNOUT_MODES, ControllerComponent, check_controller_kind,
-                                                  check_runout_mode)
+from lepex_ros.core.components.controller import (CONTROLLER_KINDS, DIVERGENCE_SPECS, PENDING_SAMPLES,  # noqa: F401
+                                                  PREVIEW_RING, RUNOUT_MODES, SAFETY_SPECS, ControllerComponent,
+                                                  check_controller_kind, check_runout_mode)
 from lepex_ros.core.params import ParameterError, check_spec_value, config_from_flat, validate_value
 from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES
 from lepex_ros.ros.codecs import JointStateCodec, encode_command
 from lepex_ros.ros.conversions import BadMessage, parse_estimate, parse_measurement, parse_preview
-from lepex_ros.ros.node_utils import (COMMAND_TOPIC, COMMAND_WRITER_QOS, ESTIMATE_TOPIC, INPUT_CHECK_SPECS,
-                                      KEEP_WEIGHTS_SPEC, LOOP_QOS, MAX_REJECTS_SPEC, MEASUREMENT_TOPIC,
+from lepex_ros.ros.node_utils import (COMMAND_TOPIC, COMMAND_WRITER_QOS, ESTIMATE_TOPIC, LOOP_QOS, MEASUREMENT_TOPIC,
                                       REFERENCE_TOPIC, DiagnosticsPublisher, TimingStats,
                                       component_log, declare_checked_parameter, declare_node_parameters, declare_scenario,
-                                      input_bounds, node_spec, run_node)
+                                      input_bounds, run_node)
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "force_controller"
 
-DIVERGENCE_SPECS = (
-    node_spec("divergence.max_weight_norm", 1000.0, "", 0.0, 1e12,
-              "controller fault when the NN weight norm exceeds this", lo_open=True),
-)
-SAFETY_SPECS = (MAX_REJECTS_SPEC, KEEP_WEIGHTS_SPEC) + INPUT_CHECK_SPECS + DIVERGENCE_SPECS
 _SAFETY_BY_KEY = {spec.key: spec for spec in SAFETY_SPECS}
 _OK = SetParametersResult(successful=True)
 

@@ -52,15 +52,16 @@ import time
 from collections import deque
 from typing import Any, Callable, Mapping
 
-from ..checks import (COMMON_SAFETY_KEYS, LAYOUT, OBSERVER_FAULT, STAMP_FUTURE, BadMessage, RejectStats, StampGate, check_safety_values,
-                      is_number, stamp_gate)
+from ..checks import (COMMON_SAFETY_KEYS, INPUT_CHECK_SPECS, KEEP_WEIGHTS_SPEC, LAYOUT, MAX_REJECTS_SPEC, OBSERVER_FAULT,
+                      STAMP_FUTURE, BadMessage, RejectStats, StampGate, check_safety_values, is_number, node_spec,
+                      stamp_gate)
 from ..loop import Estimate, ForceLoop, Measurement
 from ..params import Config
 from ..scenarios import Scenario
 from ...interfaces import WALL_CLOCK_MIN_NS, Preview, PreviewRing
 
 __all__ = ["ControllerComponent", "Command", "CONTROLLER_KINDS", "RUNOUT_MODES", "PENDING_SAMPLES", "PREVIEW_RING",
-           "SAFETY_KEYS", "OK", "WARN", "ERROR", "check_controller_kind", "check_runout_mode"]
+           "SAFETY_KEYS", "SAFETY_SPECS", "DIVERGENCE_SPECS", "OK", "WARN", "ERROR", "check_controller_kind", "check_runout_mode"]
 
 # diagnostic_msgs/DiagnosticStatus levels (= lepex_ros.ros.node_utils.OK, WARN, ERROR)
 OK, WARN, ERROR = 0, 1, 2
@@ -73,6 +74,12 @@ RUNOUT_MODES = ("auto", "hold", "wait")
 # the node parameters the component reads (the node's SAFETY_SPECS; the other input_check.* keys
 # are the plausibility bounds, which the node's parse applies)
 SAFETY_KEYS = COMMON_SAFETY_KEYS + ("divergence.max_weight_norm",)
+DIVERGENCE_SPECS = (
+    node_spec("divergence.max_weight_norm", 1000.0, "", 0.0, 1e12,
+              "controller fault when the NN weight norm exceeds this", lo_open=True),
+)
+# the controller node's fault-handling parameters (declared by the node, read by lepex analyze --rerun controller)
+SAFETY_SPECS = (MAX_REJECTS_SPEC, KEEP_WEIGHTS_SPEC) + INPUT_CHECK_SPECS + DIVERGENCE_SPECS
 
 _MEAS, _EST = 1, 2
 _ALL = _MEAS | _EST
@@ -170,6 +177,7 @@ class ControllerComponent:
         self.restarts = 0              # law restarts after a safe hold
         self._held_safe = False        # the last answer was the safe 0 V: restart the law's states first
         self.rebuilds = -1
+        self._freeze_logged = False    # the safe-adaptation freeze of the current law was logged
 
         self._free = [_Slot() for _ in range(PENDING_SAMPLES)]
         self._pending: dict[int, _Slot] = {}
@@ -250,6 +258,7 @@ class ControllerComponent:
         self.max_weight_norm = s["divergence.max_weight_norm"]
         if rebuild:
             self.loop = loop
+            self._freeze_logged = False
             self._held_safe = False
             self.rebuilds += 1
         out = self._out
@@ -465,7 +474,11 @@ class ControllerComponent:
             self.restarts += 1
         u = loop.compute(slot.meas, slot.est, ref)
         ns = slot.ns
-        fault = loop.ctrl.divergence(self.max_weight_norm)
+        ctrl = loop.ctrl
+        fault = ctrl.divergence(self.max_weight_norm)
+        if not self._freeze_logged and getattr(ctrl, "adaptation_frozen", False):
+            self._freeze_logged = True
+            self._log("error", f"controller NN adaptation frozen at stamp {ns} ns: {ctrl.freeze_reason}")
         if fault:
             u = 0.0
             self._latch(fault, ns)
@@ -523,7 +536,8 @@ class ControllerComponent:
         was = self.fault
         nn = getattr(self.loop.ctrl, "nn", None)
         W = nn.W.copy() if nn is not None else None
-        self.loop = self._new_loop(self.cfg, self.scenario, self.kind)
+        self.loop = self._new_loop(self.cfg, self.scenario, self.kind)   # a freeze is cleared too
+        self._freeze_logged = False
         weights = "no NN weights" if W is None else "seeded initial weights"
         if W is not None and keep_weights:
             norm = math.sqrt(float(W @ W))
@@ -559,6 +573,8 @@ class ControllerComponent:
         p = self._previews.newest
         last = self.gate.last_ns
         ahead_min, self._ahead_min_ns = self._ahead_min_ns, None
+        freeze_reason = getattr(ctrl, "freeze_reason", "")   # the safe-adaptation monitor (issue 13)
+        frozen = bool(freeze_reason)
         preview = {
             "preview_runout": self.runout_mode,
             "previews_received": self.previews_received,
@@ -588,6 +604,9 @@ class ControllerComponent:
             "restarts_after_safe_hold": self.restarts,
             "resets": self.resets,
             "nn_weight_norm": f"{ctrl.nn.weight_norm():.6g}" if hasattr(ctrl, "nn") else "n/a",
+            "adaptation_frozen": frozen,
+            "adaptation_freeze_reason": freeze_reason or "none",
+            "robust_fallback": bool(getattr(ctrl, "fallback", False)),
             "rebuilds": self.rebuilds,
             **preview,
         }
@@ -598,6 +617,8 @@ class ControllerComponent:
                            "valve command 0 V until valid inputs resume"), values
         if self._runout:
             return ERROR, f"{self._runout}; valve command 0 V until a covering preview arrives", values
+        if frozen:
+            return WARN, f"controller NN adaptation frozen: {freeze_reason}", values
         if any(new):
             return WARN, (f"last period: {new[0]} rejected, {new[1]} repeated, {new[2]} incomplete sample(s), "
                           f"{new[3]} answered 0 V for a reference preview that ran out"), values

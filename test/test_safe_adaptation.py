@@ -1,0 +1,198 @@
+"""Safe adaptation of the controller NN (issue 13, item 3), stepped in samples.
+
+Projection onto the weight ball, the dead zone on the adaptation error, the oscillation monitor
+(freeze, decay, robust fallback) and its report in the controller component's status; and the
+mismatch cases of the issue on short closed-loop runs (3 s each, ~0.6 s wall).
+"""
+import functools
+import math
+
+import numpy as np
+import pytest
+
+from lepex_ros.core.components.controller import WARN, ControllerComponent
+from lepex_ros.core.controllers import AdaptiveBackstepping, ControlInput, OscillationMonitor, _NnCompensator
+from lepex_ros.core.mismatch import Mismatch, apply
+from lepex_ros.core.model import coefficients
+from lepex_ros.core.params import load_config
+from lepex_ros.core.scenarios import get_scenario
+from lepex_ros.core.sim import run_closed_loop
+from lepex_ros.nodes.force_controller import SAFETY_SPECS
+
+T = 1e-3
+# issue 13: the controller's and observer's model vs an eq. (1) truth (`paper`)
+MISMATCH = "bulk_modulus_Pa=0.5,flow_gain_m3_per_s_A=1.5,flow_pressure_coeff_m3_per_s_Pa=0.4,valve_time_constant_s=1.5"
+VALVE = "valve_time_constant_s=2,valve_gain_A_per_V=0.7"
+
+
+@pytest.fixture
+def cfg(repo_root):
+    return load_config(repo_root / "config" / "paper_rig.yaml")
+
+
+def _nn(cfg, **over):
+    cf = cfg.replace(**{"controller.nn_enabled": True, **over})
+    c = coefficients(cf.plant)
+    nn = _NnCompensator(cf.controller, cf.controller.spool_range_A, T, c.n3 / (c.n1 * c.ks))
+    nn.reset()
+    return nn, c
+
+
+# ----------------------------------------------------------------- projection
+@pytest.mark.parametrize("radius", [0.1, 0.02])
+def test_projection_holds_the_weight_norm(cfg, radius):
+    """A one-signed 1 V error drives eq. (20) towards |W| = |S| e / sigma ~ 60 V; the projection
+    keeps |W| <= radius at every sample (and the NN term <= 1.78 radius); without it the norm
+    goes far past the radius."""
+    nn, _ = _nn(cfg, **{"controller.nn_weight_radius_V": radius})
+    rng = np.random.default_rng(5)
+    peak = peak_out = 0.0
+    for _ in range(3000):
+        out = nn.output(rng.uniform(-0.0154, 0.0154), rng.uniform(-8000.0, 8000.0))
+        nn.adapt(1.0)
+        peak, peak_out = max(peak, nn.weight_norm()), max(peak_out, abs(out))
+    assert peak <= radius * (1 + 1e-12)
+    assert nn.weight_norm() == pytest.approx(radius, rel=1e-9)   # on the boundary: the error pushes outwards
+    assert nn.projections > 2900
+    assert peak_out <= 1.78 * radius
+    free, _ = _nn(cfg, **{"controller.nn_weight_radius_V": 0.0})
+    for _ in range(3000):
+        free.output(rng.uniform(-0.0154, 0.0154), rng.uniform(-8000.0, 8000.0))
+        free.adapt(1.0)
+    assert free.weight_norm() > 20 * radius
+
+
+# ----------------------------------------------------------------- dead zone
+def test_dead_zone_stops_learning_on_pure_noise(cfg):
+    """Force-error noise bounded inside the dead zone (0.3 N) does not move W0 = 0 at all; the same
+    noise without the dead zone does; an error beyond it learns only the part beyond it."""
+    dz = 0.3
+    nn, c = _nn(cfg, **{"controller.nn_dead_zone_N": dz})
+    free, _ = _nn(cfg)
+    v_per_N = c.n3 / (c.n1 * c.ks)
+    rng = np.random.default_rng(11)
+    for _ in range(5000):
+        x, a = rng.uniform(-0.0154, 0.0154), rng.uniform(-8000.0, 8000.0)
+        e_V = rng.uniform(-0.999 * dz, 0.999 * dz) * v_per_N
+        for m in (nn, free):
+            m.output(x, a)
+            m.adapt(e_V)
+    assert np.all(nn.W == 0.0)
+    assert free.weight_norm() > 1e-5
+    # 0.5 N of error with a 0.3 N dead zone learns as 0.2 N does without one
+    a, b = _nn(cfg, **{"controller.nn_dead_zone_N": dz})[0], _nn(cfg)[0]
+    for m, e in ((a, 0.5), (b, 0.2)):
+        m.output(1e-3, 100.0)
+        m.adapt(e * v_per_N)
+    np.testing.assert_allclose(a.W, b.W, rtol=1e-12, atol=0)
+    assert a.weight_norm() > 0
+
+
+# ----------------------------------------------------------------- oscillation monitor
+def test_monitor_ignores_noise_and_steps_and_trips_on_an_oscillation(cfg):
+    cp = cfg.controller
+    mon = OscillationMonitor(cp, T)
+    rng = np.random.default_rng(3)
+    k = 0
+    for _ in range(3000):                        # `robust`-like noise on F_L (0.16 N std): steps ~0.23 N
+        assert not mon(rng.normal(0.0, 0.16), k * T)
+        k += 1
+    for i in range(500):                         # a 120 N reference step and its decay: one large step
+        assert not mon(120.0 * math.exp(-i / 5.0) + rng.normal(0.0, 0.16), k * T)
+        k += 1
+    for i in range(300):                         # a +-49 N error at 296 Hz (the issue's mismatch case)
+        if mon(49.0 * math.sin(2 * math.pi * 296.0 * i * T), k * T):
+            break
+        k += 1
+    else:
+        raise AssertionError("the monitor did not trip")
+    assert i < 20                                 # within 20 ms
+    assert "oscillation" in mon.reason and "Hz" in mon.reason
+    assert mon(0.0) is True                       # latched
+    mon.reset(hard=True)
+    assert mon.reason == "" and not mon(0.0)
+    # off: never trips
+    off = OscillationMonitor(cfg.replace(**{"controller.oscillation_step_N": 0.0}).controller, T)
+    assert not any(off(49.0 * math.sin(2 * math.pi * 296.0 * i * T)) for i in range(300))
+
+
+def _oscillating_input(k: int) -> ControlInput:
+    inp = ControlInput()
+    inp.time_s = k * T
+    inp.force_N = inp.force_hat_N = 316.25 + 30.0 * (1 if k % 2 else -1)   # 500 Hz, +-30 N
+    inp.spool_hat_A = 0.0
+    return inp
+
+
+def test_controller_freezes_decays_then_falls_back_and_the_component_reports_it(cfg):
+    """Stepped in samples through the component's own law: an injected oscillation freezes the NN
+    (W decays to 0), a second one after 3 nn_freeze_decay_s switches to the fallback gains;
+    status() says so (WARN, adaptation_frozen, the reason, robust_fallback) and ~/reset clears it."""
+    cf = cfg.replace(**{"controller.weight_init_max": 0.01})     # non-zero weights to watch decay
+    comp = ControllerComponent()
+    comp.configure(cf, get_scenario("paper"), "adaptive", {s.key: s.default for s in SAFETY_SPECS})
+    ctrl = comp.loop.ctrl
+    assert isinstance(ctrl, AdaptiveBackstepping)
+    level, _, values = comp.status()
+    assert values["adaptation_frozen"] is False and values["adaptation_freeze_reason"] == "none"
+    k_nominal = (ctrl._kf, ctrl._kx)
+    w0 = ctrl.nn.weight_norm()
+    k = 0
+    while not ctrl.adaptation_frozen:
+        ctrl.compute(_oscillating_input(k))
+        k += 1
+        assert k < 100
+    assert not ctrl.fallback
+    for _ in range(int(3 * cf.controller.nn_freeze_decay_s / T) - 1):   # the decay; the monitor waits
+        ctrl.compute(_oscillating_input(k))
+        k += 1
+    assert not ctrl.fallback
+    assert ctrl.nn.weight_norm() < 0.06 * w0                               # exp(-3) = 0.05
+    while not ctrl.fallback:
+        ctrl.compute(_oscillating_input(k))
+        k += 1
+        assert k < 300
+    assert (ctrl._kf, ctrl._kx) == ctrl._k_fallback != k_nominal
+    level, message, values = comp.status()
+    assert level == WARN and message.startswith("controller NN adaptation frozen: oscillation")
+    assert values["adaptation_frozen"] is True and values["robust_fallback"] is True
+    assert "oscillation at t = " in values["adaptation_freeze_reason"]
+    assert "robust fallback" in values["adaptation_freeze_reason"]
+    comp.reset(keep_weights=False)
+    _, _, values = comp.status()
+    assert values["adaptation_frozen"] is False and values["robust_fallback"] is False
+    assert (comp.loop.ctrl._kf, comp.loop.ctrl._kx) == k_nominal
+
+
+# ----------------------------------------------------------------- closed loop, the issue's cases
+@functools.lru_cache(maxsize=None)
+def _run(model_scale: str, **over) -> dict:
+    cfg = load_config("config/paper_rig.yaml")
+    if over:
+        cfg = cfg.replace(**{k.replace("__", "."): v for k, v in over.items()})
+    a = apply(cfg, get_scenario("paper"), Mismatch.parse(model_scale))
+    return run_closed_loop(a.cfg, a.scenario, "adaptive", duration_s=3.0).metrics   # window t >= 1 s
+
+
+@pytest.fixture(autouse=True)
+def _repo_cwd(repo_root, monkeypatch):
+    monkeypatch.chdir(repo_root)
+
+
+def test_mismatch_case_nn_no_worse_than_without():
+    """Bulk 0.5, Kq 1.5, Kc 0.4, tau 1.5: the NN used to set up a +-49 N, 296 Hz oscillation
+    (44.4 N here with the monitor off, projection on) against 5.63 N without the NN; the monitor
+    freezes and decays it: within 1 % of NN off."""
+    on, off = _run(MISMATCH), _run(MISMATCH, controller__nn_enabled=False)
+    unmonitored = _run(MISMATCH, controller__oscillation_step_N=0.0)
+    assert on["max_abs_error_N"] <= 1.01 * off["max_abs_error_N"]
+    assert unmonitored["max_abs_error_N"] > 3 * off["max_abs_error_N"]
+    assert on["controller_weight_norm"] < 1e-6       # frozen and decayed
+
+
+def test_valve_mismatch_stable_with_the_fallback():
+    """Model tau 2x, k_s 0.7x: the nominal law saturates (1272 N); the fallback holds 1.6 N (<= 5 N)."""
+    m = _run(VALVE)
+    assert m["max_abs_error_N"] <= 5.0 and m["rms_error_N"] < 2.0
+    nofb = _run(VALVE, controller__robust_fallback=False)
+    assert nofb["max_abs_error_N"] > 100.0
