@@ -18,6 +18,18 @@ def repo_root() -> Path:
 
 
 @pytest.fixture(scope='session')
+def rig() -> Path:
+    """The shipped rig configuration, config/paper_rig.yaml."""
+    return REPO_ROOT / 'config' / 'paper_rig.yaml'
+
+
+@pytest.fixture(scope='session')
+def shipped_box() -> Path:
+    """The shipped uncertainty box of `lepex campaign`, config/uncertainty_box.yaml."""
+    return REPO_ROOT / 'config' / 'uncertainty_box.yaml'
+
+
+@pytest.fixture(scope='session')
 def cfg(repo_root):
     """The paper rig configuration (config/paper_rig.yaml), validated."""
     from lepex_ros.core.params import load_config

@@ -22,16 +22,6 @@ ISSUE_KEYS = ("samples", "seed", "threshold_N", "success_ratio", "max_abs_error_
 TIMING_KEYS = ("wall_s", "workers", "engine", "scheduler", "batch", "chunks", "resumed_runs")
 
 
-@pytest.fixture(scope="module")
-def rig(repo_root):
-    return repo_root / "config" / "paper_rig.yaml"
-
-
-@pytest.fixture(scope="module")
-def shipped_box(repo_root):
-    return repo_root / "config" / "uncertainty_box.yaml"
-
-
 def _campaign(rig, box, out: Path, workers: int, *extra) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     argv = ["campaign", "--config", str(rig), "--box", str(box), "--samples", "3", "--seed", "11",

@@ -17,13 +17,8 @@ META_KEYS = ("wall_s", "workers", "engine", "scheduler", "batch", "chunks", "res
 
 
 @pytest.fixture(scope="module")
-def rig(repo_root):
-    return repo_root / "config" / "paper_rig.yaml"
-
-
-@pytest.fixture(scope="module")
-def box(repo_root):
-    return repo_root / "config" / "uncertainty_box.yaml"
+def box(shipped_box):
+    return shipped_box
 
 
 def _argv(rig, box, out: Path, *extra, seed: int = 11) -> list[str]:
