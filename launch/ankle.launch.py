@@ -11,7 +11,11 @@ Arguments: ``config`` (rig YAML, default the installed paper_rig.yaml), ``scenar
 ``foxglove_bridge``; empty = off; docs/foxglove.md), ``in_process`` (true: the loop manager,
 ``lepex_loop``, runs the four loop nodes in one process, observer, reference and controller stepped
 in the driver's sampling thread; realtime only; as ``lepex run --in-process``), ``composed`` (true:
-the four in one process on one executor, ``lepex_stack``).
+the four in one process on one executor, ``lepex_stack``), ``namespace`` (empty = the default
+namespace; ``left``: every node under ``/left``, its topics ``/left/lepex/...``, its clock
+``/left/clock``, its statuses ``left/...`` on the one /diagnostics; as ``lepex run --namespace``;
+docs/ros_interfaces.md "Namespaces"). Two ankles side by side:
+``ros2 launch lepex_ros ankle.launch.py namespace:=left`` and another with ``namespace:=right``.
 On the rig: ``ros2 launch lepex_ros ankle.launch.py backend:=daq mode:=realtime duration:=0``; with
 the emulator, start ``lepex rig-emulator --clock wall`` first (docs/rig.md).
 
@@ -29,7 +33,7 @@ from lepex_ros.app.launch_spec import stack_spec
 
 ARGUMENTS = {"config": "", "scenario": "paper", "controller": "adaptive", "mode": "lockstep", "duration": "10.0",
              "record": "", "reference": "", "backend": "sim", "device": "", "daq_config": "", "emulator_socket": "",
-             "rt_chain": "false", "foxglove": "", "in_process": "false", "composed": "false"}
+             "rt_chain": "false", "foxglove": "", "in_process": "false", "composed": "false", "namespace": ""}
 
 
 def nodes_for(values: dict):
@@ -44,7 +48,8 @@ def nodes_for(values: dict):
                            if values.get("backend") == "daq" else None),
                       rt_chain=(values.get("rt_chain") or "false").lower() in ("true", "1", "yes"),
                       foxglove_port=_foxglove_port(values.get("foxglove") or ""),
-                      in_process=_flag(values, "in_process"), composed=_flag(values, "composed"))
+                      in_process=_flag(values, "in_process"), composed=_flag(values, "composed"),
+                      namespace=_namespace(values.get("namespace") or ""))
     params = spec.write_params_file(Path(tempfile.mkdtemp(prefix="lepex_launch_")) / "params.yaml")
     return spec, params
 
@@ -55,6 +60,15 @@ def _flag(values: dict, key: str) -> bool:
     if text not in ("true", "false", "1", "0", "yes", "no"):
         raise ValueError(f"launch argument {key}:={text!r}: allowed true or false")
     return text in ("true", "1", "yes")
+
+
+def _namespace(text: str) -> str:
+    """Launch argument ``namespace``: '' = the default namespace (ValueError names a bad one)."""
+    from lepex_ros.interfaces import normalize_namespace
+    try:
+        return normalize_namespace(text)
+    except ValueError as exc:
+        raise ValueError(f"launch argument namespace:={text!r}: {exc}") from None
 
 
 def _foxglove_port(text: str):
@@ -95,8 +109,11 @@ def _launch_setup(context, *args, **kwargs):
     spec, params = nodes_for(values)
     # a process holding several nodes (lepex_loop, lepex_stack) gets no name: a __node remap would rename them all
     single = lambda n: n.executable not in ("lepex_loop", "lepex_stack")   # noqa: E731
+    # namespace: launch_ros passes -r __ns:=/NS (global to the process, so lepex_loop's four nodes move
+    # too); remappings: /clock -> /NS/clock (rclpy's TimeSource subscribes to the absolute /clock)
+    where = {"namespace": spec.namespace, "remappings": spec.remappings()} if spec.namespace != "/" else {}
     nodes = [Node(package="lepex_ros", executable=n.executable, output="screen", parameters=[str(params)],
-                  **({"name": n.name} if single(n) else {})) for n in spec.nodes]
+                  **({"name": n.name} if single(n) else {}), **where) for n in spec.nodes]
     driver = next(node for node, n in zip(nodes, spec.nodes) if n.name == spec.loop_process)
     return nodes + [
         RegisterEventHandler(OnProcessExit(target_action=driver, on_exit=[

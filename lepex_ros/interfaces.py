@@ -2,11 +2,20 @@
 
 ROS-free, so the nodes, the conversions and the offline analysis share one definition.
 """
-MEASUREMENT_TOPIC = "/lepex/measurement"
-SIM_TRUTH_TOPIC = "/lepex/sim_truth"
-ESTIMATE_TOPIC = "/lepex/estimate"
-REFERENCE_TOPIC = "/lepex/reference"
-COMMAND_TOPIC = "/lepex/valve_command"
+import re as _re
+
+# Loop topics are *relative* names: a node resolves them in its namespace, so one stack per joint
+# runs under /left, /right, ... and the default namespace "/" gives "/lepex/measurement" etc. as
+# before (the shipped bags hold those). Rules: docs/ros_interfaces.md, "Namespaces".
+MEASUREMENT_TOPIC = "lepex/measurement"
+SIM_TRUTH_TOPIC = "lepex/sim_truth"
+ESTIMATE_TOPIC = "lepex/estimate"
+REFERENCE_TOPIC = "lepex/reference"
+COMMAND_TOPIC = "lepex/valve_command"
+# Absolute on purpose. /clock: rclpy's TimeSource subscribes to the absolute "/clock" whatever the
+# namespace, so a namespaced stack remaps it for every node (:func:`namespace_remaps`).
+# /diagnostics: one global topic that an aggregator reads; each status names its stack instead
+# (:func:`status_prefix`).
 CLOCK_TOPIC = "/clock"
 DIAGNOSTICS_TOPIC = "/diagnostics"
 
@@ -22,6 +31,89 @@ LOOP_TOPIC_TYPES = {
     COMMAND_TOPIC: JOINT_STATE,
 }
 RECORDED_TOPICS = {**LOOP_TOPIC_TYPES, DIAGNOSTICS_TOPIC: DIAGNOSTIC_ARRAY}
+
+# ------------------------------------------------------------------ namespaces (docs/ros_interfaces.md)
+DEFAULT_NAMESPACE = "/"
+_NS_TOKEN = _re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+NAMESPACE_RULE = ("'' or '/' (the default namespace), or tokens of letters, digits and '_' not starting "
+                  "with a digit, separated by '/', e.g. left or /exo/left")
+
+
+def normalize_namespace(namespace) -> str:
+    """The absolute form of a stack's namespace: ``None``, ``''``, ``'/'`` -> ``'/'``; ``'left'``,
+    ``'/left'``, ``'left/'`` -> ``'/left'``. ValueError names the value and :data:`NAMESPACE_RULE`
+    (the ROS 2 name rules, rcl_validate_namespace, without ``~`` and substitutions)."""
+    text = "" if namespace is None else str(namespace).strip()
+    body = text.strip("/")
+    if not body:
+        if text not in ("", "/"):
+            raise ValueError(f"namespace {namespace!r}: allowed {NAMESPACE_RULE}")
+        return DEFAULT_NAMESPACE
+    tokens = body.split("/")
+    if not all(_NS_TOKEN.fullmatch(t) for t in tokens) or text.startswith("//") or text.endswith("//"):
+        raise ValueError(f"namespace {namespace!r}: allowed {NAMESPACE_RULE}")
+    return "/" + "/".join(tokens)
+
+
+def qualify(topic: str, namespace: str = DEFAULT_NAMESPACE) -> str:
+    """The fully qualified name of ``topic`` in ``namespace`` (as rcl expands it, without remaps):
+    an absolute name is itself, a relative one goes under the namespace."""
+    if topic.startswith("/"):
+        return topic
+    ns = normalize_namespace(namespace)
+    return f"{ns.rstrip('/')}/{topic}"
+
+
+def qualified_topics(topics, namespace: str = DEFAULT_NAMESPACE):
+    """:func:`qualify` over a mapping's keys (values kept) or a sequence (a list)."""
+    if isinstance(topics, dict):
+        return {qualify(t, namespace): v for t, v in topics.items()}
+    return [qualify(t, namespace) for t in topics]
+
+
+def contract_topic(name: str) -> str | None:
+    """The contract's name of a topic named relative or fully qualified in any namespace
+    (``/left/lepex/measurement`` -> ``lepex/measurement``; ``/clock``, ``/diagnostics`` themselves);
+    None for a topic not in the contract."""
+    if name in (CLOCK_TOPIC, DIAGNOSTICS_TOPIC) or name in LOOP_TOPIC_TYPES:
+        return name
+    for rel in LOOP_TOPIC_TYPES:
+        if name.endswith("/" + rel):
+            return rel
+    return None
+
+
+def namespace_of(name: str) -> str | None:
+    """The namespace of a fully qualified loop topic (``/left/lepex/measurement`` -> ``/left``,
+    ``/lepex/measurement`` -> ``/``); None for another name."""
+    rel = contract_topic(name)
+    if rel is None or rel not in LOOP_TOPIC_TYPES or not name.startswith("/"):
+        return None
+    ns = name[:-len(rel) - 1] or DEFAULT_NAMESPACE
+    try:
+        return normalize_namespace(ns)
+    except ValueError:
+        return None
+
+
+def status_prefix(namespace: str) -> str:
+    """What a DiagnosticStatus ``name`` and ``hardware_id`` start with in ``namespace``: ``''`` in
+    the default namespace (names as before: ``hydraulic_driver: loop``), else the namespace without
+    its leading slash and a slash (``left/hydraulic_driver: loop``), so statuses of several stacks
+    on the one /diagnostics stay apart (diagnostic_aggregator's analyzers match name prefixes)."""
+    ns = normalize_namespace(namespace)
+    return "" if ns == DEFAULT_NAMESPACE else ns[1:] + "/"
+
+
+def namespace_remaps(namespace: str) -> list[tuple[str, str]]:
+    """The remap rules every process of a stack in ``namespace`` gets (none in the default one):
+    ``__ns`` (global to the process, so it moves every node of lepex_stack / lepex_loop too) and
+    ``/clock`` -> ``<ns>/clock``, so each lockstep driver's sim time and every TimeSource of its
+    stack (rclpy subscribes to the absolute /clock) stay on the stack's own clock topic."""
+    ns = normalize_namespace(namespace)
+    if ns == DEFAULT_NAMESPACE:
+        return []
+    return [("__ns", ns), (CLOCK_TOPIC, qualify(CLOCK_TOPIC.lstrip("/"), ns))]
 
 # JointState `name` layouts (position / velocity / effort meanings: docs/ros_interfaces.md)
 MEASUREMENT_NAMES = ["ankle", "cylinder", "load_force", "pressure_A", "pressure_B", "valve"]

@@ -25,6 +25,13 @@ import pytest
 from lepex_ros.interfaces import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC,
                                   RECORDED_TOPICS, REFERENCE_TOPIC)
 from lepex_ros.nodes.foxglove_bridge import BRIDGE_TOPIC_TYPES, Decimator, stamp_ns
+from lepex_ros.interfaces import qualified_topics, qualify
+
+# the contract names loop topics relative (docs/ros_interfaces.md "Namespaces"); the bridge's channels,
+# the bags and the layout carry them as named in the default namespace, where this test runs
+COMMAND_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, REFERENCE_TOPIC = map(
+    qualify, (COMMAND_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, REFERENCE_TOPIC))
+RECORDED_TOPICS = qualified_topics(RECORDED_TOPICS)
 
 BIN = Path(sys.executable).parent
 DOMAINS = [170 + (os.getpid() + i) % 12 for i in range(12)]     # the first free one is used

@@ -34,7 +34,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from lepex_ros.app.cli import main as lepex_main
 from lepex_ros.interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, LOOP_TOPIC_TYPES, MEASUREMENT_NAMES,
-                                  RECORDED_TOPICS, TRUTH_NAMES)
+                                  RECORDED_TOPICS, TRUTH_NAMES, qualified_topics)
+# the contract names loop topics relative; the bags here hold them as named in the default namespace
+LOOP_TOPIC_TYPES, RECORDED_TOPICS = qualified_topics(LOOP_TOPIC_TYPES), qualified_topics(RECORDED_TOPICS)
 from lepex_ros.bag import writer as bagmod
 from lepex_ros.bag.writer import (BagError, BagWriteError, BagWriter, McapRecordScan, read_mcap_messages_tolerant,
                                recover_bag, scan_mcap_records)

@@ -20,6 +20,9 @@ from lepex_ros.core.params import load_config
 from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.core.sim import run_closed_loop
 from lepex_ros.app.launch_spec import RECORDED_TOPICS, stack_spec
+from lepex_ros.interfaces import qualified_topics
+
+RECORDED_TOPICS = qualified_topics(RECORDED_TOPICS)   # relative in the contract; the bags: default namespace
 from ros_test_utils import diagnostics_keys
 
 

@@ -46,6 +46,17 @@ switch (published 2 samples ahead) a sample may have been answered before the sw
 arrived, which the recording cannot tell (the derived reference then shows the new profile one
 or two samples early).
 
+Namespaces
+----------
+The contract's topics are relative (:mod:`lepex_ros.interfaces`): a stack in namespace ``/left``
+records ``/left/lepex/measurement`` etc. A bag may hold several stacks (one recorder for both
+ankles). :func:`load_run` reads one: ``namespace`` names it; without it, a bag whose loop topics
+are all of one namespace gives that one (``/`` for the bags of one ankle), a bag of several is
+refused with :class:`NamespaceError` listing them. ``required`` names contract topics (relative,
+or as named in the default namespace): they are looked up in the chosen namespace.
+:attr:`RunData.topic_counts` is keyed by the bag's names; a contract name (``lepex/estimate``,
+``/lepex/estimate``) finds the chosen namespace's topic too.
+
 Clocks and latency
 ------------------
 ``*_log_ns`` are the bag's log times (the recorder's receive time on its node clock);
@@ -73,6 +84,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from dataclasses import replace as _replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -85,6 +97,9 @@ __all__ = [
     "FIELD_DOC",
     "MISSING_NS",
     "MissingTopicsError",
+    "NamespaceError",
+    "TopicCounts",
+    "bag_namespaces",
     "REQUIRED_TOPICS",
     "RunData",
     "McapScan",
@@ -101,6 +116,8 @@ from ..interfaces import LOOP_TOPIC_TYPES as CONTRACT_TYPES  # noqa: E402
 from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC  # noqa: E402
 from ..interfaces import (WALL_CLOCK_MIN_NS, Preview, PreviewError, check_preview, decode_preview,  # noqa: E402
                           preview_from_msg, preview_index, preview_taylor)
+from ..interfaces import (DEFAULT_NAMESPACE, contract_topic, namespace_of, normalize_namespace,  # noqa: E402
+                          qualify)
 
 REQUIRED_TOPICS = (MEASUREMENT_TOPIC, ESTIMATE_TOPIC, REFERENCE_TOPIC, COMMAND_TOPIC)
 
@@ -165,6 +182,46 @@ class MissingTopicsError(BagDataError):
         have = ", ".join(f"{t} ({n})" for t, n in sorted(self.present.items())) or "none"
         super().__init__(f"bag {self.bag}: missing required topic(s): {', '.join(desc)}; "
                          f"topics with message counts in the bag: {have}")
+
+
+class NamespaceError(BagDataError):
+    """The bag holds the loop topics of several namespaces and none was chosen, or not the one
+    chosen. ``namespaces``: those found, sorted."""
+
+    def __init__(self, bag: Path, namespaces: Sequence[str], wanted: str | None):
+        self.bag, self.namespaces, self.wanted = Path(bag), tuple(namespaces), wanted
+        found = ", ".join(self.namespaces)
+        if wanted is None:
+            text = (f"bag {self.bag} holds the loop topics of {len(self.namespaces)} stacks, namespaces {found}: "
+                    f"choose one (lepex analyze --namespace NAME; load_run(..., namespace=NAME))")
+        else:
+            text = f"bag {self.bag} has no loop topic in namespace {wanted}; namespaces in the bag: {found}"
+        super().__init__(text)
+
+
+class TopicCounts(dict):
+    """Messages per topic, keyed by the bag's (fully qualified) names. A missing key that is a
+    contract topic (``lepex/estimate`` or ``/lepex/estimate``) is looked up in the run's namespace."""
+
+    def __init__(self, counts, namespace: str = DEFAULT_NAMESPACE):
+        super().__init__(counts)
+        self.namespace = namespace
+
+    def _here(self, key):
+        rel = contract_topic(key) if isinstance(key, str) else None
+        return None if rel is None else qualify(rel, self.namespace)
+
+    def __missing__(self, key):
+        here = self._here(key)
+        if here is None or here == key or not dict.__contains__(self, here):
+            raise KeyError(key)
+        return dict.__getitem__(self, here)
+
+    def get(self, key, default=None):
+        try:
+            return self[key]
+        except KeyError:
+            return default
 
 
 # --------------------------------------------------------------------------- decoding per topic
@@ -316,7 +373,8 @@ def _load_metadata(bag: Path, warnings: list[str]) -> dict | None:
         return None
 
 
-def _read_bag(bag: Path, wanted: set[str]) -> _RawBag:
+def _read_bag(bag: Path, wanted: Callable[[str], bool]) -> _RawBag:
+    """Messages of every topic ``wanted(topic)`` accepts (log times, bytes), types, counts."""
     warnings: list[str] = []
     if bag.is_file():
         if bag.suffix != ".mcap":
@@ -354,37 +412,40 @@ def _read_bag(bag: Path, wanted: set[str]) -> _RawBag:
             except (KeyError, TypeError):
                 continue
 
-    messages: dict[str, tuple[list[int], list[bytes]]] = {t: ([], []) for t in wanted}
+    messages: dict[str, tuple[list[int], list[bytes]]] = {t: ([], []) for t in listed if wanted(t)}
 
     if meta is not None and bag.is_dir() and all(has_footer(p) for p in files):
         try:
             from rosbags.rosbag2 import Reader
-            logs: dict[str, list[int]] = {t: [] for t in wanted}
-            datas: dict[str, list[bytes]] = {t: [] for t in wanted}
             types: dict[str, str] = {}
             with Reader(bag) as reader:
                 for conn in reader.connections:
                     types.setdefault(conn.topic, conn.msgtype)
                     listed.setdefault(conn.topic, 0)
-                conns = [c for c in reader.connections if c.topic in wanted]
+                conns = [c for c in reader.connections if wanted(c.topic)]
+                logs: dict[str, list[int]] = {c.topic: [] for c in conns}
+                datas: dict[str, list[bytes]] = {c.topic: [] for c in conns}
                 if conns:
                     for conn, log_ns, data in reader.messages(connections=conns):
                         logs[conn.topic].append(log_ns)
                         datas[conn.topic].append(bytes(data))
-            for t in wanted:
+            for t in logs:
                 messages[t] = (logs[t], datas[t])
             return _RawBag(messages, {**meta_types, **types}, _counted(listed, messages), "rosbags",
                            True, warnings)
         except Exception as exc:   # noqa: BLE001 - fall back to the stream reader
             warnings.append(f"bag {bag}: rosbags Reader failed ({type(exc).__name__}: {exc}); "
                             "read with the tolerant MCAP stream reader instead")
-            messages = {t: ([], []) for t in wanted}
+            messages = {t: ([], []) for t in listed if wanted(t)}
 
     def sink(topic: str, log_ns: int, data: bytes) -> None:
         entry = messages.get(topic)
-        if entry is not None:
-            entry[0].append(log_ns)
-            entry[1].append(data)
+        if entry is None:
+            if not wanted(topic):
+                return
+            entry = messages[topic] = ([], [])
+        entry[0].append(log_ns)
+        entry[1].append(data)
 
     complete = True
     types = dict(meta_types)
@@ -508,7 +569,8 @@ class RunData:
     ``mode``: ``"lockstep"`` or ``"realtime"``; ``stamp_clock`` / ``log_clock``: ``"sim"`` or
     ``"wall"``; ``source``: ``"rosbags"`` or ``"mcap-stream"``; ``complete``: False when the
     recording was cut short (``warnings`` names the cut); ``topic_counts``: messages decoded per
-    topic (every topic in the bag, 0 for the ones not decoded or without messages)."""
+    topic (every topic in the bag, 0 for the ones not decoded or without messages; a :class:`TopicCounts`);
+    ``namespace``: the stack's namespace the run was read from (``/`` by default)."""
 
     bag_dir: Path
     samples: np.ndarray
@@ -520,6 +582,7 @@ class RunData:
     complete: bool
     topic_counts: dict[str, int]
     warnings: list[str]
+    namespace: str = DEFAULT_NAMESPACE
 
     def __len__(self) -> int:
         return int(self.samples.size)
@@ -573,36 +636,61 @@ class RunData:
         return pd.DataFrame(dict(self.fields), index=pd.Index(self.samples, name="stamp_ns"))
 
 
+def bag_namespaces(topics: Iterable[str]) -> list[str]:
+    """The namespaces (sorted) of the loop topics among ``topics`` (a bag's topic names)."""
+    return sorted({ns for ns in map(namespace_of, topics) if ns is not None})
+
+
+def _choose_namespace(bag: Path, found: list[str], namespace: str | None) -> str:
+    if namespace is not None:
+        ns = normalize_namespace(namespace)
+        if found and ns not in found:
+            raise NamespaceError(bag, found, ns)
+        return ns
+    if len(found) > 1:
+        raise NamespaceError(bag, found, None)
+    return found[0] if found else DEFAULT_NAMESPACE
+
+
 def load_run(bag_dir: str | Path, *, required: Iterable[str] = REQUIRED_TOPICS,
-             mode: str | None = None) -> RunData:
+             mode: str | None = None, namespace: str | None = None) -> RunData:
     """Read a rosbag2 directory (metadata.yaml + .mcap; a bare .mcap file also works) into a
     :class:`RunData` (see the module docstring for reading, alignment and latency).
 
-    ``required``: topics that must have at least one message (default: measurement, estimate,
-    reference, valve command; /lepex/sim_truth is optional), else :class:`MissingTopicsError`.
+    ``required``: contract topics that must have at least one message (default: measurement, estimate,
+    reference, valve command; sim_truth is optional), else :class:`MissingTopicsError`.
     ``mode``: ``"lockstep"`` / ``"realtime"`` to override the detection from the stamps.
+    ``namespace``: the stack to read (``left`` or ``/left``; module docstring, Namespaces); None: the
+    only one in the bag, else :class:`NamespaceError` (ValueError for a malformed name).
     """
     bag = Path(bag_dir)
     if mode not in (None, "lockstep", "realtime"):
         raise ValueError(f"mode must be None, 'lockstep' or 'realtime', not {mode!r}")
-    required = list(dict.fromkeys(required))
-    if MEASUREMENT_TOPIC not in required:
-        required.insert(0, MEASUREMENT_TOPIC)      # it defines the sample grid
-    raw = _read_bag(bag, {s.topic for s in SPECS})
+    if namespace is not None:
+        normalize_namespace(namespace)             # a malformed name fails before the bag is read
+    raw = _read_bag(bag, lambda t: namespace_of(t) is not None)
+    ns = _choose_namespace(bag, bag_namespaces({*raw.listed, *raw.messages}), namespace)
+    specs = [_replace(s, topic=qualify(s.topic, ns)) for s in SPECS]
+    required = list(dict.fromkeys(qualify(contract_topic(t) or t, ns) for t in required))
+    meas_topic = specs[0].topic
+    if meas_topic not in required:
+        required.insert(0, meas_topic)             # it defines the sample grid
     warnings = raw.warnings
     missing = [t for t in required if not raw.messages.get(t, ([], []))[0]]
     if missing:
         raise MissingTopicsError(bag, missing, raw.listed)
-    for spec in SPECS:
+    for spec in specs:
+        raw.messages.setdefault(spec.topic, ([], []))
         found = raw.types.get(spec.topic)
-        if found and raw.messages[spec.topic][0] and found != CONTRACT_TYPES[spec.topic]:
+        want = CONTRACT_TYPES[contract_topic(spec.topic)]
+        if found and raw.messages[spec.topic][0] and found != want:
             raise BagDataError(f"bag {bag}: topic {spec.topic} has type {found}, the contract "
-                               f"(docs/ros_interfaces.md) says {CONTRACT_TYPES[spec.topic]}")
+                               f"(docs/ros_interfaces.md) says {want}")
 
     store = _typestore()
     decoded: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     counts = dict(raw.listed)
-    for spec in SPECS:
+    for spec in specs:
         if spec.decode is None:
             continue                   # the reference previews: _reference_fields below
         logs_list, datas = raw.messages[spec.topic]
@@ -611,7 +699,7 @@ def load_run(bag_dir: str | Path, *, required: Iterable[str] = REQUIRED_TOPICS,
         values = np.full((n, len(spec.fields)), np.nan)
         ok = np.ones(n, dtype=bool)
         bad, first_error = 0, ""
-        typename = CONTRACT_TYPES[spec.topic]
+        typename = CONTRACT_TYPES[contract_topic(spec.topic)]
         for i, data in enumerate(datas):
             try:
                 msg = store.deserialize_cdr(data, typename)
@@ -632,10 +720,10 @@ def load_run(bag_dir: str | Path, *, required: Iterable[str] = REQUIRED_TOPICS,
     # the grid: distinct measurement stamps
     m_stamps, m_logs, m_values = decoded["measurement"]
     if m_stamps.size == 0:
-        raise BagDataError(f"bag {bag}: no decodable {MEASUREMENT_TOPIC} message")
+        raise BagDataError(f"bag {bag}: no decodable {meas_topic} message")
     idx = _dedupe(m_stamps, m_logs, "last")
     if (dups := m_stamps.size - idx.size):
-        warnings.append(f"{MEASUREMENT_TOPIC}: {dups} message(s) repeat a stamp (lockstep re-publication "
+        warnings.append(f"{meas_topic}: {dups} message(s) repeat a stamp (lockstep re-publication "
                         "or re-activation); the last one of each stamp is kept")
     samples = m_stamps[idx]
     N = samples.size
@@ -644,11 +732,11 @@ def load_run(bag_dir: str | Path, *, required: Iterable[str] = REQUIRED_TOPICS,
     period = np.full(N, np.nan)
     period[1:] = np.diff(samples) / 1e9
     fields["period_s"] = period
-    for j, name in enumerate(SPECS[0].fields):
+    for j, name in enumerate(specs[0].fields):
         fields[name] = m_values[idx, j].copy()
     fields["measurement_log_ns"] = m_logs[idx].copy()
 
-    for spec in SPECS[1:]:
+    for spec in specs[1:]:
         if spec.decode is None:
             fields.update(_reference_fields(spec, raw.messages[spec.topic], samples, warnings, counts))
             continue
@@ -711,4 +799,4 @@ def load_run(bag_dir: str | Path, *, required: Iterable[str] = REQUIRED_TOPICS,
                         "clocks disagree (different hosts?)")
 
     return RunData(bag, samples, fields, mode, stamp_clock, log_clock, raw.source, raw.complete,
-                   counts, warnings)
+                   TopicCounts(counts, ns), warnings, ns)

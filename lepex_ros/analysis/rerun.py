@@ -23,12 +23,16 @@ nodes were fed, rebuilt from the bag the way ``lepex_ros.ros.conversions`` parse
   latches its fault flag. The first one re-initialises it (as at node start), so a bag whose
   recorder missed the first samples, or a run whose parameters were changed while it ran (the nodes
   rebuild their cores then), is not reproduced from the start;
-* controller: :meth:`ForceLoop.compute` on each fed sample that has a measurement, an estimate and a
-  reference (the node answers only complete samples), with the **recorded** estimate (``parse_estimate``:
-  position and velocity finite, a non-finite ``effort[1]`` read as 0) and the reference the
-  controller sampled from the recorded previews (``RunData.ref_*``: the controller's rule, its own
-  float expression, so bit-identical for the same preview; a sample no preview covers was held at
-  0 V by the controller and is not fed).
+* controller: the node's own component (:class:`~lepex_ros.core.components.controller.ControllerComponent`)
+  gets the fed samples' recorded measurements and estimates and every recorded ``/lepex/reference``
+  preview, in the recorder's log order, each checked as the node parses it (``check_measurement`` /
+  ``check_estimate`` with the node's default ``input_check.*`` bounds or ``safety``'s; an estimate
+  whose force and spool are both non-finite is the observer's fault flag; a preview against the
+  preview contract): the component matches measurement and estimate by stamp, samples the
+  reference from its stored previews (so bit-identical to the recorded run's), counts rejects by
+  reason and answers a reject streak with the safe 0 V, latches a divergence, and waits or holds at
+  a preview's end (``runout_mode``, the node's ``preview_runout``: ``lepex analyze`` reads it from
+  the recorded parameters). What it publishes is the re-run's command.
   It is an open-loop re-run: the recorded plant never saw the new commands, so from the first
   differing command on, the controller is fed measurements it would not have seen in closed loop.
 
@@ -48,18 +52,21 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from ..core.checks import (INPUT_CHECK_SPECS, BadMessage, RejectStats, check_estimate, check_measurement, checked,
-                           input_bounds, spec_defaults)
+from ..core.checks import (OBSERVER_FAULT, BadMessage, check_estimate, check_measurement, checked, input_bounds,
+                           spec_defaults)
 from ..core.components.observer import FAULT_FLAG as OBSERVER_FAULT_FLAG, SAFETY_SPECS as OBSERVER_SAFETY_SPECS
 from ..core.components.observer import ObserverComponent
-from ..core.loop import Estimate, ForceLoop, Measurement
+from ..core.components.controller import SAFETY_SPECS as CONTROLLER_SAFETY_SPECS, ControllerComponent
+from ..core.loop import Estimate, Measurement
 from ..core.metrics import observer_metrics
 from ..core.params import Config
 from ..core.scenarios import Scenario, get_scenario
-from .bagdata import RunData
+from ..interfaces import REFERENCE_TOPIC, PreviewError, check_preview, qualify
+from .bagdata import RunData, _decode_preview
 
 __all__ = ["COMPONENTS", "FEEDS", "OBSERVER_FIELDS", "RerunResult", "diff_stats", "rerun", "rerun_controller",
            "rerun_observer"]
@@ -258,49 +265,92 @@ def rerun_observer(run: RunData, cfg: Config, scenario: str | Scenario = "paper"
 
 # --------------------------------------------------------------------------- controller
 
+def _previews(run: RunData) -> tuple[list[int], list[bytes]]:
+    """The recorded reference previews of the run's namespace: (log ns, CDR bytes), in bag order."""
+    from .bagdata import _read_bag
+
+    topic = qualify(REFERENCE_TOPIC, run.namespace)
+    raw = _read_bag(Path(run.bag_dir), lambda t: t == topic)
+    return raw.messages.get(topic, ([], []))
+
+
 def rerun_controller(run: RunData, cfg: Config, scenario: str | Scenario = "paper", kind: str = "adaptive", *,
                      feed: str = "answered", eval_start_s: float | None = None,
-                     progress: Progress | None = None, safety: dict | None = None) -> RerunResult:
-    """Run the controller core on the recorded measurement + estimate + reference (open loop), each
-    sample's measurement and estimate checked with the controller node's value checks (``input_check.*``
-    defaults, or ``safety``'s): a rejected sample is counted by reason and not answered, as in the node
-    (its reject-streak 0 V and the preview rules are the component's, not re-run here)."""
+                     progress: Progress | None = None, safety: dict | None = None,
+                     runout_mode: str = "wait") -> RerunResult:
+    """Run the controller node's component on the recorded measurements, estimates and reference
+    previews, in the order the recorder logged them (open loop; module docstring). Each measurement
+    and estimate is checked with the node's value checks (``input_check.*`` defaults, or ``safety``'s),
+    each preview with the preview contract; the component then does what the node does: matches
+    the two inputs by stamp, samples the reference from its previews, rejects (a reject streak
+    answers 0 V), latches a divergence, waits or holds at a preview's end (``runout_mode``)."""
     fed_mask = _feed_mask(run, feed, run.has_command)
     sc = _scenario(scenario)
     T = cfg.loop.sample_period_s
     N = len(run)
-    loop = ForceLoop(kind, sc.model_params(cfg.plant), cfg)
+    safety = {**spec_defaults(CONTROLLER_SAFETY_SPECS), **(safety or {})}
+    comp = ControllerComponent()
+    comp.configure(cfg, sc, kind, safety, runout_mode)
+    bounds = input_bounds(cfg.plant, safety)
     f = run.fields
-    est_ok = (run.has_estimate & np.isfinite(f["force_hat_N"]) & np.isfinite(f["spool_hat_A"])
-              & np.isfinite(f["residual_force_N_s"]) & np.isfinite(f["residual_spool_A_s"]))
-    ref_ok = run.has_reference & np.isfinite(f["ref_N"]) & np.isfinite(f["ref_rate_N_s"]) & np.isfinite(f["ref_accel_N_s2"])
     est_cols = [f[n].tolist() for n in ("force_hat_N", "spool_hat_A", "residual_force_N_s", "residual_spool_A_s",
                                         "innovation_N", "residual_force_accel_N_s2")]
-    ref_cols = [f[n].tolist() for n in ("ref_N", "ref_rate_N_s", "ref_accel_N_s2")]
-    usable = (est_ok & ref_ok & fed_mask).tolist()
+    flagged = (run.has_estimate & ~np.isfinite(f["force_hat_N"]) & ~np.isfinite(f["spool_hat_A"])).tolist()
+    # the events in log order: (log ns, topic order, index); a tie keeps measurement, estimate, preview
+    events = []
+    fed = fed_mask.tolist()
+    m_logs = f["measurement_log_ns"].tolist()
+    e_logs, has_e = f["estimate_log_ns"].tolist(), run.has_estimate.tolist()
+    for k in range(N):
+        if fed[k]:
+            events.append((m_logs[k], 0, k))
+            if has_e[k]:
+                events.append((e_logs[k], 1, k))
+    p_logs, p_datas = _previews(run)
+    events += [(log, 2, j) for j, log in enumerate(p_logs)]
+    events.sort()
+    period_ns = round(T * 1e9)
+    index = {ns: k for k, ns in enumerate(run.samples.tolist())}
+    rows = list(_measurement_rows(run, T))
     u = np.full(N, np.nan)
     computed = np.zeros(N, dtype=bool)
-    # the controller node's value checks of measurement and estimate, its default bounds (or ``safety``'s)
-    bounds = input_bounds(cfg.plant, {**spec_defaults(INPUT_CHECK_SPECS), **(safety or {})})
-    rejects = RejectStats(0)
+    n_unrecorded = 0
     m, e = Measurement(), Estimate()
-    for k, (valid, sample, time_s, values) in enumerate(_measurement_rows(run, T)):
-        if usable[k]:
-            e.sample, e.time_s = sample, time_s
-            (e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
-             accel) = (c[k] for c in est_cols)
-            e.residual_force_accel_N_s2 = accel if math.isfinite(accel) else 0.0
-            bad = checked(check_measurement, _fill(m, sample, time_s, values), bounds)
-            bad = bad if isinstance(bad, BadMessage) else checked(check_estimate, e, bounds)
-            if isinstance(bad, BadMessage):
-                rejects.reject(bad)            # the node: rejected, counted by reason, not answered
-                continue
-            u[k] = loop.compute(m, e, tuple(c[k] for c in ref_cols))
-            computed[k] = True
-        if progress is not None and (k + 1) % 1000 == 0:
-            progress(1000)
-    if progress is not None and N % 1000:
-        progress(N % 1000)
+    done = 0
+    for _, topic, k in events:
+        if topic == 0:
+            valid, sample, time_s, values = rows[k]
+            out = comp.on_measurement(int(run.samples[k]), checked(check_measurement, _fill(m, sample, time_s, values),
+                                                                  bounds))
+        elif topic == 1:
+            if flagged[k]:
+                item = BadMessage("estimate: the observer's fault flag", OBSERVER_FAULT)
+            else:
+                (e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
+                 accel) = (c[k] for c in est_cols)
+                e.residual_force_accel_N_s2 = accel if math.isfinite(accel) else 0.0
+                item = checked(check_estimate, e, bounds)
+            out = comp.on_estimate(int(run.samples[k]), item)
+        else:
+            try:                           # as the node's parse_preview: decode, then the preview contract
+                item = _decode_preview(p_datas[k], comp.preview_buffer())
+                check_preview(item, period_ns, bounds.force_N, bounds.force_rate_N_s)
+            except PreviewError as exc:
+                item = BadMessage(str(exc), exc.reason)
+            out = comp.on_preview(item)
+        for c in out:
+            j = index.get(c.stamp_ns)
+            if j is None:
+                n_unrecorded += 1
+            elif not c.resend and not computed[j]:
+                u[j], computed[j] = c.volts, True
+        if progress is not None and topic == 0:
+            done += 1
+            if done % 1000 == 0:
+                progress(1000)
+    if progress is not None and done % 1000:
+        progress(done % 1000)
+    rejects = comp.rejects
     t = run.t_s
     rec = f["u_cmd_V"]
     stats = {"u_cmd_V": diff_stats(t, np.where(run.has_command, u, np.nan), rec)}
@@ -331,9 +381,14 @@ def rerun_controller(run: RunData, cfg: Config, scenario: str | Scenario = "pape
         "n_samples": N,
         "n_rerun": int(computed.sum()),
         "n_not_fed": int(N - fed_mask.sum()),
-        "n_fed_without_inputs": int((fed_mask & ~(est_ok & ref_ok)).sum()),
         "n_rejected_inputs": int(rejects.total),
         "rejected_by_reason": {r: int(n) for r, n in rejects.by_reason.items() if n},
+        "rejected_by_topic": {t: int(n) for t, n in comp.rejected.items() if n},
+        "n_safe_commands": int(comp.safe_commands),
+        "n_preview_runouts": int(comp.preview_runouts),
+        "n_previews": len(p_logs),
+        "controller_fault": comp.fault or None,
+        "n_commands_for_unrecorded_samples": n_unrecorded,
         "n_compared": st["n"],
         "max_abs_diff_u_V": st["max_abs"],
         "rms_diff_u_V": st["rms"],
@@ -372,10 +427,11 @@ def _notes(run: RunData, T: float, topic: str, answered: np.ndarray) -> list[str
 
 def rerun(run: RunData, component: str, cfg: Config, scenario: str | Scenario = "paper", *,
           kind: str = "adaptive", feed: str = "answered", eval_start_s: float | None = None,
-          progress: Progress | None = None) -> RerunResult:
+          progress: Progress | None = None, runout_mode: str = "wait") -> RerunResult:
     """:func:`rerun_observer` or :func:`rerun_controller` by name (``"observer"`` / ``"controller"``)."""
     if component == "observer":
         return rerun_observer(run, cfg, scenario, feed=feed, eval_start_s=eval_start_s, progress=progress)
     if component == "controller":
-        return rerun_controller(run, cfg, scenario, kind, feed=feed, eval_start_s=eval_start_s, progress=progress)
+        return rerun_controller(run, cfg, scenario, kind, feed=feed, eval_start_s=eval_start_s, progress=progress,
+                                runout_mode=runout_mode)
     raise ValueError(f"unknown component {component!r}; allowed: {', '.join(COMPONENTS)}")

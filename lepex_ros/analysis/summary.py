@@ -73,7 +73,12 @@ class RecordedParams:
         self.path, self.doc = path, doc
 
     def node(self, name: str) -> dict:
+        """The node's ``ros__parameters``; a namespaced stack keys them by the full name (``/left/name``:
+        rcl applies only those), so a key ending in ``/name`` is taken when it is the only one."""
         body = self.doc.get(name)
+        if body is None:
+            full = [k for k in self.doc if isinstance(k, str) and k.rsplit("/", 1)[-1] == name and k != name]
+            body = self.doc.get(full[0]) if len(full) == 1 else None
         params = body.get("ros__parameters") if isinstance(body, dict) else None
         return params if isinstance(params, dict) else {}
 

@@ -1,7 +1,8 @@
 """``lepex analyze`` and ``lepex export``: offline analysis of recorded runs (ROS-free, no rclpy).
 
 ``lepex analyze BAG [BAG ...] [--json PATH] [--plots DIR] [--table PATH.md] [--csv PATH.csv]
-[--eval-start S] [--config FILE] [--set KEY=VALUE ...] [--mode lockstep|realtime] [--no-progress]``
+[--eval-start S] [--config FILE] [--set KEY=VALUE ...] [--mode lockstep|realtime] [--namespace NAME]
+[--no-progress]``
 
     From the bag alone: the metrics JSON of ``lepex sim`` / ``lepex run`` (:func:`analysis_metrics`:
     :func:`~lepex_ros.analysis.run_metrics.run_metrics` plus ``saturation_time_s``,
@@ -14,7 +15,9 @@
     (``--table``) and CSV (``--csv``). A cut bag is analysed up to the cut, its warnings printed on
     stderr and kept in the JSON (``warnings``, ``bag_complete: false``). A bag that cannot be read or
     lacks required topics is reported (the error names the missing topics), the other bags are still
-    analysed, and the exit status is 2.
+    analysed, and the exit status is 2. ``--namespace NAME`` reads the stack ``lepex run --namespace
+    NAME`` recorded from a bag holding several (a bag of several stacks without it is refused, the
+    error lists their namespaces; a bag of one stack needs none).
 
 ``lepex analyze BAG --rerun observer|controller [--config FILE] [--set KEY=VALUE ...] [--scenario NAME]
 [--controller KIND] [--feed answered|all] [--json PATH] [--plots DIR]``
@@ -167,7 +170,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         for bag, label in zip(bags, labels):
             bar.set_postfix_str(f"{label}: loading")
             try:
-                run = load_run(bag.resolve(), mode=args.mode)
+                run = load_run(bag.resolve(), mode=args.mode, namespace=args.namespace)
             except BagDataError as exc:
                 _error(str(exc))
                 entries.append({"label": label, "bag": str(bag.resolve()), "error": str(exc)})
@@ -241,7 +244,7 @@ def cmd_rerun(args: argparse.Namespace) -> int:
     recorded = read_recorded_params(bag, warnings)
     cfg, source = _config(args, need=True, recorded=recorded)
     try:
-        run = load_run(bag, mode=args.mode)
+        run = load_run(bag, mode=args.mode, namespace=args.namespace)
     except BagDataError as exc:
         _error(str(exc))
         return 2
@@ -267,12 +270,13 @@ def cmd_rerun(args: argparse.Namespace) -> int:
             if kind is None:
                 kind, kind_source = "adaptive", "default (no recorded controller_kind)"
                 warnings.append("no recorded controller_kind: re-running 'adaptive'; pass --controller to choose")
+    runout = (recorded.value("preview_runout", ("force_controller",))[0] if recorded is not None else None) or "wait"
     for w in warnings:
         _warn(bag.name, w)
 
     with _progress(len(run), f"re-run {args.rerun}", args.no_progress or len(run) < 20000, unit="sample") as bar:
         res = rerun(run, args.rerun, cfg, str(scenario), kind=kind or "adaptive", feed=args.feed,
-                    eval_start_s=args.eval_start, progress=bar.update)
+                    eval_start_s=args.eval_start, progress=bar.update, runout_mode=runout)
     s = res.summary
     s.update({"bag": str(bag), "config": source, "overrides": list(args.set), "scenario_source": scenario_source,
               "bag_complete": bool(run.complete), "mode": run.mode, "warnings": warnings})
@@ -337,7 +341,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     bag = Path(args.bag).resolve()
     out = Path(args.csv)
     try:
-        run = load_run(bag, mode=args.mode)
+        run = load_run(bag, mode=args.mode, namespace=args.namespace)
     except BagDataError as exc:
         print(f"lepex export: error: {exc}", file=sys.stderr)
         return 2
@@ -373,6 +377,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="evaluation window start [s] (default: the config's loop.eval_start_s, 1.0)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                    help="override the run mode detected from the stamps")
+    p.add_argument("--namespace", default=None, metavar="NAME",
+                   help="the stack to read in a bag holding several (lepex run --namespace NAME; e.g. left); "
+                        "default: the bag's only one (a bag of several without it is refused, naming them)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

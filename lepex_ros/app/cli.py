@@ -129,7 +129,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     spec = stack_spec(cfg, scenario=scenario.name, controller=args.controller, mode=args.mode, duration_s=duration,
                       record_dir=record, reference=reference, backend=args.backend, composed=args.composed,
                       daq=daq_params, in_process=args.in_process, scheduling=parse_sched(args.sched),
-                      rt_chain=args.rt_chain, foxglove_port=getattr(args, "foxglove", None))
+                      rt_chain=args.rt_chain, foxglove_port=getattr(args, "foxglove", None),
+                      namespace=getattr(args, "namespace", None))
     from .launch_spec import with_plant_overrides
 
     # issue 13: observer and controller get the model's plant.* values in their own sections
@@ -153,7 +154,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         if emulator is not None:
             exit_codes_emulator = emulator.stop()
-    run = load_run(record)
+    run = load_run(record, namespace=spec.namespace)
     m = metrics_for_config(run, cfg, duration)
     if emulator is not None:
         from ..daq.emulator import load_log, truth_metrics
@@ -300,6 +301,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--foxglove", nargs="?", const=8765, default=None, type=_port, metavar="PORT",
                      help="also serve the loop topics live to the Foxglove app (foxglove_bridge, WebSocket on "
                           "127.0.0.1:PORT, default 8765; per-sample topics at 100 Hz, nice 19; docs/foxglove.md)")
+    run.add_argument("--namespace", default=None, metavar="NAME",
+                     help="run the stack in namespace NAME (e.g. left: topics /left/lepex/..., clock /left/clock, "
+                          "statuses left/... on /diagnostics), so several ankles share one domain; default: none "
+                          "(/lepex/...); docs/ros_interfaces.md")
     run.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random)")
     run.add_argument("--network-discovery", action="store_true", help="allow discovery beyond localhost")
     run.add_argument("--timeout", type=float, default=None, help="give up after this many wall seconds")

@@ -1,7 +1,13 @@
 """The one list of nodes and their parameters, used by ``lepex run`` and ``launch/ankle.launch.py``.
 
 Parameters go to the nodes as a ROS parameter file: the schema (``core.params``) for every node
-under ``/**``, plus each node's own keys under its name.
+under ``/**``, plus each node's own keys under its name (its fully qualified name, ``/left/rbf_observer``,
+in a namespace: rcl matches a section to a node's fully qualified name, a bare ``rbf_observer`` is
+``/rbf_observer`` to it; measured with rclpy 7.1.6).
+
+Namespaces (docs/ros_interfaces.md, "Namespaces"): ``StackSpec.namespace`` (``/`` by default) is where
+every node of the stack runs; :meth:`StackSpec.ros_args` are the remap arguments each process gets for
+it (``lepex run``), :meth:`StackSpec.remappings` the same for ``launch_ros`` (with ``Node(namespace=...)``).
 """
 from __future__ import annotations
 
@@ -15,7 +21,8 @@ from ..core.params import Config, dump_config
 from ..core.watchdog import DEFAULT_HOLD_S
 from ..ros.scheduling import CHAIN_NICE, CHAIN_PRIORITY
 from ..core.references import Reference, format_reference_spec
-from ..interfaces import RECORDED_TOPICS
+from ..interfaces import (COMMAND_TOPIC, DEFAULT_NAMESPACE, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, RECORDED_TOPICS,
+                          REFERENCE_TOPIC, namespace_remaps, normalize_namespace, qualify, status_prefix)
 
 
 
@@ -35,9 +42,35 @@ class StackSpec:
     composed: tuple[NodeSpec, ...] = ()   # ROS nodes inside the lepex_stack / lepex_loop process, if any
     in_process: bool = False              # the loop manager (lepex_loop) steps the four nodes in one thread
     extra_sections: dict = field(default_factory=dict)   # name -> ros__parameters no node reads (a record, e.g. lepex_mismatch)
+    namespace: str = DEFAULT_NAMESPACE    # where every node of the stack runs (absolute; normalize_namespace)
 
     def node(self, name: str) -> NodeSpec:
         return next(n for n in self.nodes if n.name == name)
+
+    def topic(self, name: str) -> str:
+        """A contract topic's fully qualified name in this stack (``/left/lepex/measurement``)."""
+        return qualify(name, self.namespace)
+
+    def node_key(self, name: str) -> str:
+        """A node's section name in the parameter file: its name in the default namespace (as
+        before), else its fully qualified name (the only form rcl matches there)."""
+        return name if self.namespace == DEFAULT_NAMESPACE else f"{self.namespace}/{name}"
+
+    def status_name(self, name: str) -> str:
+        """The DiagnosticStatus name of a node of this stack (``left/hydraulic_driver``; the driver
+        adds ``: loop``)."""
+        return status_prefix(self.namespace) + name
+
+    def remappings(self) -> list[tuple[str, str]]:
+        """Remaps every process of the stack gets beyond its namespace (launch_ros ``remappings``):
+        ``/clock`` to the stack's own clock topic outside the default namespace."""
+        return [(a, b) for a, b in namespace_remaps(self.namespace) if a != "__ns"]
+
+    def ros_args(self) -> list[str]:
+        """The ``--ros-args`` remap arguments of every process (``-r __ns:=/left -r /clock:=/left/clock``;
+        none in the default namespace): ``__ns`` is global to a process, so the four nodes of
+        lepex_stack / lepex_loop move together."""
+        return [arg for a, b in namespace_remaps(self.namespace) for arg in ("-r", f"{a}:={b}")]
 
     @property
     def loop_process(self) -> str:
@@ -47,14 +80,14 @@ class StackSpec:
     def expected_graph(self) -> dict[str, tuple[int, int]]:
         """(publishers, subscribers) each loop topic has once every node but the driver is up."""
         recorder = 1 if any(n.executable == "bag_recorder" for n in self.nodes) else 0
+        t = self.topic
         if self.composed or self.in_process:   # only the recorder is up before the loop process starts
-            return {t: (0, recorder) for t in ("/lepex/measurement", "/lepex/estimate", "/lepex/reference",
-                                               "/lepex/valve_command")}
+            return {t(x): (0, recorder) for x in (MEASUREMENT_TOPIC, ESTIMATE_TOPIC, REFERENCE_TOPIC, COMMAND_TOPIC)}
         return {
-            "/lepex/measurement": (0, 3 + recorder),       # observer, reference, controller
-            "/lepex/estimate": (1, 1 + recorder),
-            "/lepex/reference": (1, 1 + recorder),
-            "/lepex/valve_command": (1, recorder),
+            t(MEASUREMENT_TOPIC): (0, 3 + recorder),       # observer, reference, controller
+            t(ESTIMATE_TOPIC): (1, 1 + recorder),
+            t(REFERENCE_TOPIC): (1, 1 + recorder),
+            t(COMMAND_TOPIC): (1, recorder),
         }
 
     def params_document(self) -> dict:
@@ -62,7 +95,7 @@ class StackSpec:
         doc = {"/**": {"ros__parameters": self.schema}}
         for n in (*self.nodes, *self.composed):
             if n.parameters:
-                doc[n.name] = {"ros__parameters": dict(n.parameters)}
+                doc[self.node_key(n.name)] = {"ros__parameters": dict(n.parameters)}
         for name, params in self.extra_sections.items():
             doc[name] = {"ros__parameters": dict(params)}
         return doc
@@ -78,7 +111,7 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
                reference: Reference | None = None, backend: str = "sim",
                command_timeout_s: float = DEFAULT_HOLD_S, composed: bool = False, daq: dict | None = None,
                in_process: bool = False, scheduling: dict | None = None, rt_chain: bool = False,
-               foxglove_port: int | None = None) -> StackSpec:
+               foxglove_port: int | None = None, namespace: str | None = None) -> StackSpec:
     """Nodes and parameters of one run. Start order is the tuple order (the recorder first).
 
     ``composed``: the four loop nodes run in one process (executable ``lepex_stack``, same node
@@ -93,10 +126,13 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
     waits for the loop, so priorities buy nothing there, and a loop stepping as fast as it can
     outruns a nice-19 recorder (measured: it lost the end of a composed run 2 times in 3).
     ``foxglove_port``: also the live view, ``foxglove_bridge`` on that port (:func:`with_foxglove_bridge`).
+    ``namespace``: the stack's namespace (None or ``/``: the default; ``left`` -> ``/left``; ValueError
+    names a bad one): its loop topics, the recorder's, the bridge's and its clock move there.
     """
     if foxglove_port is not None:      # the same stack, plus the bridge process (issue 14, live view)
         same = {k: v for k, v in locals().items() if k not in ("cfg", "foxglove_port")}
         return with_foxglove_bridge(stack_spec(cfg, **same), foxglove_port, scheduling)
+    namespace = normalize_namespace(namespace)
     nodes = []
     if record_dir is not None:
         nodes.append(NodeSpec("bag_recorder", "bag_recorder", {
@@ -129,8 +165,8 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
         loop = [n for n in nodes if n.executable != "bag_recorder"]
         merged = NodeSpec("lepex_loop", "lepex_loop", {}) if in_process else NodeSpec("lepex_stack", "lepex_stack", {})
         nodes = [n for n in nodes if n.executable == "bag_recorder"] + [merged]
-        return StackSpec(tuple(nodes), dump_config(cfg), tuple(loop), in_process=in_process)
-    return StackSpec(tuple(nodes), dump_config(cfg))
+        return StackSpec(tuple(nodes), dump_config(cfg), tuple(loop), in_process=in_process, namespace=namespace)
+    return StackSpec(tuple(nodes), dump_config(cfg), namespace=namespace)
 
 
 

@@ -63,10 +63,12 @@ from pathlib import Path
 import yaml
 
 from ..analysis.bagdata import has_footer
+from ..interfaces import CLOCK_TOPIC  # noqa: F401 (re-exported) absolute: rclpy's TimeSource reads /clock
 
 __all__ = ["BagSource", "ReplayError", "register", "cmd_replay"]
 
-CLOCK_TOPIC = "/clock"
+# the bag's topics are replayed under their recorded, fully qualified names (a namespaced stack's
+# /left/lepex/... stay there), as ros2 bag play does
 QOS_DEPTH = 100
 SLEEP_SLICE_S = 0.05          # the longest sleep between two checks of the stop flag
 LATE_S = 1e-3                 # a message published this much after its deadline counts as late

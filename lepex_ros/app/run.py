@@ -4,6 +4,11 @@ Processes start in the spec's order (recorder first, driver last) with one param
 is over when the driver's diagnostics say ``finished: true``. Then every process gets SIGINT in
 reverse order (driver first: valve safe; recorder last: bag closed), waited for, SIGKILLed if it
 hangs, and the metrics are computed from the recorded bag alone.
+
+A stack in a namespace (``StackSpec.namespace``, ``lepex run --namespace left``): every process gets
+``--ros-args -r __ns:=/left -r /clock:=/left/clock`` (:meth:`StackSpec.ros_args`), and the monitor
+watches that stack's topics and the statuses named ``left/...`` on the one /diagnostics, so two
+``lepex run`` in one domain watch each their own stack.
 """
 from __future__ import annotations
 
@@ -17,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .launch_spec import StackSpec
-from ..interfaces import MEASUREMENT_TOPIC
+from ..interfaces import DIAGNOSTICS_TOPIC, MEASUREMENT_TOPIC, qualify, status_prefix
 
 STOP_TIMEOUT_S = 10.0
 
@@ -76,7 +81,8 @@ class StackProcesses:
             if node.name in self.procs or (names is not None and node.name not in names):
                 continue
             log = open(self.log_dir / f"{node.name}.log", "wb")
-            cmd = [str(executable_path(node.executable)), "--ros-args", "--params-file", str(params_file)]
+            cmd = [str(executable_path(node.executable)), "--ros-args", *self.spec.ros_args(),
+                   "--params-file", str(params_file)]
             self.procs[node.name] = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
                                                      stdin=subprocess.DEVNULL)
             log.close()
@@ -97,7 +103,7 @@ class StackProcesses:
 class Monitor:
     """A small rclpy participant of ``lepex run`` in the stack's domain: graph and diagnostics."""
 
-    def __init__(self, env: dict, driver: str = "hydraulic_driver"):
+    def __init__(self, env: dict, driver: str = "hydraulic_driver", namespace: str = "/"):
         self._old = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
         os.environ.update({k: env[k] for k in self._old if k in env})
         import rclpy
@@ -111,10 +117,13 @@ class Monitor:
         self.ctx = Context()
         rclpy.init(context=self.ctx)
         self.node = rclpy.create_node("lepex_run_monitor", context=self.ctx)
-        self.driver = driver
+        self.namespace = namespace
+        prefix = status_prefix(namespace)       # statuses of this stack only (others may share /diagnostics)
+        self.driver = prefix + driver
+        self.recorder = prefix + "bag_recorder"
         self.driver_status: dict = {}
         self.recorder_status: dict = {}
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, DIAGNOSTICS_QOS)
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diag, DIAGNOSTICS_QOS)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
 
@@ -123,7 +132,7 @@ class Monitor:
             if st.name.startswith(f"{self.driver}:"):
                 self.driver_status = {kv.key: kv.value for kv in st.values}
                 self.driver_status["_message"] = st.message
-            elif st.name.startswith("bag_recorder"):
+            elif st.name == self.recorder:
                 self.recorder_status = {kv.key: kv.value for kv in st.values}
 
     def close(self) -> None:
@@ -177,7 +186,7 @@ class Monitor:
         has not grown for ``stall_s`` (1 Hz diagnostics); True if it got them all. The recorder lags
         the loop by design (nice 19 in realtime; a lockstep loop outruns it): stopping it at once
         lost the last samples of a run (measured: 11 of 1001 in a composed lockstep run)."""
-        key = f"count_{MEASUREMENT_TOPIC}"
+        key = f"count_{qualify(MEASUREMENT_TOPIC, self.namespace)}"
         last, since = -1, time.monotonic()
         while time.monotonic() - since < stall_s:
             self.executor.spin_once(timeout_sec=0.1)
@@ -218,7 +227,7 @@ def run_stack(spec: StackSpec, params_file: Path, env: dict, log_dir: Path, time
     others = [n.name for n in spec.nodes if n.name != spec.loop_process]
     wall0 = time.monotonic()
     try:
-        with Monitor(env) as monitor:
+        with Monitor(env, namespace=spec.namespace) as monitor:
             # everything but the driver first, and all of it connected, so no sample goes unrecorded
             # (composed: the recorder; the driver then waits for its measurement readers itself)
             procs.start(params_file, others)

@@ -156,7 +156,7 @@ def last_recorded_driver_status(bag: Path) -> dict | None:
         for conn, _, data in reader.messages(connections=conns):
             msg = store.deserialize_cdr(data, conn.msgtype)
             for st in msg.status:
-                if st.name.startswith("hydraulic_driver:"):
+                if st.name.rsplit("/", 1)[-1].startswith("hydraulic_driver:"):   # "left/hydraulic_driver: loop" too
                     last = {kv.key: kv.value for kv in st.values}
                     last["_message"] = st.message
     return last

@@ -6,6 +6,10 @@ Parameters:
 * ``output_dir`` (string, required): the bag directory to create; an existing non-empty directory
   is refused.
 * ``topics`` (string array): the topics to record (default: the loop topics and /diagnostics).
+  Names resolve as the node's (relative ones in its namespace, remaps applied) and the bag holds the
+  fully qualified names: the recorder of a stack in ``/left`` (``lepex run --namespace left``)
+  records ``/left/lepex/...`` and the one global ``/diagnostics`` (every stack's statuses, each
+  named after its stack: ``left/...``; docs/ros_interfaces.md "Namespaces").
 * ``topic_types`` (string array, optional): ``"topic:pkg/msg/Type"`` entries, so a topic can be
   subscribed before its publisher exists; other topics get their type from the ROS graph, retried
   until they appear. Quote the entries on the command line (rcl's YAML parser rejects a plain

@@ -21,7 +21,11 @@ Parameters:
   count), so a 1 kHz topic gives 100 messages per second of stamps whatever the wall-clock timing.
   /diagnostics and the reference previews are always forwarded. Changeable at run time.
 * ``topics`` (default: the recorded topics, ``lepex_ros.interfaces.RECORDED_TOPICS``): any of
-  :data:`BRIDGE_TOPIC_TYPES` (those and /clock). Read at start-up.
+  :data:`BRIDGE_TOPIC_TYPES` (those and /clock). Read at start-up. Names resolve as the node's
+  (relative ones in its namespace, remaps applied): in a namespaced stack (``lepex run --namespace
+  left``) the bridge serves ``/left/lepex/...`` and ``/left/clock``, and the Foxglove channels carry
+  those fully qualified names. A contract topic of another namespace (``/right/lepex/measurement``)
+  may be named too: one bridge can serve both ankles.
 * ``log_time`` (``stamp`` | ``receive``, default ``stamp``): the Foxglove log time of a message is
   its header stamp (/clock: its time; a zero stamp: the receive time), or always the wall-clock
   receive time. Lockstep stamps are sim time (k T from 0) while /diagnostics carries wall-clock
@@ -58,8 +62,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..core.params import ParameterError, Spec
-from ..interfaces import (CLOCK_TOPIC, COMMAND_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC,
-                          RECORDED_TOPICS, SIM_TRUTH_TOPIC)
+from ..interfaces import (CLOCK_TOPIC, COMMAND_TOPIC, ESTIMATE_TOPIC, LOOP_TOPIC_TYPES, MEASUREMENT_TOPIC,
+                          RECORDED_TOPICS, SIM_TRUTH_TOPIC, contract_topic, qualify)
 from ..bag.writer import message_definition
 from ..ros.node_utils import (OK, DiagnosticsPublisher, declare_checked_parameter, declare_node_parameters,
                               message_class, node_spec, reader_qos, run_node)
@@ -124,14 +128,33 @@ class Decimator:
         return True
 
 
-def parse_topics(topics) -> list[str]:
-    """The ``topics`` parameter: known topics, no duplicates, at least one (ValueError names the bad one)."""
-    out = list(dict.fromkeys(t.strip() for t in topics if t.strip()))
-    if not out:
+def served_contract(name: str, resolve=qualify) -> str | None:
+    """The :data:`BRIDGE_TOPIC_TYPES` key of a resolved topic name: the node's own names (its clock is
+    ``/left/clock`` under the stack's remap), or a loop topic of any namespace; None otherwise."""
+    own = {resolve(c): c for c in BRIDGE_TOPIC_TYPES}
+    return own.get(name) or (contract_topic(name) if contract_topic(name) in LOOP_TOPIC_TYPES else None)
+
+
+def parse_topics(topics, resolve=qualify) -> list[str]:
+    """The ``topics`` parameter, each resolved (``resolve``: the node's ``resolve_topic_name``; default:
+    the default namespace): contract topics, no duplicates, at least one (ValueError names the bad one
+    and the allowed names as resolved)."""
+    given = [t.strip() for t in topics if t.strip()]
+    if not given:
         raise ValueError("topics is empty: nothing to serve")
-    unknown = [t for t in out if t not in BRIDGE_TOPIC_TYPES]
+    out, unknown = [], []
+    for t in given:
+        try:
+            name = resolve(t)
+        except Exception:   # noqa: BLE001 - rclpy's RCLError / ValueError for an invalid name
+            name = None
+        if name is None or served_contract(name, resolve) is None:
+            unknown.append(t)
+        elif name not in out:
+            out.append(name)
     if unknown:
-        raise ValueError(f"topics {unknown}: not served by foxglove_bridge (allowed: {', '.join(BRIDGE_TOPIC_TYPES)})")
+        raise ValueError(f"topics {unknown}: not served by foxglove_bridge (allowed: "
+                         f"{', '.join(resolve(t) for t in BRIDGE_TOPIC_TYPES)})")
     return out
 
 
@@ -195,22 +218,24 @@ class FoxgloveBridge(Node):
         except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
             raise ParameterError(source, "topics", "<parameter override>", "a list of topic names", str(exc)) from None
         try:
-            self.topics = parse_topics(topics)
+            self.topics = parse_topics(topics, self.resolve_topic_name)
         except ValueError as exc:
-            raise ParameterError(source, "topics", list(topics), ", ".join(BRIDGE_TOPIC_TYPES), str(exc)) from None
+            raise ParameterError(source, "topics", list(topics), ", ".join(map(self.resolve_topic_name,
+                                                                               BRIDGE_TOPIC_TYPES)), str(exc)) from None
 
         self._ctx = foxglove.Context()
         self._listener = _Listener()
         self._served: dict[str, _Served] = {}
         every_message = self.display_rate_hz == 0
-        for topic in self.topics:
-            type_name = BRIDGE_TOPIC_TYPES[topic]
+        for topic in self.topics:          # fully qualified (the channel's name too)
+            contract = served_contract(topic, self.resolve_topic_name)
+            type_name = BRIDGE_TOPIC_TYPES[contract]
             schema = foxglove.Schema(name=type_name, encoding="ros2msg", data=message_definition(type_name).encode())
             channel = foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self._ctx)
-            per_sample = topic in PER_SAMPLE_TOPICS
+            per_sample = contract in PER_SAMPLE_TOPICS
             entry = _Served(topic, type_name, channel, Decimator(self.display_rate_hz) if per_sample else None)
             self._served[topic] = entry
-            qos = (EVERY_READER_QOS if every_message else DISPLAY_READER_QOS) if per_sample else reader_qos(topic)
+            qos = (EVERY_READER_QOS if every_message else DISPLAY_READER_QOS) if per_sample else reader_qos(contract)
             self.create_subscription(message_class(type_name), topic, self._callback(entry), qos, raw=True)
         try:
             self._server = foxglove.start_server(name="lepex foxglove_bridge", host=self.host, port=self.port,

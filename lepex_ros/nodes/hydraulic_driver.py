@@ -164,6 +164,7 @@ from lepex_ros.ros.params import declare_schema
 from lepex_ros.rt.timing import AbsoluteSleeper, realtime_setup
 
 from ..interfaces import CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, REFERENCE_TOPIC
+from ..interfaces import status_prefix
 from ..interfaces import COMMAND_NAMES, MEASUREMENT_NAMES, TRUTH_NAMES
 from ..interfaces import PreviewError, preview_span_ns
 from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC
@@ -504,12 +505,13 @@ class HydraulicDriver(LifecycleNode):
                     pass              # a malformed message says nothing about who is missing
             last = entry[0]
             node = INPUT_PUBLISHERS[topic]
+            name = self.resolve_topic_name(topic)     # as the graph names it (/lepex/..., /left/lepex/...)
             if last is None:
-                behind.append(f"{topic} ({node}): none received")
+                behind.append(f"{name} ({node}): none received")
             elif newest - last > max(self.core.timeout_ns, 2 * self.core.period_ns * max(self.core.delay, 1)):
-                behind.append(f"{topic} ({node}): newest {1e-6 * (newest - last):.1f} ms behind the newest sample")
+                behind.append(f"{name} ({node}): newest {1e-6 * (newest - last):.1f} ms behind the newest sample")
         if not behind:
-            return f"{COMMAND_TOPIC} (force_controller): estimate and reference are current"
+            return f"{self.resolve_topic_name(COMMAND_TOPIC)} (force_controller): estimate and reference are current"
         return "; ".join(behind)
 
     def _unmatched_readers(self, readers: int) -> list[str]:
@@ -755,8 +757,9 @@ class HydraulicDriver(LifecycleNode):
             if stats_level:
                 level = 2 if stats_level == STATS_ERROR else 1
                 message = f"loop statistics: {stats_msg}"
-        status = DiagnosticStatus(level=_LEVELS[level], name=f"{self.get_name()}: loop", message=message,
-                                  hardware_id=f"{(core.settings.backend if core.settings else '') or 'none'}:"
+        ns = status_prefix(self.get_namespace())     # "left/" beside other stacks on the one /diagnostics
+        status = DiagnosticStatus(level=_LEVELS[level], name=f"{ns}{self.get_name()}: loop", message=message,
+                                  hardware_id=f"{ns}{(core.settings.backend if core.settings else '') or 'none'}:"
                                               f"{(core.settings.scenario if core.settings else '') or 'none'}",
                                   values=[KeyValue(key=k, value=v) for k, v in values.items()])
         arr = DiagnosticArray(status=[status])

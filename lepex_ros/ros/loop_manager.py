@@ -35,6 +35,12 @@ What this process adds:
   exception (``loop_fault``); ``~/reset_estop`` clears it. Stepping goes on, so each node's own
   diagnostics keep reporting.
 
+Namespaces (``lepex run --in-process --namespace left``, launch ``namespace:=left``): the process gets
+``--ros-args -r __ns:=/left -r /clock:=/left/clock``; rcl applies a global ``__ns`` remap to every
+node of the context, so all four nodes (and the driver's private command node, built in the
+driver's namespace) are ``/left/...``, publish ``/left/lepex/...`` and report ``left/...`` statuses.
+:func:`build_loop_nodes` also takes ``namespace=`` (given to every node) for a process built in code.
+
 Stamps: with the ``sim`` backend a sample's stamp is ``t_first + k T`` (wall-clock epoch ns; the
 plant's own clock, which advances exactly T per tick); a tick's lateness is in the driver's
 ``deadline_misses`` / ``overruns``, not in the stamps. This is what makes ``lepex run --in-process``

@@ -58,7 +58,7 @@ __all__ = [
 
 # ------------------------------------------------------------------ topics and QoS (the contract)
 from ..interfaces import (CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, ESTIMATE_TOPIC,  # noqa: F401 (re-exported)
-                          MEASUREMENT_TOPIC, REFERENCE_TOPIC, SIM_TRUTH_TOPIC)
+                          MEASUREMENT_TOPIC, REFERENCE_TOPIC, SIM_TRUTH_TOPIC, contract_topic, status_prefix)
 
 
 def _reliable(depth: int) -> QoSProfile:
@@ -112,8 +112,8 @@ def writer_qos(topic: str, rate_hz: float | None = None) -> QoSProfile:
 
     ``rate_hz``: for a loop topic published at another rate than 1 kHz (the 50 Hz reference
     preview), a history of :data:`WRITER_BRIDGE_S` at that rate (``ceil(rate_hz * 1 s)``)."""
-    try:
-        profile = TOPIC_WRITER_QOS[topic]
+    try:      # a contract name, relative or qualified in any namespace (interfaces.contract_topic)
+        profile = TOPIC_WRITER_QOS[contract_topic(topic) or topic]
     except KeyError:
         raise KeyError(f"{topic!r} is not a lepex topic (known: {', '.join(TOPIC_WRITER_QOS)})") from None
     if rate_hz is None or profile.depth != WRITER_HISTORY_DEPTH:
@@ -125,7 +125,7 @@ def writer_qos(topic: str, rate_hz: float | None = None) -> QoSProfile:
 def reader_qos(topic: str) -> QoSProfile:
     """The subscription profile of a contract topic (:data:`TOPIC_QOS`); KeyError names the topic."""
     try:
-        return TOPIC_QOS[topic]
+        return TOPIC_QOS[contract_topic(topic) or topic]
     except KeyError:
         raise KeyError(f"{topic!r} is not a lepex topic (known: {', '.join(TOPIC_QOS)})") from None
 
@@ -346,7 +346,8 @@ class DiagnosticsPublisher:
     without ``update``, the last :meth:`set` is published. ``level`` is one of :data:`OK`,
     :data:`WARN`, :data:`ERROR`, :data:`STALE` (or the message's byte constants), ``values`` a
     mapping whose keys and values are published as strings (``str()``), in order. The status is
-    named after the node (``name``) unless given.
+    named after the node (``name``) unless given; name and ``hardware_id`` start with the node's
+    namespace outside the default one (``left/rbf_observer``, :func:`~lepex_ros.interfaces.status_prefix`).
     """
 
     def __init__(self, node: Node, update: Callable[[], tuple[int | bytes, str, Mapping[str, Any]]] | None = None,
@@ -355,7 +356,8 @@ class DiagnosticsPublisher:
         self._update = update
         self._state: tuple[int | bytes, str, Mapping[str, Any]] = (STALE, "no status yet", {})
         self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
-        self._status = DiagnosticStatus(name=name or node.get_name(), hardware_id=hardware_id)
+        prefix = status_prefix(node.get_namespace())     # one /diagnostics for every stack: name the joint
+        self._status = DiagnosticStatus(name=prefix + (name or node.get_name()), hardware_id=prefix + hardware_id)
         self._msg = DiagnosticArray()
         self._timer = node.create_timer(period_s, self.publish)
 
