@@ -204,3 +204,30 @@ def test_the_wearer_scenario_is_refused_on_the_node_stack():
     s = check_settings({"scenario": "wearer", "mode": "lockstep"}, cfg)
     with pytest.raises(ValueError, match=r"'wearer'.*offline only: lepex sim\|sweep\|campaign"):
         open_hardware(cfg, s)
+
+
+def test_the_window_report_logs_a_trip_naming_the_missing_input_and_new_rejects_once(cfg):
+    """The 1 Hz report (what the node logs): a watchdog trip names the input the node found missing,
+    new rejects are logged once with their count, the recovery once; the missing input is kept while
+    the trip lasts."""
+    rig = Rig(cfg, command_timeout_s=0.005)
+    c = rig.core
+    rig.tick(answer=0.1)
+    for _ in range(20):                               # no command for 20 ms > command_timeout_s (5 ms)
+        rig.tick()
+    w = c.take_window()
+    assert w["trips"] == 1 and w["tripped"]
+    c.events.clear()
+    assert c.report_window(w, "/lepex/estimate (rbf_observer): none received") == \
+        "/lepex/estimate (rbf_observer): none received"
+    assert [lvl for lvl, _ in c.events] == ["warning"] and "missing: /lepex/estimate (rbf_observer)" in c.events[0][1]
+    assert c.report_window(c.take_window(), "") == "/lepex/estimate (rbf_observer): none received"   # kept
+    c.events.clear()
+    rig.tick(bad=BadMessage("valve command: not finite", NON_FINITE))
+    rig.tick(bad=BadMessage("valve command: not finite", NON_FINITE))
+    c.report_window(c.take_window(), "")
+    assert [t for _, t in c.events if "rejected" in t] == [
+        "valve commands rejected: 2 in the last period, 2 so far (last: valve command: not finite)"]
+    c.events.clear()
+    c.report_window(c.take_window(), "")
+    assert not [t for _, t in c.events if "rejected" in t]     # nothing new: nothing logged

@@ -30,12 +30,13 @@ __all__ = ["BagDataError", "MissingTopicsError", "RerunResult", "RunData", "anal
            "rerun", "rerun_controller", "rerun_observer", "run_metrics"]
 
 
-def load(bag, *, mode: str | None = None, required=REQUIRED_TOPICS) -> RunData:
+def load(bag, *, mode: str | None = None, required=REQUIRED_TOPICS, namespace: str | None = None) -> RunData:
     """Load a recorded run in one call: a rosbag2 directory (or bare .mcap file), complete or cut,
     into a :class:`RunData` -- named numpy arrays (``run.force_meas_N``, ``run["ref_N"]``,
     ``run.as_dict()``; :data:`~lepex_ros.analysis.bagdata.FIELD_DOC` says what each is, with its unit)
     time-aligned on the sample stamps (``run.samples``, int64 ns; ``run.t_s`` from the first one);
     ``run.to_dataframe()`` gives a pandas DataFrame when pandas is installed. ``run.warnings``
     names a cut or anything else odd. Same as :func:`load_run` (``mode``: override lockstep/realtime
-    detection; ``required``: topics that must have messages, else :class:`MissingTopicsError`)."""
-    return load_run(bag, mode=mode, required=required)
+    detection; ``required``: topics that must have messages, else :class:`MissingTopicsError`;
+    ``namespace``: the stack to read in a bag holding several, e.g. ``"left"``)."""
+    return load_run(bag, mode=mode, required=required, namespace=namespace)

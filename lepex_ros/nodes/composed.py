@@ -15,12 +15,13 @@ from rclpy.signals import SignalHandlerOptions
 from ..core.params import ParameterError
 from .force_controller import ForceControllerNode
 from .force_reference import ForceReferenceNode
-from .hydraulic_driver import GIL_SWITCH_INTERVAL_S, HydraulicDriver, spin_with_driver
+from ..ros.spin import spin_with_driver
+from .hydraulic_driver import GIL_SWITCH_INTERVAL_S, HydraulicDriver
 from .rbf_observer import RbfObserverNode
 
 
 def main(args=None) -> int:
-    """Run the composed loop until SIGINT/SIGTERM (hydraulic_driver.spin_with_driver)."""
+    """Run the composed loop until SIGINT/SIGTERM (ros.spin.spin_with_driver)."""
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     nodes = []

@@ -1,137 +1,17 @@
 """``hydraulic_driver``: the valve/sensor side of the loop as a ROS 2 lifecycle node.
 
-The node is thin: the plant, the sensors and the valve hold are :class:`lepex_ros.core.loop.SimDriver`
-(the ``sim`` backend); the node decides *which* voltage the driver gets each sample (fresh command,
-hold, or the safe 0 V), stamps and publishes the samples, and reports what it did.
-
-Interfaces (docs/ros_interfaces.md is the contract)
----------------------------------------------------
-Publishes ``/lepex/measurement`` and ``/lepex/sim_truth`` (sensor_msgs/JointState, one per sample,
-stamped with the sample's stamp), ``/clock`` (rosgraph_msgs/Clock, lockstep only, published before
-the measurement of the same sample) and ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, 1 Hz on
-the steady clock, in every lifecycle state). Subscribes ``/lepex/valve_command``. Services
-``~/estop`` and ``~/reset_estop`` (std_srvs/Trigger) plus the standard lifecycle services
-(``~/change_state``, ``~/get_state``, ...).
-
-Parameters: the ``plant``, ``loop`` and ``sensors`` groups of the schema (:func:`declare_schema`)
-and the node's own (read at configure; a change takes effect at the next configure):
-
-``backend``            'sim' | 'daq' (the rig's A/D and D/A through a device, config/rig_daq.yaml)
-``scenario``           'paper' | 'robust': which plant and sensors the sim backend runs
-``daq_config``         daq: channel map and calibration file ('' : config/rig_daq.yaml of the package)
-``device``             daq: 'comedi' | 'emulated' ('' : rig_daq.yaml's device.driver)
-``emulator_socket``    daq, emulated: the rig emulator's socket ('' : rig_daq.yaml's)
-``mode``               'lockstep' | 'realtime'
-``command_timeout_s``  0.005: command watchdog (realtime, wall clock)
-``valve_limit_V``      plant.valve_voltage_limit_V: command saturation (<= the plant's limit)
-``duration_s``         0 = forever; else sampling stops after round(duration_s / T) + 1 samples
-``autostart``          false; true: configure + activate at start (``lepex run``)
-``lockstep_resend_s``  1.0: lockstep only, re-publish the current sample (same stamp) when no
-                       command answered it for this long (a sample published before the controller
-                       subscribed is otherwise lost for ever); 0 disables. A repeated stamp
-                       *replaces* the earlier message of that stamp.
-``sampling_priority``  0: realtime only, SCHED_FIFO priority of the sampling thread (0: normal
-                       scheduling; refused priorities are logged and the thread runs normally)
-``sampling_cpu``       -1: realtime only, pin the sampling thread to this CPU (-1: no pinning)
-``lock_memory``        false: realtime only, mlockall(MCL_CURRENT | MCL_FUTURE) before sampling
-                       (all three report in diagnostics ``timing`` when refused; docs/rig.md)
-``force_limit_N``, ``relief_pressure_Pa``: 1200 N, 6e6 Pa: the limits of the latched safe stop
-``max_consecutive_rejects``  3: more rejected commands in a row: 0 V until a valid one
-``min_measurement_readers``  1: the first sample waits for this many matched measurement readers
-``diag_*``             the loop statistics' warn/error thresholds (core.loopstats.Thresholds)
-
-The policy (which voltage, saturation, watchdog, e-stop, limits, rejects, duration, statistics,
-status) is the ROS-free :class:`lepex_ros.core.components.driver.DriverComponent`, stepped by hand
-in ``test/test_driver_component.py``; the backend is a :class:`lepex_ros.core.hardware.Hardware`;
-the sampling thread's timing is :mod:`lepex_ros.rt.timing`. This module declares, wires, spins
-and publishes.
-
-Under the loop manager (``lepex_loop``, ``lepex run --in-process``)
-------------------------------------------------------------------
-:class:`lepex_ros.ros.loop_manager.LoopManager` attaches itself (:meth:`HydraulicDriver.attach_loop`,
-before configure; realtime only, configure refuses lockstep): there is no command subscription
-and no input monitor; at each tick, after the sample is published, the sampling thread calls the
-manager, which steps the observer, reference and controller nodes of the same process, and the
-voltage it returns is the command answering that sample (committed at the next tick as a command
-from the topic would be: saturated, e-stop, watchdog and reject streak alike; no answer = a late
-tick). The stamp of sample k is the plant's clock t_first + k T (sim) or the tick's deadline (daq);
-``command_latency_*`` is then the tick's deadline -> the answer computed. Diagnostics add
-``loop_manager``, ``loop_fault``, ``loop_step_exceptions``, ``loop_unanswered_samples``,
-``outbox_*``; ``in_process_loop`` is ``true``.
-
-The daq backend
----------------
-:class:`lepex_ros.daq.driver.DaqDriver` replaces the SimDriver: the node steps it the same way; a
-device that cannot be opened (Comedi library or device file missing, emulator not running)
-refuses configure with the device's error and nothing is ever written to it. Lockstep needs a
-scan-clocked device (the emulator with ``--clock scan``). A sensor fault (``daq.faults``: rail,
-out of range, rate, frozen, missed scan, device failure) puts the rig in the safe state at the
-scan that shows it (0 V, valve and pump enables low), latches until cleanup + configure
-(``~/reset_estop`` cannot clear it), is reported as ERROR on ``/diagnostics`` (``sensor_fault``)
-and logged; sampling goes on with the valve safe. ``/lepex/sim_truth`` is not published.
-
-Valve voltage, precisely
-------------------------
-The measurement of sample k reports the voltage the driver holds over [t_k, t_k+1), and the sim
-integrates that interval with exactly that voltage.
-
-* Unconfigured / inactive / finished: nothing is sampled or integrated, nothing is published, no
-  command is stored (commands received then are dropped, not queued: ``ignored_inactive_commands``).
-* Right after configure the SimDriver is at rest with the valve at its rest voltage
-  (``SimDriver.hold_V``, -0.844 V on the paper rig: the opening that holds the scenario's initial
-  force against the leakage), which ``lepex sim`` also starts from, so a lockstep run equals
-  ``lepex sim`` sample for sample. The first measurement after configure + activate therefore
-  reports ``hold_V``.
-* deactivate / cleanup / shutdown / error / SIGINT / SIGTERM / the end of ``duration_s`` set the
-  held voltage to 0 V; the first measurement after a re-activation reports 0.0 V (lockstep
-  re-publishes the current sample, same stamp k*T, with 0 V; realtime commits 0 V for the next
-  sample, the interval already integrated keeps the voltage its measurement reported).
-* The e-stop, the watchdog and persistent bad commands act at the next commit, i.e. from the next
-  sample on (realtime: within one period; the sim never changes the voltage of an interval whose
-  measurement is already published). A DAQ backend would write 0 V to the output at once.
-
-realtime mode
-    A dedicated thread samples every T on absolute CLOCK_MONOTONIC deadlines with
-    ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` called through ctypes (Python has no
-    binding; the call releases the GIL), falling back to ``time.sleep`` of the remaining time to
-    the same absolute deadlines where libc's call is unavailable (diagnostics ``timing`` says
-    which). A deadline passed by more than one period is skipped (counted as ``overruns``); the
-    plant always advances exactly T per tick. ``main()`` lowers CPython's GIL switch interval to
-    0.1 ms so that a busy executor thread delays a tick by at most that. The stamp is the wall
-    clock (``time.time_ns``) at the tick. Tick k: take the newest command, choose the voltage (that
-    command if it answers sample k-1, i.e. its stamp equals that sample's; otherwise the voltage
-    held is kept and the tick counted as late), commit it, sample, publish, then integrate
-    [t_k, t_k+1). The integration does not depend on the next command, so it runs while the
-    controller computes and the measurement leaves before it (0.16 ms paper, 0.24 ms robust)
-    instead of after it. The command subscription is not served by the executor: the sampling
-    thread takes from it at each tick (it lives on a hidden node of the same context,
-    ``_hydraulic_driver_commands``, that no executor spins), so a command only has to reach the
-    DDS reader before the deadline, without a wake-up of the executor thread on the critical path;
-    its arrival time is the DDS ``received_timestamp``. No fresh command for more than
-    ``command_timeout_s`` since the arrival of the last applied one (or since activation) trips
-    the watchdog: 0 V until a fresh command arrives (one warning per trip, at most one per second
-    if it flaps; one info on recovery).
-lockstep mode
-    Sample k is stamped k*T (sim time; /clock carries it too); the driver advances exactly one
-    sample (``SimDriver.advance``) per command whose stamp equals the current sample's, from the
-    command callback (all in the executor thread). Other stamps are ignored
-    (``unmatched_commands``). The first sample of an activation is published once the measurement
-    publisher has matched a reader and the command subscription a writer (checked every 10 ms;
-    a sample published before the controller matched would be lost and the loop would wait for
-    ever); ``lockstep_resend_s`` re-sends an unanswered sample as a further guard. The watchdog
-    does not apply: sim time stands still without commands, so no command can be stale.
-
-Commands are saturated at +-``valve_limit_V``; a malformed or non-finite command
-(:class:`~lepex_ros.ros.conversions.BadMessage`) is rejected and counted, the held voltage is kept
-(lockstep: the sim does not advance), and after more than ``max_consecutive_rejects`` consecutive rejected
-commands the valve is held at 0 V until a valid one arrives. The e-stop latches 0 V (commands are
-ignored) across all lifecycle transitions until ``~/reset_estop``, which is refused while a fault
-persists (realtime watchdog tripped, commands being rejected, a sampling-thread failure).
+The node declares, wires, spins and publishes; what it does is docs/driver.md (parameters, the
+realtime and lockstep modes, the valve voltage at every lifecycle transition, the daq backend, the
+loop manager's ticks). The policy (which voltage, saturation, watchdog, e-stop, limits, rejects,
+duration, statistics, status) is the ROS-free :class:`lepex_ros.core.components.driver.DriverComponent`;
+the backend a :class:`lepex_ros.core.hardware.Hardware` (sim or daq); the sampling thread's timing
+:mod:`lepex_ros.rt.timing`; who is missing or not yet matched :class:`lepex_ros.ros.peers.Peers`;
+spinning and the safe shutdown order :func:`lepex_ros.ros.spin.spin_with_driver`.
+docs/ros_interfaces.md is the topic contract, docs/safety.md the safe-state table.
 """
 from __future__ import annotations
 
 import dataclasses
-import signal
 import sys
 import threading
 import time
@@ -148,7 +28,6 @@ from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
-from trajectory_msgs.msg import JointTrajectory
 
 from lepex_ros.core.components.driver import (BACKENDS, DEFAULT_MAX_REJECTS, SETTING_DEFAULTS,
                                               DriverComponent, check_settings, open_hardware)
@@ -157,16 +36,15 @@ from lepex_ros.core.params import ParameterError
 from lepex_ros.core.scenarios import SCENARIOS
 from lepex_ros.ros import codecs, conversions as conv
 from lepex_ros.ros import scheduling
-from lepex_ros.ros.gc_pauses import freeze_heap, monitor as gc_monitor
-from lepex_ros.ros.node_utils import (CLOCK_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, LOOP_WRITER_QOS, component_log,
-                                      make_executor, spin_until_stopped, take_all)
+from lepex_ros.ros.gc_pauses import monitor as gc_monitor
+from lepex_ros.ros.node_utils import CLOCK_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, LOOP_WRITER_QOS, component_log
 from lepex_ros.ros.params import declare_schema
+from lepex_ros.ros.peers import Peers
+from lepex_ros.ros.spin import spin_with_driver
 from lepex_ros.rt.timing import AbsoluteSleeper, realtime_setup
 
-from ..interfaces import CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, REFERENCE_TOPIC
-from ..interfaces import status_prefix
+from ..interfaces import CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, MEASUREMENT_TOPIC, status_prefix
 from ..interfaces import COMMAND_NAMES, MEASUREMENT_NAMES, TRUTH_NAMES
-from ..interfaces import PreviewError, preview_span_ns
 from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC
 
 NODE_NAME = "hydraulic_driver"
@@ -179,8 +57,6 @@ SCHEMA_GROUPS = None
 GIL_SWITCH_INTERVAL_S = 1e-4     # lepex_stack only: four nodes' callbacks share the GIL with the sampling thread
 LOCKSTEP_POLL_S = 0.01    # lockstep: first-sample gate and re-send check
 REALTIME_READER_WAIT_S = 10.0   # realtime: the first sample waits at most this long for its readers
-# which node publishes each input the watchdog may find missing (lepex_ros.interfaces' contract)
-INPUT_PUBLISHERS = {ESTIMATE_TOPIC: "rbf_observer", REFERENCE_TOPIC: "force_reference"}
 
 _SUCCESS, _FAILURE, _ERROR = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
                               TransitionCallbackReturn.ERROR)
@@ -240,13 +116,11 @@ class HydraulicDriver(LifecycleNode):
         self._pubs: dict = {}
         self._cmd_sub = None
         self._cmd_node = None
-        self._inputs = {}                # topic -> [newest stamp ns, reader]: which input went missing
+        self._peers_view: Peers | None = None    # which input went missing, which reader is not matched
         self._lockstep_timer = None
         self._thread: Optional[threading.Thread] = None
         self._stopping = False           # SIGINT/SIGTERM: valve safe, publish nothing more
         self._priority = "normal"
-        self._wd_missing = ""
-        self._rejected_logged = 0
         self._stamp0_ns = None           # loop manager: wall-clock ns of sample 0 of this activation
         self._deadline_ns = 0
         self._thresholds = Thresholds()
@@ -362,10 +236,7 @@ class HydraulicDriver(LifecycleNode):
         self._cmd_node = rclpy.create_node(f"_{self.get_name()}_commands", context=self.context,
                                            namespace=self.get_namespace(), use_global_arguments=False,
                                            enable_rosout=False, start_parameter_services=False)
-        self._inputs = {} if self._local is not None else {
-            topic: [None, self._cmd_node.create_subscription(ty, self.resolve_topic_name(topic), lambda msg: None,
-                                                             COMMAND_QOS, raw=True)]
-            for topic, ty in ((ESTIMATE_TOPIC, JointState), (REFERENCE_TOPIC, JointTrajectory))}
+        self._peers_view = Peers(self, self._cmd_node, monitor_inputs=self._local is None)
         if self._local is not None:
             self._cmd_sub = None                  # commands are computed here, none are taken
         elif s.mode == "realtime":
@@ -443,7 +314,7 @@ class HydraulicDriver(LifecycleNode):
         if self._cmd_node is not None:
             self._cmd_node.destroy_node()
             self._cmd_node = None
-        self._inputs = {}
+        self._peers_view = None
         self._cmd_sub = None
         if self._lockstep_timer is not None:
             self.destroy_timer(self._lockstep_timer)
@@ -489,65 +360,23 @@ class HydraulicDriver(LifecycleNode):
         if "truth" in self._pubs:
             self._pubs["truth"].publish(codecs.encode_truth(m, stamp_ns, self._truth_codec))
 
-    def _missing_inputs(self) -> str:
-        """Which loop input stopped: the newest estimate / reference stamp against the newest sample
-        (caller holds the lock; takes from never-spun keep-last-1 readers, so it costs nothing per sample)."""
-        newest = self.core.prev_stamp_ns
-        if newest is None or not self._inputs:
-            return ""
-        behind = []
-        for topic, entry in self._inputs.items():
-            for data, _info in take_all(entry[1]):
-                try:                  # raw: a preview's end is a few struct reads, its deserialization ~2 ms
-                    entry[0] = (preview_span_ns(data)[1] if topic == REFERENCE_TOPIC
-                                else codecs.stamp_ns(data, topic))
-                except (conv.BadMessage, PreviewError):
-                    pass              # a malformed message says nothing about who is missing
-            last = entry[0]
-            node = INPUT_PUBLISHERS[topic]
-            name = self.resolve_topic_name(topic)     # as the graph names it (/lepex/..., /left/lepex/...)
-            if last is None:
-                behind.append(f"{name} ({node}): none received")
-            elif newest - last > max(self.core.timeout_ns, 2 * self.core.period_ns * max(self.core.delay, 1)):
-                behind.append(f"{name} ({node}): newest {1e-6 * (newest - last):.1f} ms behind the newest sample")
-        if not behind:
-            return f"{self.resolve_topic_name(COMMAND_TOPIC)} (force_controller): estimate and reference are current"
-        return "; ".join(behind)
-
-    def _unmatched_readers(self, readers: int) -> list[str]:
-        """Publishers of the sampling thread still short of readers: measurement below ``readers``, any
-        topic below the subscriptions the graph already lists for it (DDS matches lag the graph)."""
-        short = []
+    def _loop_publishers(self) -> list:
         pubs = list(self._pubs.items())
         if self._local is not None:       # the stepped nodes' outputs: the recorder must not miss their first
             pubs += [("stepped", pub) for pub in self._local.publishers]
-        for key, pub in pubs:
-            if key == "clock":
-                continue
-            want = self.count_subscribers(pub.topic_name)
-            if key == "measurement":
-                want = max(want, readers)
-            if pub.get_subscription_count() < want:
-                short.append(f"{pub.topic_name} {pub.get_subscription_count()}/{want}")
-        return short
+        return pubs
 
     def _wait_for_readers(self) -> None:
-        """Realtime, before the first sample: a sample published before the recorder (and observer,
-        controller) matched is lost to them (volatile topics), so wait for min_measurement_readers and
-        every reader the graph lists on the other topics (at most REALTIME_READER_WAIT_S: a rig must not
-        wait for ever on a monitor)."""
+        """Realtime, before the first sample: wait for min_measurement_readers and every reader the graph
+        lists on the other topics (at most REALTIME_READER_WAIT_S: a rig must not wait for ever on a monitor)."""
         readers = max(0, int(self.get_parameter("min_measurement_readers").value))   # 0: start at once
         self.core.awaiting_peers = True
-        give_up = time.monotonic() + REALTIME_READER_WAIT_S
-        while self.core.sampling and not self._stopping:
-            short = self._unmatched_readers(readers)
-            if not short:
-                break
-            if time.monotonic() > give_up:
-                self.get_logger().warning(f"realtime: readers not matched after {REALTIME_READER_WAIT_S:g} s "
-                                          f"({', '.join(short)}): sampling anyway")
-                break
-            time.sleep(LOCKSTEP_POLL_S)
+        short = self._peers_view.wait_for_readers(self._loop_publishers, readers,
+                                                  lambda: self.core.sampling and not self._stopping,
+                                                  REALTIME_READER_WAIT_S, LOCKSTEP_POLL_S)
+        if short:
+            self.get_logger().warning(f"realtime: readers not matched after {REALTIME_READER_WAIT_S:g} s "
+                                      f"({', '.join(short)}): sampling anyway")
         with self._lock:
             self.core.awaiting_peers = False
             self.core.cmd_fresh_ns = time.monotonic_ns()       # the watchdog counts from the first sample
@@ -666,11 +495,10 @@ class HydraulicDriver(LifecycleNode):
                 self._publish_sample(core.hw.k * core.period_ns, time.monotonic_ns())
 
     def _peers(self) -> bool:
-        """A measurement reader and a command writer matched (DDS matches, not the graph cache)."""
+        """Every reader matched (the recorder's of sim_truth too) and a command writer (DDS matches)."""
         readers = max(1, int(self.get_parameter("min_measurement_readers").value))
-        # every reader the graph lists on any topic this node publishes (the recorder's of sim_truth too:
-        # a volatile sample sent before a reader matched is lost to it)
-        return not self._unmatched_readers(readers) and self._cmd_sub.get_publisher_count() > 0
+        return (not self._peers_view.unmatched_readers(self._loop_publishers(), readers)
+                and self._cmd_sub.get_publisher_count() > 0)
 
     def _lockstep_poll(self) -> None:
         """lockstep, every LOCKSTEP_POLL_S: publish the first sample of an activation once a controller is
@@ -720,22 +548,11 @@ class HydraulicDriver(LifecycleNode):
             have_hw = core.hw is not None
             values = core.values(w)
             local = self._local.values() if self._local is not None else {}
-        tripped, trips = w["tripped"], w["trips"]
-        missing = self._missing_inputs() if (tripped or stalled or trips) and have_hw else ""
-        if missing and (tripped or trips):
-            self._wd_missing = missing            # the newest view while the trip lasts
-        if trips:
-            self.get_logger().warning(
-                f"command watchdog tripped ({trips} time(s) in the last period, {core.wd_trips} in all): no fresh "
-                f"valve command for {core.wd_last_reaction_s * 1e3:.1f} ms (> {core.timeout_ns * 1e-6:g} ms): "
-                f"valve ramping to 0 V over {core.stall.ramp_ns * 1e-6:g} ms; missing: {self._wd_missing}")
-        rejected = core.rejected
-        if rejected != self._rejected_logged:
-            self.get_logger().warning(f"valve commands rejected: {rejected - self._rejected_logged} in the last period, "
-                                      f"{rejected} so far (last: {core.last_reject})")
-            self._rejected_logged = rejected
-        if w["recovered"] and not tripped:
-            self.get_logger().info(f"valve commands resumed: watchdog cleared (trip {core.wd_trips})")
+        missing = ""
+        if (w["tripped"] or stalled or w["trips"]) and have_hw and self._peers_view is not None:
+            stale_ns = max(core.timeout_ns, 2 * core.period_ns * max(core.delay, 1))
+            missing = self._peers_view.missing_inputs(core.prev_stamp_ns, stale_ns)
+        wd_missing = core.report_window(w, missing)
         state = self.lifecycle_state
         realtime = self._mode == "realtime"
         values = {
@@ -745,13 +562,13 @@ class HydraulicDriver(LifecycleNode):
             "measurement_readers_matched": str(self._pubs["measurement"].get_subscription_count()
                                                if "measurement" in self._pubs else 0),
             "in_process_loop": str(self._local is not None).lower(), **local,
-            "missing_input": missing or self._wd_missing or "none",
+            "missing_input": missing or wd_missing or "none",
             "scheduling": self.scheduling_text,
         }
         gcm = gc_monitor()
         if gcm is not None:
             values.update(gcm.values())
-        level, message = core.summary(state, self._wd_missing)
+        level, message = core.summary(state, wd_missing)
         if realtime and core.sampling and level == 0:
             stats_level, stats_msg = judge(self._thresholds, w["samples"], w["late"], w["misses"], w["latency_p99_s"])
             if stats_level:
@@ -768,54 +585,6 @@ class HydraulicDriver(LifecycleNode):
 
 
 # ----------------------------------------------------------------------------- entry point
-def spin_with_driver(driver: "HydraulicDriver", others=(), executor_kind: str = "events",
-                     before_destroy=None) -> int:
-    """Spin ``driver`` (and ``others``, the composed loop) until SIGINT/SIGTERM; return the exit code.
-
-    ``executor_kind``: rclpy's EventsExecutor (~100 us per message against the SingleThreadedExecutor's
-    ~400 us, ../shared/rt_probe; ``LEPEX_EXECUTOR=single`` forces the latter).
-    The valve goes safe before anything is torn down: the signal handler only asks the driver to
-    stop (no lock taken in the handler), the loop ends within one 0.1 s spin, then make_safe,
-    the lifecycle shutdown transition, and the nodes are destroyed. Autostart failure exits 1.
-    (Not ``node_utils.run_node``: that one builds and spins a single plain node; this one owns a
-    lifecycle node's autostart and its safe shutdown order.)
-    """
-    freeze_heap()                    # ros.gc_pauses: no full collection walks the start-up heap
-    executor = make_executor(prefer=executor_kind)
-    for n in (*others, driver):
-        executor.add_node(n)
-    stop = threading.Event()
-
-    def on_signal(signum, frame):
-        driver.request_stop()
-        stop.set()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    rc = 0
-    try:
-        if driver.get_parameter("autostart").value and not driver.autostart():
-            rc = 1
-            stop.set()
-        spin_until_stopped(executor, driver, stop)   # returns within 0.1 s of a signal
-    finally:
-        driver.make_safe()
-        driver.get_logger().info("shutting down: valve 0 V")
-        if driver.lifecycle_state in ("unconfigured", "inactive", "active"):
-            try:
-                driver.trigger_shutdown()
-            except Exception as exc:  # noqa: BLE001 - best effort; the valve is already safe
-                driver.get_logger().warning(f"lifecycle shutdown transition failed: {exc!r}")
-        executor.shutdown(timeout_sec=1.0)
-        if before_destroy is not None:       # e.g. the loop manager's outbox: publish what is queued first
-            before_destroy()
-        for n in (*others, driver):
-            n.destroy_node()
-        rclpy.try_shutdown()
-        for s, h in previous.items():
-            signal.signal(s, h)
-    return rc
-
-
 def main(args=None) -> int:
     """Run the node until SIGINT/SIGTERM (see :func:`spin_with_driver`)."""
     try:

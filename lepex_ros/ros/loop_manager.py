@@ -210,8 +210,9 @@ def build_loop_nodes(**node_kwargs):
 
 
 def main(args=None) -> int:
-    """Run the four loop nodes in this process until SIGINT/SIGTERM (``hydraulic_driver.spin_with_driver``)."""
-    from ..nodes.hydraulic_driver import GIL_SWITCH_INTERVAL_S, spin_with_driver
+    """Run the four loop nodes in this process until SIGINT/SIGTERM (``ros.spin.spin_with_driver``)."""
+    from ..nodes.hydraulic_driver import GIL_SWITCH_INTERVAL_S
+    from .spin import spin_with_driver
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

@@ -194,6 +194,8 @@ class DriverComponent:
     def __init__(self, log: Callable[[str, str], None] | None = None):
         self.events: deque[tuple[str, str]] = deque(maxlen=1000)
         self._log = log if log is not None else (lambda level, text: self.events.append((level, text)))
+        self.wd_missing = ""              # the input found missing at the last watchdog trip (report_window)
+        self.rejected_logged = 0
         self.hw: Optional[Hardware] = None
         self.settings: Optional[DriverSettings] = None
         self.device = ""
@@ -510,6 +512,24 @@ class DriverComponent:
         lw.reset()
         self.late_window = self.wd_unreported = self.wd_recovered = 0
         return w
+
+    def report_window(self, w: Mapping[str, Any], missing: str) -> str:
+        """Log what window ``w`` saw (a watchdog trip naming ``missing``, the input found missing; new
+        rejects; a recovery), once each; return the missing input to report while the trip lasts."""
+        if missing and (w["tripped"] or w["trips"]):
+            self.wd_missing = missing            # the newest view while the trip lasts
+        if w["trips"]:
+            self._log("warning", f"command watchdog tripped ({w['trips']} time(s) in the last period, {self.wd_trips} "
+                                 f"in all): no fresh valve command for {self.wd_last_reaction_s * 1e3:.1f} ms (> "
+                                 f"{self.timeout_ns * 1e-6:g} ms): valve ramping to 0 V over {self.stall.ramp_ns * 1e-6:g} "
+                                 f"ms; missing: {self.wd_missing}")
+        if self.rejected != self.rejected_logged:
+            self._log("warning", f"valve commands rejected: {self.rejected - self.rejected_logged} in the last period, "
+                                 f"{self.rejected} so far (last: {self.last_reject})")
+            self.rejected_logged = self.rejected
+        if w["recovered"] and not w["tripped"]:
+            self._log("info", f"valve commands resumed: watchdog cleared (trip {self.wd_trips})")
+        return self.wd_missing
 
     def values(self, w: Mapping[str, Any]) -> dict[str, str]:
         """The policy's /diagnostics values for window ``w`` (:meth:`take_window`)."""

@@ -1,0 +1,84 @@
+"""The driver's view of its peers: which loop input went missing, which reader is not matched yet.
+
+Both are graph and DDS questions the driver asks off the 1 kHz path: the input readers are keep-last-1
+raw subscriptions on a node no executor spins, taken only when a status is due, so they cost nothing
+per sample; the reader counts are DDS matches (the graph cache lists a subscription before DDS matched
+it, and a volatile sample sent to an unmatched reader is lost to it).
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from ..interfaces import COMMAND_TOPIC, ESTIMATE_TOPIC, REFERENCE_TOPIC, PreviewError, preview_span_ns
+from . import codecs, conversions as conv
+from .node_utils import COMMAND_QOS, take_all
+
+__all__ = ["INPUT_PUBLISHERS", "Peers"]
+
+INPUT_PUBLISHERS = {ESTIMATE_TOPIC: "rbf_observer", REFERENCE_TOPIC: "force_reference"}
+
+
+class Peers:
+    """``node``: the driver; ``reader_node``: a node of the same context that no executor spins (the
+    input readers live there); ``monitor_inputs``: False under the loop manager (its nodes are stepped
+    in the driver's thread, and a reader would cost a delivery per sample)."""
+
+    def __init__(self, node, reader_node, monitor_inputs: bool):
+        self.node = node
+        self.inputs = {} if not monitor_inputs else {
+            topic: [None, reader_node.create_subscription(ty, node.resolve_topic_name(topic), lambda msg: None,
+                                                          COMMAND_QOS, raw=True)]
+            for topic, ty in ((ESTIMATE_TOPIC, JointState), (REFERENCE_TOPIC, JointTrajectory))}
+
+    def missing_inputs(self, newest_ns: int | None, stale_ns: int) -> str:
+        """Which loop input stopped: each input's newest stamp (a preview's: its end) against the newest
+        sample ``newest_ns``; behind by more than ``stale_ns`` or none received names the topic and its node."""
+        if newest_ns is None or not self.inputs:
+            return ""
+        behind = []
+        for topic, entry in self.inputs.items():
+            for data, _info in take_all(entry[1]):
+                try:                  # raw: a preview's end is a few struct reads, its deserialization ~2 ms
+                    entry[0] = preview_span_ns(data)[1] if topic == REFERENCE_TOPIC else codecs.stamp_ns(data, topic)
+                except (conv.BadMessage, PreviewError):
+                    pass              # a malformed message says nothing about who is missing
+            last = entry[0]
+            name = self.node.resolve_topic_name(topic)     # as the graph names it (/lepex/..., /left/lepex/...)
+            if last is None:
+                behind.append(f"{name} ({INPUT_PUBLISHERS[topic]}): none received")
+            elif newest_ns - last > stale_ns:
+                behind.append(f"{name} ({INPUT_PUBLISHERS[topic]}): newest {1e-6 * (newest_ns - last):.1f} ms "
+                              "behind the newest sample")
+        if not behind:
+            return f"{self.node.resolve_topic_name(COMMAND_TOPIC)} (force_controller): estimate and reference are current"
+        return "; ".join(behind)
+
+    def unmatched_readers(self, publishers: Iterable[tuple[str, object]], readers: int) -> list[str]:
+        """``publishers`` ((key, publisher) pairs) still short of readers: ``measurement`` below
+        ``readers``, any topic below the subscriptions the graph already lists for it."""
+        short = []
+        for key, pub in publishers:
+            if key == "clock":
+                continue
+            want = self.node.count_subscribers(pub.topic_name)
+            if key == "measurement":
+                want = max(want, readers)
+            if pub.get_subscription_count() < want:
+                short.append(f"{pub.topic_name} {pub.get_subscription_count()}/{want}")
+        return short
+
+    def wait_for_readers(self, publishers: Callable[[], list], readers: int, keep_waiting: Callable[[], bool],
+                         give_up_s: float, poll_s: float) -> list[str]:
+        """Block until every publisher is matched (:meth:`unmatched_readers`), ``keep_waiting()`` turns
+        False or ``give_up_s`` passed; return what is still short (empty when all matched)."""
+        give_up = time.monotonic() + give_up_s
+        while keep_waiting():
+            short = self.unmatched_readers(publishers(), readers)
+            if not short or time.monotonic() > give_up:
+                return short
+            time.sleep(poll_s)
+        return []
