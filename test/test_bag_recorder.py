@@ -101,7 +101,6 @@ def read_mcap(path: Path) -> tuple[object, dict[str, list]]:
         for schema, channel, message in reader.iter_messages():
             assert schema.encoding == "ros2msg"
             assert channel.message_encoding == "cdr"
-            assert message.log_time == message.publish_time
             out.setdefault(channel.topic, []).append((schema, channel, message))
         summary = reader.get_summary()
     return summary, out
@@ -196,8 +195,8 @@ def test_bagwriter_fast_path_and_packed_indexes_give_mcaps_own_file(tmp_path, mo
         writer = BagWriter(tmp_path / parent / "bag", {"/a": JS, "/b": JS}, chunk_size=8 * 1024,
                            flush_interval_s=None)
         assert (writer._fast is not None) == (parent == "fast")
-        for i, data in enumerate(msgs):
-            writer.write("/a" if i % 3 else "/b", stamps[i], data)
+        for i, data in enumerate(msgs):     # publish (send) times before the log (receive) times
+            writer.write("/a" if i % 3 else "/b", stamps[i], data, stamps[i] - 250 - i % 7)
         writer.close()
         return (tmp_path / parent / "bag" / "bag_0.mcap").read_bytes()
 
@@ -211,6 +210,8 @@ def test_bagwriter_fast_path_and_packed_indexes_give_mcaps_own_file(tmp_path, mo
     assert summary.statistics.message_end_time == max(stamps)
     assert {t: len(v) for t, v in by_topic.items()} == {"/a": 2000, "/b": 1000}
     assert sorted(m.log_time for _, _, m in by_topic["/b"]) == sorted(stamps[::3])
+    assert sorted((m.log_time, m.publish_time) for _, _, m in by_topic["/b"]) == \
+        sorted((stamps[i], stamps[i] - 250 - i % 7) for i in range(0, len(msgs), 3))
 
 
 def test_bagwriter_refuses_non_empty_dir_and_accepts_empty_one(tmp_path):
@@ -322,8 +323,11 @@ def test_recorder_records_published_messages(tmp_path, ros_env, sig, use_topic_t
             time.sleep(0.05)
         with open(f"/proc/{proc.pid}/stat") as fh:      # the scheduling asked for: normal, nice 19
             assert int(fh.read().rsplit(")", 1)[1].split()[16]) == 19
+        sent = []
         for i in range(N):
+            before = time.time_ns()
             pub.publish(joint_state(i))
+            sent.append((before, time.time_ns()))
             time.sleep(0.001)
         assert pub.wait_for_all_acked(Duration(seconds=5))
         code, out, err = stop(proc, sig)
@@ -351,6 +355,11 @@ def test_recorder_records_published_messages(tmp_path, ros_env, sig, use_topic_t
 
     mcap_summary, by_topic = read_mcap(bag / "rec_0.mcap")
     assert len(by_topic["/lepex/measurement"]) == N
+    # as Jazzy's rosbag2: publish_time is the send time (within the publish() call), log_time the
+    # receive time (not before it)
+    msgs = [m for _, _, m in by_topic["/lepex/measurement"]]
+    assert all(a <= m.publish_time <= b for (a, b), m in zip(sent, msgs))
+    assert all(m.log_time >= m.publish_time for m in msgs)
     channels = {c.topic: c for c in mcap_summary.channels.values()}
     assert sorted(channels) == sorted(expected)
     channel_qos = yaml.safe_load(channels["/lepex/measurement"].metadata["offered_qos_profiles"])

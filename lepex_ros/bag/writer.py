@@ -343,7 +343,7 @@ _FAST_PATH_MCAP = ("1.6.0",)                # the mcap versions whose Writer int
 
 
 class _FastMessages:
-    """``Writer.add_message(channel_id, log_time, data, publish_time=log_time)`` of mcap 1.6.0's
+    """``Writer.add_message(channel_id, log_time, data, publish_time)`` of mcap 1.6.0's
     chunked writer without its per-message ``Message`` object and eight small writes: the same
     record bytes into the open chunk, the same chunk message index, start/end times and
     statistics (test_bag_recorder.py checks that the file is byte for byte the same). Measured
@@ -373,7 +373,7 @@ class _FastMessages:
         if self._chunk is None or not hasattr(self._chunk.record_writer, "_buffer"):
             raise AttributeError("not a chunked mcap 1.6 writer")
 
-    def add(self, channel_id: int, log_time: int, data: bytes) -> None:
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
         stats, chunk = self._stats, self._chunk
         if stats.message_count == 0 or log_time < stats.message_start_time:
             stats.message_start_time = log_time
@@ -392,7 +392,7 @@ class _FastMessages:
         index.records.append((log_time, buf.tell()))
         chunk.num_messages += 1
         buf.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED + len(data), channel_id, 0,
-                                     log_time, log_time))
+                                     log_time, publish_time))
         buf.write(data)
         if buf.tell() > self._chunk_size:
             self._finalize()
@@ -637,8 +637,10 @@ class BagWriter:
 
     # ----------------------------------------------------------------- writing
 
-    def write(self, topic: str, stamp_ns: int, data: bytes) -> None:
-        """Append one serialized (CDR) message received at ``stamp_ns``, stored verbatim.
+    def write(self, topic: str, stamp_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
+        """Append one serialized (CDR) message received at ``stamp_ns`` (the MCAP log time), stored
+        verbatim; ``publish_time_ns``: when its publisher sent it (the DDS source timestamp, as
+        Jazzy's rosbag2 records it; default ``stamp_ns``).
 
         Pass the middleware's bytes (a ``raw=True`` subscription). Note that
         ``rclpy.serialization.serialize_message`` under rmw_fastrtps_cpp 8.4.3 returns a buffer
@@ -653,15 +655,16 @@ class BagWriter:
         except KeyError:
             raise BagError(f"topic {topic} was not added to bag {self.path}") from None
         stamp_ns = int(stamp_ns)
+        sent_ns = stamp_ns if publish_time_ns is None else int(publish_time_ns)
         try:
             if entry.channel_id is None:
                 self._register_channel(entry)
             before = self._stream.tell()
             if self._fast is not None:
-                self._fast.add(entry.channel_id, stamp_ns, data)
+                self._fast.add(entry.channel_id, stamp_ns, data, sent_ns)
             else:
                 self._mcap.add_message(channel_id=entry.channel_id, log_time=stamp_ns, data=data,
-                                       publish_time=stamp_ns)
+                                       publish_time=sent_ns)
             entry.count += 1
             self._span.add(stamp_ns)
             if self._stream.tell() != before:

@@ -22,10 +22,18 @@ Parameters:
   the loop never waits for it.
 
 Each subscription is ``raw=True`` (the CDR bytes from the middleware go straight into the bag, no
-deserialisation in the 1 kHz path), reliable, keep-last 1000. A message is stored with its receive
-time on the node clock (rosbag2 semantics: log time = publish time = receive time; the node clock
-follows /clock when ``use_sim_time`` is set). The receive time is when the callback runs: after a
-stall the backlog is logged at the time it is taken (the header stamps keep the sample times).
+deserialisation in the 1 kHz path), reliable, keep-last 1000. A message is stored as Jazzy's
+rosbag2 stores it: MCAP ``publish_time`` = the send time (the DDS source timestamp), ``log_time`` =
+the receive time: the DDS reception time on the system clock, or with ``use_sim_time`` the node
+clock (/clock) when the message is taken.
+
+Why the subscriptions are polled. rclpy 7.1.6's EventsExecutor cannot call a subscription
+callback that takes the message info (``SystemError: null argument to internal routine``, raw or
+not; checked here), and the message info is where the send time is. So the readers live on a
+hidden node of the same context that no executor spins (as the driver's command reader), and a
+timer of the recorder node (``POLL_PERIOD_S``) takes everything they hold, with its info, and
+writes it in reception order. The reader keeps 1000 samples per topic, so a poll that comes late
+(nice 19) loses nothing below ~1 s of backlog.
 
 Keeping every sample at nice 19 (issue 11). Figures measured on this 2-core VM (rclpy 7.1.6,
 rmw_fastrtps_cpp 8.4.3 / Fast DDS 2.14.5, shared-memory transport, raw 1 kHz feeds of the five
@@ -118,7 +126,6 @@ import os
 import signal
 import sys
 import time
-from functools import partial
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
@@ -133,7 +140,7 @@ from ..core.params import ParameterError
 from ..interfaces import RECORDED_TOPICS
 from ..bag.writer import BagError, BagSummary, BagWriteError, BagWriter
 from ..ros.gc_pauses import freeze_heap
-from ..ros.node_utils import ERROR, OK, WARN, DiagnosticsPublisher, make_executor
+from ..ros.node_utils import ERROR, OK, WARN, DiagnosticsPublisher, make_executor, take_all
 from ..ros.node_utils import message_class as _message_class
 from ..ros.scheduling import declare_scheduling
 
@@ -149,7 +156,8 @@ DISCOVERY_PERIOD_S = 0.2     # graph polling for topics whose type or publishers
 TICK_PERIOD_S = 0.25         # completes chunks older than 1 s when messages stop arriving
 WAITING_LOG_PERIOD_S = 5.0
 SPIN_SAFETY_S = 5.0          # the main spin returns at a signal; at the latest after this
-CALLBACK_SAMPLE_EVERY = 16   # thread CPU time of 1 callback in 16 (a clock read costs ~3 us here)
+CALLBACK_SAMPLE_EVERY = 16   # thread CPU time of 1 poll in 16 (a clock read costs ~3 us here)
+POLL_PERIOD_S = 0.002        # the readers are drained this often (1 kHz topics: ~2 messages each)
 
 
 class RecorderError(RuntimeError):
@@ -253,6 +261,10 @@ class BagRecorder(Node):
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self._subscriptions_by_topic = {}
+        # a node no executor spins: its readers are taken by _poll (module docstring, "Why ... polled")
+        self._readers = rclpy.create_node(f"_{self.get_name()}_readers", context=self.context,
+                                          namespace=self.get_namespace(), use_global_arguments=False,
+                                          enable_rosout=False, start_parameter_services=False)
         self._types: dict[str, str] = {}
         self._waiting_type = [t for t in topics if t not in known]
         self._waiting_qos: set[str] = set()    # recorded, but no publisher QoS known yet
@@ -268,6 +280,8 @@ class BagRecorder(Node):
             raise self.write_error
         self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._resolve_from_graph)
         self._tick_timer = self.create_timer(TICK_PERIOD_S, self._tick)
+        self._poll_timer = self.create_timer(POLL_PERIOD_S, self._poll)
+        self._batch: list = []
         self._last_counts: dict[str, int] = {}
         self._cpu = _CpuWindow()
         self._callback_cpu_ns = 0        # of the sampled callbacks
@@ -301,9 +315,8 @@ class BagRecorder(Node):
             self._waiting_qos.add(topic)
         self._unseen.add(topic)
         self._types[topic] = type_name
-        self._subscriptions_by_topic[topic] = self.create_subscription(
-            msg_class, topic, partial(self._on_message, topic),
-            SUBSCRIPTION_QOS, raw=True)
+        self._subscriptions_by_topic[topic] = self._readers.create_subscription(
+            msg_class, topic, lambda msg: None, SUBSCRIPTION_QOS, raw=True)
         self.get_logger().debug(f"subscribed to {topic} [{type_name}]")
 
     def _resolve_from_graph(self) -> None:
@@ -352,21 +365,34 @@ class BagRecorder(Node):
 
     # ----------------------------------------------------------------- hot path
 
-    def _on_message(self, topic: str, data: bytes) -> None:
+    def _poll(self) -> None:
+        """Take what every reader holds, with its info, and write it in reception order."""
         self._callback_seq += 1
         sampled = self._callback_seq % CALLBACK_SAMPLE_EVERY == 0
         if sampled:
             t0 = time.thread_time_ns()
+        batch = self._batch
+        for topic, sub in self._subscriptions_by_topic.items():
+            for data, info in take_all(sub):
+                batch.append((info.get("received_timestamp", 0), info.get("source_timestamp", 0), topic, data))
+        if not batch:
+            return
+        batch.sort(key=_received)
+        sim_now = self._clock_now().nanoseconds if self._sim_time else 0
+        wall = time.time_ns()
         try:
-            if self._unseen and topic in self._unseen:
-                # First message: its publisher exists, so its QoS can go into the MCAP channel,
-                # which the bag writer registers with this message.
-                self._unseen.discard(topic)
-                if topic in self._waiting_qos:
-                    self._update_qos(topic)
-            self.bag.write(topic, self._clock_now().nanoseconds if self._sim_time else time.time_ns(), data)
+            for received, sent, topic, data in batch:
+                if self._unseen and topic in self._unseen:
+                    # First message: its publisher exists, so its QoS can go into the MCAP channel,
+                    # which the bag writer registers with this message.
+                    self._unseen.discard(topic)
+                    if topic in self._waiting_qos:
+                        self._update_qos(topic)
+                self.bag.write(topic, sim_now if self._sim_time else (received or wall), data, sent or None)
         except BagWriteError as exc:
             self._write_failed(exc)
+        finally:
+            batch.clear()
         if sampled:
             dt = time.thread_time_ns() - t0
             self._callback_cpu_ns += dt
@@ -390,7 +416,7 @@ class BagRecorder(Node):
             return
         self.write_error = exc
         for sub in self._subscriptions_by_topic.values():
-            self.destroy_subscription(sub)
+            self._readers.destroy_subscription(sub)
         self._subscriptions_by_topic.clear()
         for timer in (self._discovery_timer, self._tick_timer):
             if timer is not None:
@@ -454,9 +480,11 @@ class BagRecorder(Node):
     def close(self) -> BagSummary:
         """Close the bag (once; later calls return the same summary)."""
         if self._closed_summary is None:
+            self._poll()                     # what the readers still hold
             for sub in self._subscriptions_by_topic.values():
-                self.destroy_subscription(sub)
+                self._readers.destroy_subscription(sub)
             self._subscriptions_by_topic.clear()
+            self._readers.destroy_node()
             self._closed_summary = self.bag.close()
         return self._closed_summary
 
@@ -513,6 +541,10 @@ def format_summary(summary: BagSummary, never_seen: list[str]) -> str:
     if never_seen:
         lines.append(f"  not recorded (never appeared or unusable type): {', '.join(never_seen)}")
     return "\n".join(lines)
+
+
+def _received(item) -> int:
+    return item[0]
 
 
 def spin_window(executor, seconds: float) -> None:
