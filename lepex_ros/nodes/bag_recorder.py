@@ -37,7 +37,9 @@ writes it in reception order. The reader keeps 1000 samples per topic, so a poll
 
 Keeping every sample at nice 19 (issue 11). Figures measured on this 2-core VM (rclpy 7.1.6,
 rmw_fastrtps_cpp 8.4.3 / Fast DDS 2.14.5, shared-memory transport, raw 1 kHz feeds of the five
-loop topics):
+loop topics), with the subscription *callbacks* the recorder had until 2026-12-19 (the polled
+readers since then take the same messages without an executor dispatch each; their cost is in
+/diagnostics, ``cpu_per_message_us``):
 
 * Executor: rclpy's EventsExecutor (:func:`~lepex_ros.ros.node_utils.make_executor`;
   ``LEPEX_EXECUTOR=single`` forces the SingleThreadedExecutor). With the SingleThreadedExecutor
