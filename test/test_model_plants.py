@@ -358,3 +358,53 @@ def test_default_substeps_converged(cfg, kind, tol_N):
     assert cfg.loop.plant_substeps == 10
     assert substep_error_N(kind, cfg.plant, cfg.loop.plant_substeps) < tol_N
     assert substep_error_N(kind, cfg.plant, 3) > tol_N     # the check can fail: too few sub-steps do
+
+
+# ----------------------------------------------------------------- the etd4 integrator (issue 15)
+@pytest.mark.parametrize("kind, substeps, tol_N", [("eq1", 3, 2e-3), ("two_chamber", 3, 3e-3), ("eq1", 5, 3e-4),
+                                                   ("two_chamber", 5, 5e-4)])
+def test_etd4_converges_to_the_rk4_reference(cfg, kind, substeps, tol_N):
+    # measured (python -m lepex_ros.app.bench.plant): eq1 8.4e-4 / 1.3e-4 N, two_chamber 1.2e-3 / 1.9e-4 N
+    # at 3 / 5 sub-steps against RK4 at 200; one sub-step is ~30x worse (the check can fail)
+    from lepex_ros.app.bench.plant import substep_error_N
+    assert substep_error_N(kind, cfg.plant, substeps, integrator="etd4") < tol_N
+    assert substep_error_N(kind, cfg.plant, 1, integrator="etd4") > 10 * tol_N
+
+
+@pytest.mark.parametrize("kind", ["eq1", "two_chamber"])
+def test_etd4_spool_is_exact(p, kind):
+    # x_v' = (k_s u - x_v) / tau with u held: x_v(T) = k_s u + (x_v0 - k_s u) exp(-T / tau), whatever the
+    # sub-steps (RK4 at one sub-step misses it by ~(T/tau)^5/120 = 2e-5 relative)
+    plant = make_plant(kind, p, force_N=100.0)
+    plant.integrator = "etd4"
+    x0, u = plant.x[-1], 2.5
+    plant.step(u, T, 1)
+    want = p.valve_gain_A_per_V * u + (x0 - p.valve_gain_A_per_V * u) * math.exp(-T / p.valve_time_constant_s)
+    assert plant.x[-1] == pytest.approx(want, rel=1e-14)
+
+
+def test_etd4_worn_plant_follows_its_rk4_reference(cfg):
+    from lepex_ros.core.plants import WornTwoChamberPlant
+    from lepex_ros.core.wearer import Wearer
+
+    u = -0.844 + np.cumsum(np.random.default_rng(2).normal(0.0, 0.05, 1000))
+    out = {}
+    for integ, n in (("rk4", 200), ("etd4", 3), ("etd4", 1)):
+        plant = WornTwoChamberPlant(cfg.plant, force_N=0.0, wearer=Wearer())
+        plant.integrator = integ
+        out[integ, n] = np.array([plant.step(v, T, n).force_N for v in u])
+    dev3 = np.max(np.abs(out["etd4", 3] - out["rk4", 200]))
+    assert dev3 < 5e-3 < np.max(np.abs(out["etd4", 1] - out["rk4", 200]))
+
+
+def test_integrator_choice_is_validated(p, cfg):
+    from lepex_ros.core.params import ParameterError
+    plant = make_plant("eq1", p)
+    with pytest.raises(ValueError, match="integrator 'euler'; allowed: rk4, etd4"):
+        plant.integrator = "euler"
+    with pytest.raises(ParameterError, match="loop.plant_integrator"):
+        cfg.replace(**{"loop.plant_integrator": "euler"})
+    # RK4's stability bound on the sub-steps does not apply to etd4 (the leakage pole is exact there)
+    assert cfg.replace(**{"loop.plant_integrator": "etd4", "loop.plant_substeps": 1}).loop.plant_substeps == 1
+    with pytest.raises(ParameterError, match="loop.plant_substeps"):
+        cfg.replace(**{"loop.plant_substeps": 1})

@@ -113,6 +113,8 @@ class ClosedLoop:
         if isinstance(self.driver, KinematicSimDriver):     # the measured x_c'', not the joint model's
             self.estimator.accel = MeasuredAccel(model, self.driver.joint)
             self.loop.accel = MeasuredAccel(model, self.driver.joint)
+        else:       # one joint-model evaluation per sample for both (the same measurement, the same model)
+            self.loop.accel = self.estimator.accel
         self.reference = reference or scenario.reference
         self._clock = clock or _no_clock
 

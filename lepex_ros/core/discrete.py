@@ -10,6 +10,7 @@ matrix (Van Loan). ``e_x`` is a constant rate added to dx_v/dt (the observer's N
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,3 +69,43 @@ def ackermann(phi: np.ndarray, b: np.ndarray, z_poles) -> np.ndarray:
     e_n = np.zeros(n)
     e_n[-1] = 1.0
     return np.linalg.solve(ctrb.T, e_n) @ char
+
+
+PHI3_SERIES = tuple(1.0 / math.factorial(j + 3) for j in reversed(range(18)))   # highest power first
+
+
+def phi_functions(z: float) -> tuple[float, float, float, float]:
+    """(e^z, phi_1(z), phi_2(z), phi_3(z)) of a real z, phi_k(z) = sum_j z^j / (j + k)! (exponential
+    integrators). Taylor series for |z| < 1 (the closed forms cancel there), else the recurrence
+    phi_{k+1} = (phi_k - 1/k!) / z from phi_1 = expm1(z) / z (no cancellation for |z| >= 1)."""
+    if abs(z) < 1.0:
+        # phi_3 by 18 terms of its series (|z|^18 / 21! < 1e-19; Horner), then phi_2, phi_1 from it
+        p3 = 0.0
+        for c in PHI3_SERIES:
+            p3 = p3 * z + c
+        p2 = 0.5 + z * p3
+        p1 = 1.0 + z * p2
+        return math.exp(z), p1, p2, p3
+    p1 = math.expm1(z) / z
+    p2 = (p1 - 1.0) / z
+    return math.exp(z), p1, p2, (p2 - 0.5) / z
+
+
+def _doubled(e, p1, p2, p3):
+    """(e^{2y}, phi_1..3(2y)) from (e^y, phi_1..3(y)) (floats or arrays)."""
+    s = e + 1.0
+    return e * e, 0.5 * s * p1, 0.25 * (p1 + s * p2), 0.125 * (0.5 * p1 + p2 + s * p3)
+
+
+def etdrk4_coefficients(rate_1_s: float, h_s: float) -> tuple[float, float, float, float, float, float]:
+    """Scalar coefficients of Cox & Matthews' ETDRK4 for x' = L x + N(x, t), L = -``rate_1_s``, step ``h_s``:
+    (E, E2, Q, F1, F2, F3) = (e^{Lh}, e^{Lh/2}, h/2 phi_1(Lh/2), h (phi_1 - 3 phi_2 + 4 phi_3),
+    2 h (phi_2 - 2 phi_3), h (4 phi_3 - phi_2)) at Lh. With L = 0 they give classical RK4's weights
+    (1, 1, h/2, h/6, h/3, h/6). Cox & Matthews, J. Comput. Phys. 176 (2002), eq. (26)-(29).
+    The phi's at Lh from those at Lh/2 by the doubling identities (one evaluation; all terms of one
+    sign for L <= 0, so no cancellation): e^{2y} = (e^y)^2, phi_1(2y) = (e^y + 1) phi_1(y) / 2,
+    phi_2(2y) = (phi_1 + (e^y + 1) phi_2)(y) / 4, phi_3(2y) = (phi_1 / 2 + phi_2 + (e^y + 1) phi_3)(y) / 8."""
+    e2, q1, q2, q3 = phi_functions(-0.5 * rate_1_s * h_s)
+    e, p1, p2, p3 = _doubled(e2, q1, q2, q3)
+    return (e, e2, 0.5 * h_s * q1, h_s * (p1 - 3.0 * p2 + 4.0 * p3), 2.0 * h_s * (p2 - 2.0 * p3),
+            h_s * (4.0 * p3 - p2))

@@ -20,7 +20,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from .controllers import ControlInput, make_controller
-from .model import Geometry, coefficients, cylinder_acceleration, holding_spool_A
+from .model import Geometry, coefficients, holding_spool_A, joint_acceleration
 from .observer import RbfObserver
 from .params import Config, PlantParams
 from .plants import make_plant
@@ -80,6 +80,7 @@ class SimDriver:
         self.substeps = cfg.loop.plant_substeps
         # at rest holding the initial force (the plant's own rest state: the two-chamber plant's is not eq. (1)'s)
         self.plant = make_plant(scenario.plant, truth, force_N=scenario.initial_force_N)
+        self.plant.integrator = cfg.loop.plant_integrator
         x0 = self.plant.out.spool_A
         self.sensors = PressureSensors(scenario.sensor_params(cfg), truth)
         self.u_limit_V = truth.valve_voltage_limit_V
@@ -129,15 +130,25 @@ class SimDriver:
 
 
 class _ModelAccel:
-    """x_c'' at a measurement from the joint model (observer and controller both need it)."""
+    """x_c'' at a measurement from the joint model (observer and controller both need it).
+
+    Remembers its last answer: :class:`~.closed_loop.ClosedLoop` gives the estimator and the
+    controller one instance, so the model is evaluated once per sample (same inputs, same floats)."""
 
     def __init__(self, model: PlantParams):
         self.model, self.geom = model, Geometry.from_params(model)
+        self._key = self._val = None
 
     def __call__(self, m: Measurement) -> tuple[float, float]:
         """(x_c'' m/s^2, M(phi) m) at the measured angle, velocity and force."""
-        _, arm, _, _ = self.geom.kinematics(m.joint_angle_rad, m.joint_velocity_rad_s)
-        return cylinder_acceleration(self.model, self.geom, m.joint_angle_rad, m.joint_velocity_rad_s, m.force_N), arm
+        key = (m.joint_angle_rad, m.joint_velocity_rad_s, m.force_N)
+        if key != self._key:
+            # model.cylinder_acceleration's body, with its kinematics evaluated once for the arm too
+            phi, dphi = key[0], key[1]
+            _, arm, darm, _ = self.geom.kinematics(phi, dphi)
+            self._val = arm * joint_acceleration(self.model, arm, key[2], arm * dphi, phi) + darm * dphi * dphi, arm
+            self._key = key
+        return self._val
 
 
 class Estimator:

@@ -170,8 +170,9 @@ class RbfObserver:
         """W_hat S_1(H z_bar_hat) of eq. (7)-(8) in physical units (N/s, A/s); ``u_V`` is the cylinder
         velocity (m/s) instead when ``residual_velocity_range_m_s`` > 0."""
         s = self.basis(force_N, spool_A, u_V)
-        g = np.dot(self.W, s, out=self._g)
-        return float(g[0] * self._out[0]), float(g[1] * self._out[1])
+        g0, g1 = np.dot(self.W, s, out=self._g).tolist()
+        o0, o1 = self._out.tolist()      # plain floats: the same products as numpy's scalars, cheaper
+        return g0 * o0, g1 * o1
 
     def update(self, y_force_N: float, u_applied_V: float, dxc_m_s: float, ddxc_m_s2: float) -> tuple[float, float]:
         """Advance from the previous sample to this one and correct with the new measurement.

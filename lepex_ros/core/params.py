@@ -154,6 +154,18 @@ class ControllerParams:
     fallback_pole_slow_rad_s: float = P(286.0, "rad/s", 1.0, 1e5, "slower closed-loop error pole of the robust fallback (286: the valve's own 1/tau, no speed-up)", "safe adaptation (issue 13)")
     fallback_residual_filter_rad_s: float = P(500.0, "rad/s", 0.0, 1e6, "residual filter of the robust fallback (see residual_filter_rad_s)", "safe adaptation (issue 13)")
     nn_freeze_decay_s: float = P(0.05, "s", 0.0, 100.0, "after a freeze the NN weights decay to 0 with this time constant (0: keep the frozen output)", "safe adaptation (issue 13)")
+    residual_regression_memory_s: float = P(2.0, "s", 0.0, 1000.0, "residual anticipation: RLS memory of the regression of the observer's residual on phi(r, r'); the law adds the fit's change between t_k and where its feedforward is evaluated (t_k+1, mid-interval) to the held residual; 0: off", "residual regression (issue 13)")
+    residual_regression_order: int = P(2, "", 1, 2, "features of the residual regression: 1: [1, r, r'], 2: also r^2, r r', r'^2", "residual regression (issue 13)")
+    residual_regression_prior_ratio: float = P(10.0, "", 0.0, 1e6, "initial RLS covariance P0 = ratio^2 I: prior std of a (normalised) coefficient over the residual's noise std; sets how fast the fit moves before memory_s of data", "residual regression (issue 13)", lo_open=True)
+    residual_regression_gate_N: float = P(1.0, "N", 0.0, 1e6, "the regression learns only while the measured abs(force error) <= this (a transient is not the state-dependent residual)", "residual regression (issue 13)", lo_open=True)
+    hold_detect_s: float = P(0.05, "s", 0.0, 10.0, "quiet hold: the law switches to the hold settings below once the reference (and the joint) has been still this long; 0: off", "quiet hold (issue 13 item 6)")
+    hold_band_N: float = P(0.5, "N", 0.0, 1e5, "quiet hold: the reference counts as still while abs(r') hold_detect_s + abs(r'') hold_detect_s^2 / 2 <= this", "quiet hold (issue 13 item 6)", lo_open=True)
+    hold_velocity_m_s: float = P(0.005, "m/s", 0.0, 10.0, "quiet hold: and the measured abs(x_c') <= this (a joint moved by the wearer is a disturbance the fast law must reject); 0: not checked", "quiet hold (issue 13 item 6)")
+    hold_pole_fast_rad_s: float = P(2000.0, "rad/s", 1.0, 1e5, "faster closed-loop error pole of the sampled law while holding", "quiet hold (issue 13 item 6)")
+    hold_pole_slow_rad_s: float = P(200.0, "rad/s", 1.0, 1e5, "slower closed-loop error pole while holding", "quiet hold (issue 13 item 6)")
+    hold_residual_filter_rad_s: float = P(30.0, "rad/s", 0.0, 1e6, "residual filter while holding (see residual_filter_rad_s; 0: unfiltered)", "quiet hold (issue 13 item 6)")
+    hold_adaptation_gain: float = P(20.0, "1/s", 0.0, 1e6, "quiet hold: Gamma of eq. (20) while holding (the NN still removes a slow offset, with less noise in its weights); 0: adaptation frozen, weights kept", "quiet hold (issue 13 item 6)")
+    hold_blend_s: float = P(0.02, "s", 0.0, 10.0, "quiet hold: gains and filter move from the tracking to the hold settings linearly over this time (leaving a hold is immediate); 0: a switch", "quiet hold (issue 13 item 6)")
 
 
 @dataclass(frozen=True)
@@ -174,7 +186,8 @@ class LoopParams:
 
     sample_period_s: float = P(1e-3, "s", 1e-5, 0.1, "sample period T (1 kHz in the paper)", "Sec. 4.1", lo_open=True)
     delay_samples: int = P(1, "", 1, 5, "computation delay: the command computed at t_k acts from t_{k+delay} (>= 1: it cannot act at the sample it answers)", "sampled-data design")
-    plant_substeps: int = P(10, "", 1, 10000, "RK4 sub-steps per sample for the plant (n3 T / substeps must stay below RK4's 2.78 stability limit)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2); 10: <= 6e-4 N from 200 sub-steps (python -m lepex_ros.app.bench.plant)")
+    plant_substeps: int = P(10, "", 1, 10000, "sub-steps per sample of the plant's integrator (rk4: n3 T / substeps must stay below RK4's 2.78 stability limit; etd4: no such bound)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2); rk4 at 10: <= 6e-4 N from 200 sub-steps, etd4 at 3: 1.2e-3 N (python -m lepex_ros.app.bench.plant)")
+    plant_integrator: str = P("rk4", "", choices=("rk4", "etd4"), doc="truth plant integrator: 'rk4' classical RK4 on every state; 'etd4' ETDRK4 with the stiff linear rates (valve spool, chamber/leakage pole) integrated exactly (core/plants.py)", paper="exponential integrator (Cox & Matthews 2002)")
     eval_start_s: float = P(1.0, "s", 0.0, 1e6, "metrics window start")
 
 
@@ -333,8 +346,11 @@ def check_constraints(cfg: Config) -> list[tuple[str, Any, str]]:
     if c.feedback_pole_slow_rad_s > c.feedback_pole_fast_rad_s:
         bad.append(("controller.feedback_pole_slow_rad_s", c.feedback_pole_slow_rad_s,
                     f"<= controller.feedback_pole_fast_rad_s = {c.feedback_pole_fast_rad_s:g} rad/s"))
+    if c.hold_pole_slow_rad_s > c.hold_pole_fast_rad_s:
+        bad.append(("controller.hold_pole_slow_rad_s", c.hold_pole_slow_rad_s,
+                    f"<= controller.hold_pole_fast_rad_s = {c.hold_pole_fast_rad_s:g} rad/s"))
     n3 = p.bulk_modulus_Pa * (2 * p.flow_pressure_coeff_m3_per_s_Pa + p.leakage_m3_per_s_Pa) / p.initial_volume_m3
-    if n3 * cfg.loop.sample_period_s / cfg.loop.plant_substeps >= 2.5:  # RK4's real-axis limit is 2.785
+    if cfg.loop.plant_integrator == "rk4" and n3 * cfg.loop.sample_period_s / cfg.loop.plant_substeps >= 2.5:  # RK4's real-axis limit is 2.785
         need = math.ceil(n3 * cfg.loop.sample_period_s / 2.5 + 1e-9)
         bad.append(("loop.plant_substeps", cfg.loop.plant_substeps,
                     f">= {need} (RK4 stability: the leakage pole n3 = {n3:.0f} 1/s times the sub-step < 2.5)"))

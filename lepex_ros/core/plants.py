@@ -1,7 +1,22 @@
 """Plant models of the hydraulic ankle: eq. (1) exactly, and a two-chamber higher-fidelity plant.
 
-Both integrate with classical RK4 at ``substeps`` sub-steps of the sample with the valve voltage
-held (zero-order hold). Explicit Euler at 1 ms is unstable here (n3 T = 3.0 > 2).
+Both integrate at ``substeps`` sub-steps of the sample with the valve voltage held (zero-order
+hold), by one of two integrators (``plant.integrator``, ``loop.plant_integrator``):
+
+- ``rk4``: classical RK4 on every state. Explicit Euler at 1 ms is unstable here (n3 T = 3.0 > 2);
+  RK4 needs n3 h < 2.78.
+- ``etd4``: Cox & Matthews' ETDRK4 with a diagonal linear part integrated exactly: the spool's
+  1/tau (x_v is linear with u held, eq. (1) line 3: exact), eq. (1)'s leakage pole n3 on F_L, and
+  on the two-chamber plant each chamber's local decay rate beta/V_i (C_i + |dq_i/dp_i|), taken
+  once per sample (:meth:`TwoChamberPlant.chamber_rates_1_s`). The Jacobian's eigenvalues at rest
+  (0, +-200 N): two-chamber -0.9, -105..-109, -286 (1/tau), -3140..-3860 (two, the chambers);
+  eq1 -0.9, -110, -286, -3012. Both stiff modes are the diagonal ones; what limits the sub-step
+  then is the hydraulic-mechanical coupling (w <-> F_L, ~575 rad/s) left in N: measured with the
+  full Jacobian as L instead (a 5x5 matrix exponential per sample, too costly in scalar Python),
+  eq1 at one sub-step is within 1.9e-5 N and two-chamber at two within 7.4e-5 N of RK4 at 200.
+  No stability bound on the sub-step from the leakage pole.
+  Measured deviations from RK4 at 200 sub-steps: ``python -m lepex_ros.app.bench.plant``,
+  docs/BENCHMARKS.md ("Issue 15, item 1").
 
 Cost: the sim driver steps the truth plant inside its 1 kHz sampling thread, so each plant builds,
 once, a right-hand side over plain float arguments with every constant bound in a closure, and its
@@ -16,11 +31,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .discrete import etdrk4_coefficients
 from .model import Geometry, coefficients, holding_spool_A
-from .params import PlantParams
+from .params import LoopParams, PlantParams
 
 END_STOP_STIFFNESS_N_PER_M = 2.0e7   # why: keeps the stroke ends from being crossed in fault runs
 END_STOP_DAMPING_N_S_PER_M = 2.0e4
+INTEGRATORS = ("rk4", "etd4")
+DEFAULT_INTEGRATOR = LoopParams().plant_integrator
 
 
 @dataclass
@@ -68,6 +86,57 @@ def joint_terms(p: PlantParams, geom: Geometry):
     return joint
 
 
+def _etd4_two_chamber(f, x, u, h, n, ra, rb, rv, ca, cb, cv, t0=None):
+    """``n`` ETDRK4 sub-steps of length ``h`` of the two-chamber state ``x`` (list, updated in place).
+
+    Linear part L = diag(0, 0, -ra, -rb, -rv) (1/s), coefficients ``ca, cb, cv`` from
+    :func:`~.discrete.etdrk4_coefficients`; N(x) = f(x) - L x. The joint (L = 0) gets classical RK4's
+    stages. ``t0`` not None: ``f`` takes the time first (the worn plant)."""
+    ea, ea2, qa, f1a, f2a, f3a = ca
+    eb, eb2, qb, f1b, f2b, f3b = cb
+    ev, ev2, qv, f1v, f2v, f3v = cv
+    hh, h6 = 0.5 * h, h / 6.0
+    x0, x1, x2, x3, x4 = x
+    for i in range(n):
+        if t0 is None:
+            k0, k1, k2, k3, k4 = f(x0, x1, x2, x3, x4, u)
+        else:
+            t = t0 + i * h
+            k0, k1, k2, k3, k4 = f(t, x0, x1, x2, x3, x4, u)
+        na2, nb2, nv2 = k2 + ra * x2, k3 + rb * x3, k4 + rv * x4      # N at the start
+        s0, s1 = k0, k1
+        a0, a1 = x0 + hh * k0, x1 + hh * k1
+        a2, a3, a4 = ea2 * x2 + qa * na2, eb2 * x3 + qb * nb2, ev2 * x4 + qv * nv2
+        if t0 is None:
+            k0, k1, k2, k3, k4 = f(a0, a1, a2, a3, a4, u)
+        else:
+            k0, k1, k2, k3, k4 = f(t + hh, a0, a1, a2, a3, a4, u)
+        ma2, mb2, mv2 = k2 + ra * a2, k3 + rb * a3, k4 + rv * a4      # N at a
+        s0, s1 = s0 + 2.0 * k0, s1 + 2.0 * k1
+        b0, b1 = x0 + hh * k0, x1 + hh * k1
+        b2, b3, b4 = ea2 * x2 + qa * ma2, eb2 * x3 + qb * mb2, ev2 * x4 + qv * mv2
+        if t0 is None:
+            k0, k1, k2, k3, k4 = f(b0, b1, b2, b3, b4, u)
+        else:
+            k0, k1, k2, k3, k4 = f(t + hh, b0, b1, b2, b3, b4, u)
+        la2, lb2, lv2 = k2 + ra * b2, k3 + rb * b3, k4 + rv * b4      # N at b
+        s0, s1 = s0 + 2.0 * k0, s1 + 2.0 * k1
+        c0, c1 = x0 + h * k0, x1 + h * k1
+        c2 = ea2 * a2 + qa * (2.0 * la2 - na2)
+        c3 = eb2 * a3 + qb * (2.0 * lb2 - nb2)
+        c4 = ev2 * a4 + qv * (2.0 * lv2 - nv2)
+        if t0 is None:
+            k0, k1, k2, k3, k4 = f(c0, c1, c2, c3, c4, u)
+        else:
+            k0, k1, k2, k3, k4 = f(t + h, c0, c1, c2, c3, c4, u)
+        x0 += h6 * (s0 + k0)
+        x1 += h6 * (s1 + k1)
+        x2 = max(ea * x2 + f1a * na2 + f2a * (ma2 + la2) + f3a * (k2 + ra * c2), 0.0)
+        x3 = max(eb * x3 + f1b * nb2 + f2b * (mb2 + lb2) + f3b * (k3 + rb * c3), 0.0)
+        x4 = ev * x4 + f1v * nv2 + f2v * (mv2 + lv2) + f3v * (k4 + rv * c4)
+    x[:] = (x0, x1, x2, x3, x4)
+
+
 class _Plant:
     """Shared state and output code; subclasses give ``_rhs``, ``step`` and ``_fill``."""
 
@@ -79,6 +148,28 @@ class _Plant:
         self.out = PlantOutput()
         self.time_s = 0.0
         self._joint = joint_terms(p, self.geom)
+        self.integrator = DEFAULT_INTEGRATOR
+        self._etd = {}      # ETDRK4 coefficients of the constant rates, per sub-step length
+
+    @property
+    def integrator(self) -> str:
+        """``rk4`` (classical RK4 on everything) or ``etd4`` (the stiff linear rates exact, ETDRK4)."""
+        return self._integrator
+
+    @integrator.setter
+    def integrator(self, name: str) -> None:
+        if name not in INTEGRATORS:
+            raise ValueError(f"plant integrator {name!r}; allowed: {', '.join(INTEGRATORS)}")
+        self._integrator = name
+
+    def _coefficients(self, rate_1_s: float, h_s: float):
+        key = (rate_1_s, h_s)
+        co = self._etd.get(key)
+        if co is None:
+            if len(self._etd) >= 64:        # a caller varying the step (the rig emulator's catch-up) must not grow it
+                self._etd.clear()
+            co = self._etd[key] = etdrk4_coefficients(rate_1_s, h_s)
+        return co
 
     def _rhs(self, x, u):
         """State derivative at ``x`` (sequence) and held voltage ``u`` (list; for tests and analysis)."""
@@ -88,7 +179,10 @@ class _Plant:
         return min(max(u_V, -self.u_limit_V), self.u_limit_V)
 
     def _fill_kinematics(self, phi: float, dphi: float) -> None:
-        xc, arm, _, _ = self.geom.kinematics(phi, dphi)
+        # Geometry.kinematics' expressions in its order (the same floats), without its call and dM/dphi
+        a, b, g = self.geom.a_m, self.geom.b_m, self.geom.gamma0_rad + phi
+        length = math.sqrt(a * a + b * b - 2.0 * a * b * math.cos(g))
+        xc, arm = length - self.geom.l0_m, a * b * math.sin(g) / length
         o = self.out
         o.joint_angle_rad, o.joint_velocity_rad_s = phi, dphi
         o.cylinder_position_m, o.cylinder_velocity_m_s, o.moment_arm_m = xc, arm * dphi, arm
@@ -122,6 +216,11 @@ class Eq1Plant(_Plant):
         """Advance ``dt_s`` with ``u_V`` held (saturated at the valve limit); return the new output."""
         u, f = self._saturate(u_V), self._f
         h = dt_s / substeps
+        if self._integrator == "etd4":
+            self._step_etd4(u, h, substeps)
+            self.time_s += dt_s
+            self._fill()
+            return self.out
         hh, h6 = 0.5 * h, h / 6.0
         x0, x1, x2, x3 = self.x
         for _ in range(substeps):
@@ -137,6 +236,39 @@ class Eq1Plant(_Plant):
         self.time_s += dt_s
         self._fill()
         return self.out
+
+    def _step_etd4(self, u: float, h: float, n: int) -> None:
+        """ETDRK4 with eq. (1)'s constant diagonal rates exact: F_L's leakage pole n3 and the spool's 1/tau.
+
+        What is left in N (n1 x_v, -n2 x_c', n4, k_s u / tau) is non-stiff, so one sub-step per sample
+        keeps the force within ~1e-6 N of RK4 at 200 sub-steps (``python -m lepex_ros.app.bench.plant``)."""
+        c = self.c
+        rf, rv = c.n3, 1.0 / c.tau
+        ef, ef2, qf, f1f, f2f, f3f = self._coefficients(rf, h)
+        ev, ev2, qv, f1v, f2v, f3v = self._coefficients(rv, h)
+        f = self._f
+        hh, h6 = 0.5 * h, h / 6.0
+        x0, x1, x2, x3 = self.x
+        for _ in range(n):
+            k0, k1, k2, k3 = f(x0, x1, x2, x3, u)
+            nf, nv = k2 + rf * x2, k3 + rv * x3
+            s0, s1 = k0, k1
+            a0, a1, a2, a3 = x0 + hh * k0, x1 + hh * k1, ef2 * x2 + qf * nf, ev2 * x3 + qv * nv
+            k0, k1, k2, k3 = f(a0, a1, a2, a3, u)
+            mf, mv = k2 + rf * a2, k3 + rv * a3
+            s0, s1 = s0 + 2.0 * k0, s1 + 2.0 * k1
+            b0, b1, b2, b3 = x0 + hh * k0, x1 + hh * k1, ef2 * x2 + qf * mf, ev2 * x3 + qv * mv
+            k0, k1, k2, k3 = f(b0, b1, b2, b3, u)
+            lf, lv = k2 + rf * b2, k3 + rv * b3
+            s0, s1 = s0 + 2.0 * k0, s1 + 2.0 * k1
+            c0, c1 = x0 + h * k0, x1 + h * k1
+            c2, c3 = ef2 * a2 + qf * (2.0 * lf - nf), ev2 * a3 + qv * (2.0 * lv - nv)
+            k0, k1, k2, k3 = f(c0, c1, c2, c3, u)
+            x0 += h6 * (s0 + k0)
+            x1 += h6 * (s1 + k1)
+            x2 = ef * x2 + f1f * nf + f2f * (mf + lf) + f3f * (k2 + rf * c2)
+            x3 = ev * x3 + f1v * nv + f2v * (mv + lv) + f3v * (k3 + rv * c3)
+        self.x = [x0, x1, x2, x3]
 
     def _fill(self):
         phi, w, f, xv = self.x
@@ -245,10 +377,45 @@ class TwoChamberPlant(_Plant):
         d = force_N - self.c.null_force_N
         return p.supply_pressure_Pa / 2 + d / (2 * p.area_A_m2), p.supply_pressure_Pa / 2 - d / (2 * p.area_B_m2)
 
+    def chamber_rates_1_s(self) -> tuple[float, float]:
+        """The chambers' local decay rates (1/s) at the current state: -d p_i'/d p_i, each chamber's
+        leakage and orifice flow over its current volume, beta / V_i (C_i + |d q_i / d p_i|). The
+        linear part the ``etd4`` step integrates exactly over a sample (any rate keeps the scheme
+        consistent; this one leaves N non-stiff). The orifice slope is capped where its pressure
+        drop falls below 1 % of p_s / 2 (it is infinite at a zero drop)."""
+        p = self.p
+        ps, half = p.supply_pressure_Pa, 0.5 * p.supply_pressure_Pa
+        a1, a2 = p.area_A_m2, p.area_B_m2
+        kqa, kqb = self.kq[0] / math.sqrt(half), self.kq[1] / math.sqrt(half)
+        _, _, pa, pb, xv = self.x
+        xc, floor = self.out.cylinder_position_m, 0.01 * half
+        if xv >= 0.0:
+            da, db = ps - pa, pb
+        else:
+            da, db = pa, ps - pb
+        ga = 0.5 * kqa * abs(xv) / math.sqrt(max(da, floor))
+        gb = 0.5 * kqb * abs(xv) / math.sqrt(max(db, floor))
+        beta = p.bulk_modulus_Pa
+        return (beta / (a1 * (self.h0 + xc)) * (self.cleak[0] + ga),
+                beta / (a2 * (self.h0 - xc)) * (self.cleak[1] + gb))
+
+    def _step_etd4(self, u: float, h: float, n: int, t0=None) -> None:
+        """ETDRK4 (:func:`_etd4_two_chamber`) with the chambers' local rates taken once per sample
+        and the spool's 1/tau (exact: x_v is linear with u held, eq. (1) line 3)."""
+        ra, rb = self.chamber_rates_1_s()
+        rv = 1.0 / self.c.tau
+        _etd4_two_chamber(self._f, self.x, u, h, n, ra, rb, rv, etdrk4_coefficients(ra, h),
+                          etdrk4_coefficients(rb, h), self._coefficients(rv, h), t0)
+
     def step(self, u_V: float, dt_s: float, substeps: int) -> PlantOutput:
         """Advance ``dt_s`` with ``u_V`` held (saturated at the valve limit); return the new output."""
         u, f = self._saturate(u_V), self._f
         h = dt_s / substeps
+        if self._integrator == "etd4":
+            self._step_etd4(u, h, substeps)
+            self.time_s += dt_s
+            self._fill()
+            return self.out
         hh, h6 = 0.5 * h, h / 6.0
         x0, x1, x2, x3, x4 = self.x
         for _ in range(substeps):
@@ -292,7 +459,8 @@ class WornTwoChamberPlant(TwoChamberPlant):
     ``cuff``: the parent's phi'' plus tau_cuff / J, tau_cuff = k_c (phi_h - phi) + d_c (phi_h' - phi');
     ``imposed``: the chambers see x_c, x_c' of phi_h(t), phi_h'(t) and the joint state is phi_h, phi_h'
     (the cylinder force does not move the joint). Time-dependent, so it has its own RK4 step (the
-    parent's and Eq1Plant's loops are untouched: their numbers stay bit-for-bit).
+    parent's and Eq1Plant's loops are untouched: their numbers stay bit-for-bit); ``etd4`` shares
+    the parent's :func:`_etd4_two_chamber` with the time passed.
     """
 
     def __init__(self, p: PlantParams, force_N: float = 0.0, phi_rad: float = 0.0, spool_A: float | None = None,
@@ -307,7 +475,15 @@ class WornTwoChamberPlant(TwoChamberPlant):
             self._fill()
 
     def _make_rhs(self):
-        base, person = super()._make_rhs(), self.wearer.motion.sample
+        base, sample = super()._make_rhs(), self.wearer.motion.sample
+        last = [None, None]
+
+        def person(t):
+            # why: the gait's Fourier sum is most of this plant's cost, and RK4's two mid-point stages
+            # (ETDRK4's too) ask for the same t in a row; the motion is a pure function of t
+            if t != last[0]:
+                last[0], last[1] = t, sample(t)
+            return last[1]
         w = self.wearer
         if w.imposed:
             def f(t, phi, dphi, pa, pb, xv, u):
@@ -332,8 +508,15 @@ class WornTwoChamberPlant(TwoChamberPlant):
         """Advance ``dt_s`` with ``u_V`` held (saturated at the valve limit); return the new output."""
         u, f = self._saturate(u_V), self._f
         h = dt_s / substeps
-        hh, h6 = 0.5 * h, h / 6.0
         t0 = self.time_s
+        if self._integrator == "etd4":
+            self._step_etd4(u, h, substeps, t0)
+            self.time_s = t0 + dt_s
+            if self.wearer.imposed:
+                self.x[0], self.x[1], _ = self.wearer.motion.sample(self.time_s)
+            self._fill()
+            return self.out
+        hh, h6 = 0.5 * h, h / 6.0
         x0, x1, x2, x3, x4 = self.x
         for i in range(substeps):
             t = t0 + i * h

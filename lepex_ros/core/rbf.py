@@ -37,6 +37,11 @@ class RbfLayer:
         widths = np.array([2.0 / (n - 1) if n > 1 else 1.0 for n in shape])
         self.inv_scale = 1.0 / np.asarray(scales, dtype=float)
         self._inv_2w2 = 1.0 / (2.0 * widths**2)
+        # why: per-call cost at 1 kHz is numpy's call overhead, not arithmetic. Python-float scales
+        # (same IEEE products as the numpy ones), and the weights negated so that the dot gives the
+        # exponent directly: d^2 . (-w) = -(d^2 . w) bit for bit (rounding is sign-symmetric)
+        self._scale_f = tuple(self.inv_scale.tolist())
+        self._neg_inv_2w2 = -self._inv_2w2
         self.out = np.zeros(neurons)
         self._v = np.zeros(dims)
         self._d = np.zeros_like(self.centres)
@@ -47,12 +52,11 @@ class RbfLayer:
 
     def __call__(self, *x: float) -> np.ndarray:
         """Activations for the physical input ``x`` (same order and units as ``scales``)."""
-        v = self._v
-        for i, xi in enumerate(x):
-            v[i] = xi * self.inv_scale[i]
-        np.subtract(self.centres, v, out=self._d)
-        np.square(self._d, out=self._d)
-        np.dot(self._d, self._inv_2w2, out=self.out)
-        np.negative(self.out, out=self.out)
-        np.exp(self.out, out=self.out)
-        return self.out
+        v, d, out = self._v, self._d, self.out
+        for i, si in enumerate(self._scale_f):
+            v[i] = x[i] * si
+        np.subtract(self.centres, v, out=d)
+        np.square(d, out=d)
+        np.dot(d, self._neg_inv_2w2, out=out)
+        np.exp(out, out=out)
+        return out

@@ -24,7 +24,7 @@ class PressureSensors:
         self.sp, self.a1, self.a2 = sp, plant.area_A_m2, plant.area_B_m2
         self.lsb_Pa = sp.pressure_range_Pa / (2**sp.adc_bits - 1) if sp.adc_bits else 0.0
         self._rng = np.random.default_rng(sp.seed)
-        self._noise = self._rng.standard_normal((self.BLOCK, 2)) * sp.pressure_noise_std_Pa
+        self._noise = (self._rng.standard_normal((self.BLOCK, 2)) * sp.pressure_noise_std_Pa).tolist()
         self._i = 0
         self.exact = sp.pressure_noise_std_Pa == 0.0 and sp.adc_bits == 0
 
@@ -39,11 +39,12 @@ class PressureSensors:
         if self.exact:
             return pa, pb, self.a1 * pa - self.a2 * pb
         if self._i == self.BLOCK:
-            self._noise = self._rng.standard_normal((self.BLOCK, 2)) * self.sp.pressure_noise_std_Pa
+            # Python floats: indexing a numpy block costs more than the arithmetic (same values)
+            self._noise = (self._rng.standard_normal((self.BLOCK, 2)) * self.sp.pressure_noise_std_Pa).tolist()
             self._i = 0
         na, nb = self._noise[self._i]
         self._i += 1
-        ma, mb = self._channel(pa, float(na)), self._channel(pb, float(nb))
+        ma, mb = self._channel(pa, na), self._channel(pb, nb)
         return ma, mb, self.a1 * ma - self.a2 * mb
 
 

@@ -45,15 +45,15 @@ def run_closed_loop(cfg: Config, scenario: Scenario, controller: str = "adaptive
     cl.driver.enable()
     estimator, ctrl = cl.estimator, cl.loop.ctrl
 
-    tr = {k: np.zeros(n) for k in TRACE_FIELDS}
-    cols = [tr[k] for k in TRACE_FIELDS]
+    rows = []       # why: one tuple per sample, one array at the end (12 numpy item writes a sample cost more)
+    append = rows.append
     wall0 = clock()
-    for k, (m, e, r, u_cmd, stamps) in enumerate(cl.run(n)):
-        row = (m.time_s, r[0], m.true_force_N, m.force_N, e.force_N, m.true_spool_A, e.spool_A, m.valve_command_V,
-               u_cmd, m.joint_angle_rad, m.cylinder_velocity_m_s, stamps[3] - stamps[0])
-        for col, val in zip(cols, row):
-            col[k] = val
+    for m, e, r, u_cmd, stamps in cl.run(n):
+        append((m.time_s, r[0], m.true_force_N, m.force_N, e.force_N, m.true_spool_A, e.spool_A, m.valve_command_V,
+                u_cmd, m.joint_angle_rad, m.cylinder_velocity_m_s, stamps[3] - stamps[0]))
     wall = clock() - wall0
+    table = np.array(rows, dtype=float).reshape(len(rows), len(TRACE_FIELDS))
+    tr = {k: table[:, i].copy() for i, k in enumerate(TRACE_FIELDS)}
 
     # a run shorter than the evaluation start is evaluated whole (the metrics say so in eval_start_s)
     eval_start = cfg.loop.eval_start_s if duration > cfg.loop.eval_start_s else 0.0
