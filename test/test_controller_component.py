@@ -482,7 +482,7 @@ STATUS_KEYS = [
     "consecutive_rejects", "longest_reject_streak", "max_consecutive_rejects", "rejected_measurement",
     "rejected_estimate", "rejected_reference", "repeated_stamps", "incomplete", "pending", "divergence_fault",
     "divergence_faults", "restarts_after_safe_hold", "resets", "nn_weight_norm", "adaptation_frozen",
-    "adaptation_freeze_reason", "robust_fallback", "rebuilds", "preview_runout",
+    "adaptation_freeze_reason", "robust_fallback", "quiet_hold_level", "rebuilds", "preview_runout",
     "previews_received", "preview_start_ns", "preview_points", "preview_age_ms", "preview_ahead_ms",
     "preview_ahead_min_ms", "preview_received_age_ms", "preview_runouts", "preview_runout_episodes",
     "waited_for_preview",

@@ -75,6 +75,17 @@ def test_robust_target_holds_for_other_noise_seeds(seed):
     assert metrics("robust", "adaptive", sensors__seed=seed)["max_abs_error_N"] <= PAPER_EXP_MAX_ERROR_N
 
 
+ISSUE13_ROBUST_MAX_ERROR_N = 0.6   # issue 13's target (goal 0.48 N)
+
+
+@pytest.mark.parametrize("seed", [None, 1, 2])
+def test_robust_meets_the_issue13_target(seed):
+    """Issue 13: `robust` <= 0.6 N. Met since the residual anticipation (docs/results.md, "Quiet hold and
+    residual anticipation"): measured 0.408 N (sensor seed 7), 0.378 N (1), 0.431 N (2); 0.7528 N before."""
+    over = {} if seed is None else {"sensors__seed": seed}
+    assert metrics("robust", "adaptive", **over)["max_abs_error_N"] <= ISSUE13_ROBUST_MAX_ERROR_N
+
+
 def test_robust_is_five_times_better_than_pid():
     m, pid = metrics("robust", "adaptive"), metrics("robust", "pid")
     assert 5 * m["max_abs_error_N"] <= pid["max_abs_error_N"]

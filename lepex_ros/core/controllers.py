@@ -114,16 +114,19 @@ class _NnCompensator:
         self.output_V = float(self.W @ self.basis(spool_A, alpha_N_s))
         return self.output_V
 
-    def adapt(self, error_V: float) -> None:
+    def adapt(self, error_V: float, gain: float | None = None) -> None:
         """Eq. (20) over one sample with the activations of the last :meth:`output` (dead zone,
-        projection); when frozen, the weights decay instead."""
+        projection); when frozen, the weights decay instead. ``gain``: Gamma for this sample
+        (default ``adaptation_gain``; the quiet hold's is lower)."""
         if not self.cp.nn_enabled:
             return
         if self.frozen_reason:
             if self._decay < 1.0:
                 self.W *= self._decay
             return
-        g, s, T = self.cp.adaptation_gain, self.cp.sigma, self.period_s
+        g, s, T = self.cp.adaptation_gain if gain is None else gain, self.cp.sigma, self.period_s
+        if g <= 0.0:
+            return
         ef = self.error_filtered_V = self.error_filtered_V + self._a_err * (error_V - self.error_filtered_V)
         dead = self._dead_V
         e = ef - dead if ef > dead else (ef + dead if ef < -dead else 0.0)
@@ -196,6 +199,69 @@ class OscillationMonitor:
         return False
 
 
+class _ResidualRegression:
+    """The reference-driven variation of the observer's residual, learnt by RLS (issue 13; not in the paper).
+
+    The lumped residual d of dF_L/dt that the observer reports (its NN term plus disturbance state,
+    N/s) is almost all a function of the plant state (docs/interpretation.md, "Observer NN that
+    learns"), and on a tracked reference the state follows (r, r'). So d is regressed on the
+    noise-free features phi(r, r') = [1, r, r', r^2, r r', r'^2] (``order`` 2; order 1 drops the
+    squares), r normalised by the force the valve's full spool range holds (``spool_range_A`` n1/n3),
+    r' by ``alpha_range_N_s``. Recursive least squares with exponential forgetting over ``memory_s``,
+    P0 = ``prior_ratio``^2 I (prior std of a coefficient over the residual's noise std; the gain does
+    not depend on the units of d); the covariance forgets only while its trace is below its initial
+    one (no wind-up on a hold, where phi is constant). The law uses only differences of the fit
+    along the reference's Taylor series (no lag, no sensor noise; a learning step moves every
+    evaluation of one sample alike, so it adds nothing).
+    """
+
+    def __init__(self, cp: ControllerParams, force_scale_N: float, period_s: float):
+        self.order = cp.residual_regression_order
+        n = 3 if self.order == 1 else 6
+        self.scale_r, self.scale_dr = 1.0 / force_scale_N, 1.0 / cp.alpha_range_N_s
+        self._p0 = cp.residual_regression_prior_ratio ** 2
+        self.lam = math.exp(-period_s / cp.residual_regression_memory_s)
+        self._trace_max = n * self._p0
+        self.theta = np.zeros(n)        # N/s per normalised feature
+        self.P = np.zeros((n, n))
+        self._phi = np.zeros(n)
+        self.reset()
+
+    def reset(self) -> None:
+        self.theta[:] = 0.0
+        self.P[:] = np.eye(self.theta.size) * self._p0
+        self.box = [math.inf, -math.inf, math.inf, -math.inf]   # learnt (r, r') range, normalised
+
+    def _features(self, r_N: float, dr_N_s: float) -> np.ndarray:
+        x, v, ph = r_N * self.scale_r, dr_N_s * self.scale_dr, self._phi
+        ph[0], ph[1], ph[2] = 1.0, x, v
+        if self.order == 2:
+            ph[3], ph[4], ph[5] = x * x, x * v, v * v
+        return ph
+
+    def update(self, r_N: float, dr_N_s: float, d_N_s: float) -> None:
+        """One RLS step on the residual d (N/s) observed at the reference (r, r')."""
+        b = self.box
+        x, v = r_N * self.scale_r, dr_N_s * self.scale_dr
+        b[0], b[1], b[2], b[3] = min(b[0], x), max(b[1], x), min(b[2], v), max(b[3], v)
+        ph = self._features(r_N, dr_N_s)
+        Pp = self.P @ ph
+        k = Pp / (self.lam + float(ph @ Pp))
+        self.theta += k * (d_N_s - float(ph @ self.theta))
+        self.P -= np.outer(k, Pp)
+        if float(np.trace(self.P)) < self._trace_max:
+            self.P /= self.lam
+
+    def __call__(self, r_N: float, dr_N_s: float) -> float:
+        """The fitted residual at (r, r'), N/s, with (r, r') clipped into the range learnt so far: the
+        fit interpolates, never extrapolates (a step's rise after a hold sees the hold's value)."""
+        b, x, v = self.box, r_N * self.scale_r, dr_N_s * self.scale_dr
+        if b[0] > b[1]:
+            return 0.0
+        x, v = min(max(x, b[0]), b[1]), min(max(v, b[2]), b[3])
+        return float(self._features(x / self.scale_r, v / self.scale_dr) @ self.theta)
+
+
 def _first_non_finite(named) -> str:
     for name, v in named:
         if v is not None and not math.isfinite(v):
@@ -228,6 +294,10 @@ class AdaptiveBackstepping:
        errors ~50x (1.15 N max error on ``paper`` vs 0.02 N); the default places them at
        -600 and -4000 1/s instead (docs/results.md).
     4. The NN term of eq. (18) with update (20) adds what the model misses (see _NnCompensator).
+    5. Residual anticipation (issue 13, not in the paper): the observer's residual, held from t_k, is
+       moved to where steps 1-2 use it by a regression on the reference (see _ResidualRegression).
+    6. Quiet hold (issue 13 item 6): on a still reference and joint, slower feedback poles, residual
+       filter and adaptation gain (see :meth:`_update_hold`); any reference motion restores 3-4.
     """
 
     name = "adaptive"
@@ -255,11 +325,21 @@ class AdaptiveBackstepping:
         self._k_fallback = (float(kf[0]), float(kf[1]))
         wf = cp.fallback_residual_filter_rad_s
         self._a_res_fallback = 1.0 - math.exp(-wf * period_s) if wf > 0.0 else 1.0
+        # the quiet hold (docs/interpretation.md, "Quiet hold"): slower feedback and residual filter
+        # while the reference and the joint are still, where only the sensor noise excites the loop
+        zh = np.exp(-np.array([cp.hold_pole_fast_rad_s, cp.hold_pole_slow_rad_s]) * period_s)
+        kh = state_feedback_gain(self.lin.phi, self.lin.gu, tuple(float(z) for z in zh))
+        self._k_hold = (float(kh[0]), float(kh[1]))
+        wh = cp.hold_residual_filter_rad_s
+        self._a_res_hold = 1.0 - math.exp(-wh * period_s) if wh > 0.0 else 1.0
+        self._hold_ramp = period_s / cp.hold_blend_s if cp.hold_blend_s > 0.0 else 1.0
         self.monitor = OscillationMonitor(cp, period_s)
         self._volts_per_N = self.c.n3 / (self.c.n1 * self.c.ks)   # e_V per N of force error, eq. (20)
         self.nn = _NnCompensator(cp, cp.spool_range_A, period_s, self._volts_per_N)
         w = cp.residual_filter_rad_s
         self._a_res_nominal = 1.0 - math.exp(-w * period_s) if w > 0.0 else 1.0
+        self.regression = (_ResidualRegression(cp, cp.spool_range_A * self.c.n1 / self.c.n3, period_s)
+                           if cp.residual_regression_memory_s > 0.0 else None)
         inertia = model.mass_kg * model.mass_center_m**2
         self._accel_per_force = 1.0 / inertia                       # x_c'' per N, times M^2
         self._accel_per_vel = model.viscous_friction_N_s_per_m / inertia
@@ -274,11 +354,18 @@ class AdaptiveBackstepping:
             self.fallback = False
             self.fallback_reason = ""
             self._rearm_s = -math.inf     # the monitor is not fed before this time (after a freeze)
-            (self._kf, self._kx), self._a_res = self._k_nominal, self._a_res_nominal
+        # the gains of the latched state (a restart out of a quiet hold must not keep the hold's)
+        (self._kf, self._kx), self._a_res = ((self._k_fallback, self._a_res_fallback) if self.fallback
+                                             else (self._k_nominal, self._a_res_nominal))
+        self._still_s = 0.0   # how long the reference and the joint have been still
+        self.hold_level = 0.0  # 0: tracking settings, 1: hold settings (blended in between)
         self.z1_N = self.z2_N_s = 0.0
         self._xi = None      # reference spool at t_k, A
         self._sent = deque(maxlen=max(self.delay - 1, 0) or None)  # voltages sent for [t_k+1, t_k+d)
         self._nf = None      # filtered residual of dF_L/dt, N/s
+        self._fit_k = 0.0    # the regression's residual at t_k, N/s
+        if self.regression is not None and not keep_weights:   # learnt, like the NN weights
+            self.regression.reset()
         self._u_ff = 0.0     # feedforward over [t_k, t_k+1), V
 
     def _nominal(self, inp: ControlInput) -> float:
@@ -286,6 +373,17 @@ class AdaptiveBackstepping:
         (p11, p12), (_, p22) = lin._phi
         gu0, gu1 = lin._g[0]
         nx = inp.nn_spool_rate_A_s
+        # the residual's variation over the prediction horizon, from a regression on the reference
+        # (docs/interpretation.md, "Residual anticipation"): the observer's d is the residual at t_k,
+        # late by its own and the filter's lag; the fit's change from t_k to where the law uses it
+        # (the ramp over [t_k, t_k+1], x_v ref at t_k+1, u_ff at mid-interval) is noise-free.
+        # Off on the fallback (the conservative design stays as measured).
+        reg = self.regression if not self.fallback else None
+        if reg is not None:
+            if abs(inp.force_N - inp.ref_N) <= self.cp.residual_regression_gate_N:
+                # a transient (start, a step's rise) is not the state-dependent residual: not learnt
+                reg.update(inp.ref_N, inp.ref_rate_N_s, inp.nn_force_rate_N_s)
+            self._fit_k = reg(inp.ref_N, inp.ref_rate_N_s)
         # why: the residual estimate carries the sensor noise at the observer's bandwidth straight into
         # the spool feedforward; a first-order filter trades that noise for a periodic lag error,
         # which the NN term learns (noise it cannot)
@@ -303,6 +401,9 @@ class AdaptiveBackstepping:
         d1 = -c.n2 * 0.5 * (acc + acc1)
         d0_1 = d0_k - c.n2 * T * 0.5 * (acc + acc1)
         d1_next = -c.n2 * acc1
+        if reg is not None:   # the fitted residual where the law uses it, not held from t_k
+            d1 += (reg(*_ref_ahead(inp, T)) - self._fit_k) / T     # its ramp over the committed interval
+            d0_1 += reg(*_ref_ahead(inp, self.delay * T)) - self._fit_k
         r0 = inp.ref_N
         r1, _ = _ref_ahead(inp, T)
         r2, _ = _ref_ahead(inp, 2.0 * T)
@@ -323,6 +424,8 @@ class AdaptiveBackstepping:
             rm, drm = _ref_ahead(inp, h + 0.5 * T)
             xi1 = (dr1 + c.n3 * r1 - d0_1) / c.n1
             d0_m = d0_1 - c.n2 * 0.5 * T * acc1
+            if reg is not None:
+                d0_m += reg(rm, drm) - reg(r1, dr1)
             xim = (drm + c.n3 * rm - d0_m) / c.n1
             dxim = (inp.ref_accel_N_s2 + c.n3 * drm + c.n2 * acc1 - inp.nn_force_accel_N_s2) / c.n1
             u_ff = (c.tau * (dxim - nx) + xim) / c.ks
@@ -343,6 +446,9 @@ class AdaptiveBackstepping:
             rm, drm = _ref_ahead(inp, 1.5 * T)
             ddr = inp.ref_accel_N_s2
             d0_m = d0_1 - c.n2 * 0.5 * T * acc1
+            if reg is not None:
+                # why no d_fit' term in dxim (eq. (16)'s x_v' part): measured, `robust` 0.42 -> 1.47 N
+                d0_m += reg(rm, drm) - reg(r1, dr1)
             xim = (drm + c.n3 * rm - d0_m) / c.n1
             dxim = (ddr + c.n3 * drm + c.n2 * acc1 - inp.nn_force_accel_N_s2) / c.n1
             u_ff = (c.tau * (dxim - nx) + xim) / c.ks
@@ -350,8 +456,43 @@ class AdaptiveBackstepping:
         # 3. feedback with the design's error poles
         return u_ff - self._kf * (f1 - r1) - self._kx * (x1 - xi1)
 
+    def _update_hold(self, inp: ControlInput) -> None:
+        """Quiet hold (issue 13 item 6): on a held force only sensor noise excites the loop, and the
+        fast tracking design (feedback poles, residual filter ~ the observer's bandwidth) passes it to
+        the valve. Once the reference has been still for ``hold_detect_s`` (its Taylor excursion over
+        that time within ``hold_band_N``) and the joint too, the gains and the residual filter move to
+        the hold design over ``hold_blend_s``; any motion of the reference restores the tracking
+        design at once. Gains are blended linearly (both ends are stable designs; the error is
+        small on a hold, so the switch back is near bumpless)."""
+        cp, T = self.cp, self.T
+        h = cp.hold_detect_s
+        if self.fallback:
+            # the latched fallback is the conservative design for a loop seen oscillating; the hold
+            # design is tuned on the tracking design's margins (hold poles 2000/400 destabilise the
+            # tau 2x / k_s 0.7x case), so it is not applied on top of the fallback
+            self.hold_level = 0.0
+            return
+        still = (abs(inp.ref_rate_N_s) * h + 0.5 * abs(inp.ref_accel_N_s2) * h * h <= cp.hold_band_N
+                 and (cp.hold_velocity_m_s <= 0.0 or abs(inp.cylinder_velocity_m_s) <= cp.hold_velocity_m_s))
+        self._still_s = self._still_s + T if still else 0.0
+        level = min(1.0, self.hold_level + self._hold_ramp) if self._still_s >= h else 0.0
+        if level == self.hold_level:    # gains already set (a fallback trip while holding sets its own)
+            return
+        self.hold_level = level
+        (kf, kx), a = self._k_nominal, self._a_res_nominal
+        if level > 0.0:
+            (hf, hx), ah = self._k_hold, self._a_res_hold
+            kf, kx, a = kf + level * (hf - kf), kx + level * (hx - kx), a + level * (ah - a)
+        (self._kf, self._kx), self._a_res = (kf, kx), a
+
+    @property
+    def holding(self) -> bool:
+        return self.hold_level > 0.0
+
     def compute(self, inp: ControlInput) -> float:
         c = self.c
+        if self.cp.hold_detect_s > 0.0:
+            self._update_hold(inp)
         u_nom = self._nominal(inp)
         # 4. NN compensation, eq. (18) + (20), driven by the measured error now
         zh1 = inp.force_N - inp.ref_N
@@ -361,7 +502,11 @@ class AdaptiveBackstepping:
         u = u_nom + self.nn.output(inp.spool_hat_A, alpha0)
         if not self.fallback and inp.time_s >= self._rearm_s and self.monitor(zh1, inp.time_s):
             self._tripped(inp.time_s)
-        self.nn.adapt(zh1 * self._volts_per_N)
+        if self.hold_level > 0.0:
+            g = self.cp.adaptation_gain
+            self.nn.adapt(zh1 * self._volts_per_N, g + self.hold_level * (self.cp.hold_adaptation_gain - g))
+        else:
+            self.nn.adapt(zh1 * self._volts_per_N)
         if self.delay > 1:
             self._sent.append(saturate(u, self.u_limit_V))
         self.z1_N, self.z2_N_s = zh1, zh2

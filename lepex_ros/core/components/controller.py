@@ -607,6 +607,8 @@ class ControllerComponent:
             "adaptation_frozen": frozen,
             "adaptation_freeze_reason": freeze_reason or "none",
             "robust_fallback": bool(getattr(ctrl, "fallback", False)),
+            # quiet hold (issue 13 item 6): 0 tracking design, 1 hold design, between: blending in
+            "quiet_hold_level": f"{getattr(ctrl, 'hold_level', 0.0):.3g}",
             "rebuilds": self.rebuilds,
             **preview,
         }
