@@ -36,6 +36,15 @@
       disturbance_order: 1
       nn_output_scale: 0.001
       force_range_N: 400.0
+      residual_learning_rate: 0.0
+      residual_dead_zone_N_s: 100.0
+      residual_weight_max: 100.0
+      residual_velocity_range_m_s: 0.0
+      residual_spool_range_A: 0.0
+      residual_memory_s: 0.0
+      residual_rls_p0: 100.0
+      measurement_noise_std_N: 0.0
+      disturbance_walk: 10000.0
       start_at_rest: true
     controller:
       neurons: 256
@@ -52,6 +61,29 @@
       residual_filter_rad_s: 1500.0
       spool_range_A: 0.0154
       alpha_range_N_s: 8000.0
+      nn_weight_radius_V: 0.1
+      nn_dead_zone_N: 0.0
+      nn_error_filter_rad_s: 0.0
+      oscillation_step_N: 2.0
+      oscillation_min_hz: 40.0
+      oscillation_window_s: 0.05
+      robust_fallback: true
+      fallback_pole_fast_rad_s: 500.0
+      fallback_pole_slow_rad_s: 286.0
+      fallback_residual_filter_rad_s: 500.0
+      nn_freeze_decay_s: 0.05
+      residual_regression_memory_s: 2.0
+      residual_regression_order: 2
+      residual_regression_prior_ratio: 10.0
+      residual_regression_gate_N: 1.0
+      hold_detect_s: 0.05
+      hold_band_N: 0.5
+      hold_velocity_m_s: 0.005
+      hold_pole_fast_rad_s: 2000.0
+      hold_pole_slow_rad_s: 200.0
+      hold_residual_filter_rad_s: 30.0
+      hold_adaptation_gain: 20.0
+      hold_blend_s: 0.02
     pid:
       tuning: simc
       closed_loop_time_constant_s: 0.0
@@ -63,6 +95,7 @@
       sample_period_s: 0.001
       delay_samples: 1
       plant_substeps: 10
+      plant_integrator: rk4
       eval_start_s: 1.0
     sensors:
       pressure_noise_std_Pa: 0.0
@@ -73,18 +106,18 @@ bag_recorder:
   ros__parameters:
     output_dir: /work/main/bags/paper_lockstep
     topics:
-    - /lepex/measurement
-    - /lepex/sim_truth
-    - /lepex/estimate
-    - /lepex/reference
-    - /lepex/valve_command
+    - lepex/measurement
+    - lepex/sim_truth
+    - lepex/estimate
+    - lepex/reference
+    - lepex/valve_command
     - /diagnostics
     topic_types:
-    - /lepex/measurement:sensor_msgs/msg/JointState
-    - /lepex/sim_truth:sensor_msgs/msg/JointState
-    - /lepex/estimate:sensor_msgs/msg/JointState
-    - /lepex/reference:trajectory_msgs/msg/JointTrajectory
-    - /lepex/valve_command:sensor_msgs/msg/JointState
+    - lepex/measurement:sensor_msgs/msg/JointState
+    - lepex/sim_truth:sensor_msgs/msg/JointState
+    - lepex/estimate:sensor_msgs/msg/JointState
+    - lepex/reference:trajectory_msgs/msg/JointTrajectory
+    - lepex/valve_command:sensor_msgs/msg/JointState
     - /diagnostics:diagnostic_msgs/msg/DiagnosticArray
     rt_priority: 0
     nice: 0

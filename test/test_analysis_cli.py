@@ -291,7 +291,11 @@ def test_rerun_feeds_the_samples_the_node_answered(stack, tmp_path):
     skip = {400, 401, 950}
     est, loop = Estimator(model, cfg), ForceLoop("adaptive", model, cfg)
     v = {name: run[name].copy() for name in run.fields}
-    v.update(stamps=run.samples, meas_log=run.measurement_log_ns, k=np.arange(len(run)),
+    # the synthetic topics are logged at fixed offsets after each measurement (up to 250 us): its log
+    # times must be spaced wider than that, and the recorded ones need not be (DDS reception times
+    # arrive in bursts a few us apart under load), so the bag gets its own 1 ms grid
+    meas_log = int(run.measurement_log_ns[0]) + np.arange(len(run), dtype=np.int64) * 1_000_000
+    v.update(stamps=run.samples, meas_log=meas_log, k=np.arange(len(run)),
              cmd_latency_ns=np.full(len(run), 250_000), has_cmd=np.ones(len(run), bool), has_est=np.ones(len(run), bool))
     m = Measurement()
     for k in range(len(run)):

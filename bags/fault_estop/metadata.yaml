@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 7441706128
+    nanoseconds: 8389303319
   starting_time:
-    nanoseconds_since_epoch: 1797635680891201668
-  message_count: 10211
+    nanoseconds_since_epoch: 1798102926476753527
+  message_count: 10119
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 173
+    message_count: 76
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -153,7 +153,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 34
+    message_count: 39
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -161,9 +161,9 @@ rosbag2_bagfile_information:
   files:
   - path: fault_estop_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797635680891201668
+      nanoseconds_since_epoch: 1798102926476753527
     duration:
-      nanoseconds: 7441706128
-    message_count: 10211
+      nanoseconds: 8389303319
+    message_count: 10119
   custom_data: {}
   ros_distro: jazzy

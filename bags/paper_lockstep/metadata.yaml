@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 10416950185
+    nanoseconds: 6147724690
   starting_time:
-    nanoseconds_since_epoch: 1797635636620083341
-  message_count: 12210
+    nanoseconds_since_epoch: 1798102897590441842
+  message_count: 12097
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 158
+    message_count: 65
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -168,7 +168,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 48
+    message_count: 28
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -176,9 +176,9 @@ rosbag2_bagfile_information:
   files:
   - path: paper_lockstep_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797635636620083341
+      nanoseconds_since_epoch: 1798102897590441842
     duration:
-      nanoseconds: 10416950185
-    message_count: 12210
+      nanoseconds: 6147724690
+    message_count: 12097
   custom_data: {}
   ros_distro: jazzy

@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 8464158151
+    nanoseconds: 7433041218
   starting_time:
-    nanoseconds_since_epoch: 1797635652510817367
-  message_count: 12191
+    nanoseconds_since_epoch: 1798102906770245725
+  message_count: 12260
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -72,7 +72,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-    message_count: 3000
+    message_count: 3001
   - topic_metadata:
       name: /lepex/reference
       type: trajectory_msgs/msg/JointTrajectory
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 158
+    message_count: 221
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -116,7 +116,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-    message_count: 2992
+    message_count: 3001
   - topic_metadata:
       name: /diagnostics
       type: diagnostic_msgs/msg/DiagnosticArray
@@ -152,23 +152,8 @@ rosbag2_bagfile_information:
           sec: 9223372036
           nsec: 854775807
         avoid_ros_namespace_conventions: false
-      - history: unknown
-        depth: 0
-        reliability: reliable
-        durability: volatile
-        deadline:
-          sec: 9223372036
-          nsec: 854775807
-        lifespan:
-          sec: 9223372036
-          nsec: 854775807
-        liveliness: automatic
-        liveliness_lease_duration:
-          sec: 9223372036
-          nsec: 854775807
-        avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 39
+    message_count: 35
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -176,9 +161,9 @@ rosbag2_bagfile_information:
   files:
   - path: paper_realtime_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797635652510817367
+      nanoseconds_since_epoch: 1798102906770245725
     duration:
-      nanoseconds: 8464158151
-    message_count: 12191
+      nanoseconds: 7433041218
+    message_count: 12260
   custom_data: {}
   ros_distro: jazzy
