@@ -156,15 +156,19 @@ def _hold_rms(controller: str, **flat) -> float:
 QUIET = {"observer.measurement_noise_std_N": 0.1664, "observer.disturbance_walk": 1e4}
 
 
-def test_noise_aware_gain_makes_the_hold_quieter():
-    """Measured (3 s, this test): default gain 0.108 N, Kalman gain for the robust sensors' 0.1664 N
-    with a residual walk of 1e4 N/s/sqrt(s) 0.058 N; PID 0.0348 N. Not yet <= PID (xfail below), and
-    the quieter gain costs tracking on robust (10 s max |error| 0.753 -> 2.03 N): not the default."""
-    assert _hold_rms("adaptive", **QUIET) < 0.6 * _hold_rms("adaptive")
+HOLD_OFF = {"controller.hold_detect_s": 0.0}   # the law's quiet hold (issue 13 item 6) off
 
 
-@pytest.mark.xfail(strict=True, reason="measured: the default (pole-placement) observer passes the sensor noise "
-                   "(F_L^ = y, L1 = 1.0): hold rms 0.108 N vs PID 0.0348 N; the noise-aware gains tried reach 0.051 N "
-                   "at best and cost tracking on robust (2-23 N), docs/interpretation.md")
+def test_noise_aware_gain_makes_the_hold_quieter_without_the_quiet_hold():
+    """Measured (3 s, this test, the law's quiet hold off): default gain 0.108 N, Kalman gain for the
+    robust sensors' 0.1664 N with a residual walk of 1e4 N/s/sqrt(s) 0.058 N; PID 0.0348 N. The
+    quieter gain costs tracking on robust (10 s max |error| 0.753 -> 2.03 N): not the default. With
+    the quiet hold on (the default since 2026-12-19) the Kalman gain adds nothing: 0.0250 vs 0.0245 N
+    (docs/results.md, "Quiet hold and residual anticipation")."""
+    assert _hold_rms("adaptive", **QUIET, **HOLD_OFF) < 0.6 * _hold_rms("adaptive", **HOLD_OFF)
+
+
 def test_default_adaptive_holds_a_step_no_noisier_than_pid():
+    """Issue 13 item 6. A strict xfail until the quiet hold of the law (not the observer's gain):
+    0.108 N vs PID 0.0348 N before, 0.0245 N since (3 s, this test)."""
     assert _hold_rms("adaptive") <= _hold_rms("pid")

@@ -36,12 +36,13 @@ ROS_MODULES = {k for k, v in ROSDEP_KEYS.items() if not v.startswith("python3-")
 OPTIONAL = {"pandas": "RunData.to_dataframe (lepex_ros/analysis/bagdata.py) only"}
 # a test_depend that is a pytest plugin, never imported: what uses it
 PLUGINS = {"python3-pytest-timeout": "Makefile `pytest --timeout=600`"}
-LOCAL = {"lepex_ros", "ros_test_utils", "conftest", "test_reference_preview"}
+LOCAL = {"lepex_ros"}   # plus every module of the folder read (a test importing another test's helpers)
 
 
 def imports_of(root: Path) -> dict[str, set[str]]:
     """Top-level module name -> files importing it (absolute imports, ``__import__("x")`` too)."""
     found: dict[str, set[str]] = {}
+    local = LOCAL | {p.stem for p in root.rglob("*.py")}
     for path in sorted(root.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             names = []
@@ -54,7 +55,7 @@ def imports_of(root: Path) -> dict[str, set[str]]:
                 names = [node.args[0].value]
             for name in names:
                 top = name.split(".")[0]
-                if top not in sys.stdlib_module_names and top not in LOCAL:
+                if top not in sys.stdlib_module_names and top not in local:
                     found.setdefault(top, set()).add(str(path.relative_to(root.parent)))
     return found
 
