@@ -153,3 +153,51 @@ def test_measured_acceleration_is_what_makes_the_wearer_trackable(cfg):
     assert good["max_abs_error_N"] < 5.0
     assert bad["max_abs_error_N"] > 50.0
     assert good["max_abs_error_N"] < bad["max_abs_error_N"] / 10.0
+
+
+# ----------------------------------------------------------------- the valve's orifice law (issue 13 item 7, the 2 N target)
+def test_orifice_flow_gains_are_the_two_chamber_valve(cfg):
+    """n1 g+- x_v is the rate of F_L the two-chamber plant's square-root valve gives at the joint's
+    neutral position, no motion and no leakage; both gains are 1 at the null (eq. (1)'s linearisation)."""
+    from lepex_ros.core.model import coefficients, orifice_flow_gains
+
+    p = dataclasses.replace(cfg.plant, flow_pressure_coeff_m3_per_s_Pa=0.0, leakage_m3_per_s_Pa=0.0)
+    half = 0.5 * p.supply_pressure_Pa
+    assert_allclose(orifice_flow_gains(p, half, half), (1.0, 1.0), rtol=1e-12)
+    plant = TwoChamberPlant(p, force_N=0.0, spool_A=0.0)
+    n1 = coefficients(p).n1
+    for pa, pb in ((2.18e6, 3.32e6), (1.9e6, 3.6e6), (3.0e6, 2.0e6)):
+        gp, gn = orifice_flow_gains(p, pa, pb)
+        assert (gp > 1.0 > gn) == (pa < half < pb)        # a load below the null: the opening side is stronger
+        for xv, g in ((1e-3, gp), (-1e-3, gn)):
+            _, _, dpa, dpb, _ = plant._f(0.0, 0.0, pa, pb, xv, 0.0)
+            assert_allclose(p.area_A_m2 * dpa - p.area_B_m2 * dpb, n1 * g * xv, rtol=1e-9)
+
+
+def test_valve_flow_map_round_trip_and_identity(cfg):
+    from lepex_ros.core.loop import Measurement, ValveFlowMap
+
+    with pytest.raises(ValueError, match="valve flow"):
+        ValveFlowMap(cfg.plant, "cubic")
+    assert not ValveFlowMap(cfg.plant).active
+    vm = ValveFlowMap(cfg.plant, "orifice")
+    g = vm.gains(Measurement(pressure_A_Pa=2.18e6, pressure_B_Pa=3.32e6))
+    assert g[0] != g[1]
+    for ue in (1.3, -0.7, 0.0):
+        assert_allclose(vm.effective(vm.command(ue, g), g), ue, rtol=1e-15)
+    assert vm.command(100.0, g) == cfg.plant.valve_voltage_limit_V
+
+
+def test_wearer_within_3N_with_the_orifice_map(cfg):
+    """The regression of the orifice map (docs/results.md "The wearer"): 10 s, max |F_L - r| over
+    t >= 1 s, 2.41 N measured with it; eq. (1)'s linear valve instead 4.45 N (the gain step where the
+    spool crosses zero at loads away from the null, phase 0.15-0.25 and 0.65-0.75 of the stride)."""
+    sc = SCENARIOS["wearer"]
+    assert sc.model_valve_flow == "orifice"
+    cl = ClosedLoop(cfg, sc, "adaptive")
+    assert cl.loop.valve.active and cl.estimator.valve.active
+    assert not ClosedLoop(cfg, sc, "pid").loop.valve.active          # the baseline keeps eq. (1)
+    on = run_closed_loop(cfg, sc, "adaptive").metrics
+    off = run_closed_loop(cfg, dataclasses.replace(sc, model_valve_flow="linear"), "adaptive").metrics
+    assert on["max_abs_error_N"] < 3.0
+    assert off["max_abs_error_N"] > 4.0

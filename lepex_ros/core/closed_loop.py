@@ -108,8 +108,9 @@ class ClosedLoop:
                  reference: Reference | None = None, driver=None, clock: Callable[[], float] | None = None):
         model = scenario.model_params(cfg.plant)
         self.driver = driver if driver is not None else sim_driver(cfg, scenario)
-        self.estimator = Estimator(model, cfg, scenario.initial_force_N)
-        self.loop = ForceLoop(controller, model, cfg)
+        flow = scenario.model_valve_flow
+        self.estimator = Estimator(model, cfg, scenario.initial_force_N, valve_flow=flow)
+        self.loop = ForceLoop(controller, model, cfg, valve_flow=flow)
         if isinstance(self.driver, KinematicSimDriver):     # the measured x_c'', not the joint model's
             self.estimator.accel = MeasuredAccel(model, self.driver.joint)
             self.loop.accel = MeasuredAccel(model, self.driver.joint)

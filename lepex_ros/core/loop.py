@@ -20,7 +20,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from .controllers import ControlInput, make_controller
-from .model import Geometry, coefficients, holding_spool_A, joint_acceleration
+from .model import Geometry, coefficients, holding_spool_A, joint_acceleration, orifice_flow_gains
 from .observer import RbfObserver
 from .params import Config, PlantParams
 from .plants import make_plant
@@ -129,6 +129,54 @@ class SimDriver:
             self.pending[i] = u_V
 
 
+VALVE_FLOW = ("linear", "orifice")
+
+
+class ValveFlowMap:
+    """The valve's square-root orifice law as an input map around eq. (1) (``valve_flow='orifice'``).
+
+    Eq. (1) is linear in the spool, F_L' = n1 x_v + ...: the valve linearised at the null, both
+    drops p_s/2. At the measured chamber pressures the orifice law gives n1 g x_v instead, with g
+    = g+ or g- by the spool's direction (core.model.orifice_flow_gains); away from the null force
+    g+ != g- and the gain steps where the spool crosses zero. With x_v = k_s u at rest, eq. (1) holds
+    exactly for the *effective* voltage u_e = g(sign u) u: so the observer is fed u_e for the
+    voltage that was applied, and the controller's voltage (computed for eq. (1), i.e. an effective
+    one) is sent as u = u_e / g(sign u_e). Nothing inside the observer or the law changes; only the
+    gain step at the spool's zero crossing and the load-dependent gain leave eq. (1)'s residual.
+    The gains are taken at the pressures measured at t_k, for the voltage held over [t_k, t_k+1) and
+    the one computed at t_k alike. ``linear``: the identity (eq. (1) as it stands, bit for bit).
+
+    Why a map on the voltage and not a term in the observer and the law (tried first, measured): the
+    extra flow n1 (g - 1) x_v_hat as a known input of their one-step predictions, with the spool
+    reference divided by g, gave `wearer` 2.74 N but made `robust` diverge (797 N; even with an exact
+    model, and with a constant g = 0.83): the observer's and the law's gains are designed for n1, and
+    a known term proportional to their own spool estimate moves their poles. The map keeps both
+    loops as designed."""
+
+    def __init__(self, model: PlantParams, valve_flow: str = "linear"):
+        if valve_flow not in VALVE_FLOW:
+            raise ValueError(f"unknown valve flow model {valve_flow!r}; allowed: {', '.join(VALVE_FLOW)}")
+        self.model = model if valve_flow == "orifice" else None
+        self.u_limit_V = model.valve_voltage_limit_V
+
+    @property
+    def active(self) -> bool:
+        return self.model is not None
+
+    def gains(self, m: "Measurement") -> tuple[float, float]:
+        return orifice_flow_gains(self.model, m.pressure_A_Pa, m.pressure_B_Pa)
+
+    @staticmethod
+    def effective(u_V: float, gains: tuple[float, float]) -> float:
+        """The effective (eq. (1)) voltage of the applied ``u_V``."""
+        return u_V * (gains[0] if u_V >= 0.0 else gains[1])
+
+    def command(self, u_eff_V: float, gains: tuple[float, float]) -> float:
+        """The voltage to send for the effective ``u_eff_V`` (saturated at the valve limit)."""
+        u = u_eff_V / (gains[0] if u_eff_V >= 0.0 else gains[1])
+        return min(max(u, -self.u_limit_V), self.u_limit_V) if math.isfinite(u) else 0.0
+
+
 class _ModelAccel:
     """x_c'' at a measurement from the joint model (observer and controller both need it).
 
@@ -154,8 +202,9 @@ class _ModelAccel:
 class Estimator:
     """The observer node's core: eq. (8) + (11) advanced once per measurement."""
 
-    def __init__(self, model: PlantParams, cfg: Config, initial_force_N: float = 0.0):
+    def __init__(self, model: PlantParams, cfg: Config, initial_force_N: float = 0.0, valve_flow: str = "linear"):
         self.observer = RbfObserver(model, cfg.observer, cfg.loop.sample_period_s)
+        self.valve = ValveFlowMap(model, valve_flow)
         self.accel = _ModelAccel(model)
         self.x0_A = initial_spool_A(model, initial_force_N)
         self.start_at_rest = cfg.observer.start_at_rest
@@ -168,13 +217,16 @@ class Estimator:
     def update(self, m: Measurement) -> Estimate:
         acc, _ = self.accel(m)
         obs = self.observer
+        u = m.valve_command_V
+        if self.valve.active:       # the voltage eq. (1) sees (ValveFlowMap)
+            u = self.valve.effective(u, self.valve.gains(m))
         if self._prev is None:
             obs.reset(force_N=m.force_N, spool_A=self.x0_A)
             if self.start_at_rest:
-                obs.start_at_rest(m.valve_command_V, m.cylinder_velocity_m_s)
+                obs.start_at_rest(u, m.cylinder_velocity_m_s)
         else:
             obs.update(m.force_N, *self._prev)
-        self._prev = (m.valve_command_V, m.cylinder_velocity_m_s, acc)
+        self._prev = (u, m.cylinder_velocity_m_s, acc)
         e = self.est
         e.sample, e.time_s = m.sample, m.time_s
         e.force_N, e.spool_A = obs.force_N, obs.spool_A
@@ -187,9 +239,11 @@ class Estimator:
 class ForceLoop:
     """The controller node's core: one voltage per (measurement, estimate, reference) triple."""
 
-    def __init__(self, kind: str, model: PlantParams, cfg: Config):
+    def __init__(self, kind: str, model: PlantParams, cfg: Config, valve_flow: str = "linear"):
         self.ctrl = make_controller(kind, model, cfg.controller, cfg.pid, cfg.loop.sample_period_s,
                                     cfg.loop.delay_samples)
+        # the orifice map for the model-based laws; PID keeps eq. (1) (the baseline as tuned)
+        self.valve = ValveFlowMap(model, valve_flow if kind != "pid" else "linear")
         self.accel = _ModelAccel(model)
         self.inp = ControlInput()
 
@@ -207,4 +261,8 @@ class ForceLoop:
         inp.nn_force_accel_N_s2 = e.residual_force_accel_N_s2
         inp.ref_N, inp.ref_rate_N_s, inp.ref_accel_N_s2 = ref
         inp.u_applied_V = m.valve_command_V
-        return self.ctrl.compute(inp)
+        if not self.valve.active:
+            return self.ctrl.compute(inp)
+        gains = self.valve.gains(m)
+        inp.u_applied_V = self.valve.effective(m.valve_command_V, gains)
+        return self.valve.command(self.ctrl.compute(inp), gains)

@@ -105,3 +105,24 @@ def cylinder_acceleration(p: PlantParams, geom: Geometry, phi: float, dphi: floa
 def holding_spool_A(c: Coefficients, force_N: float) -> float:
     """Spool opening that holds ``force_N`` at rest: eq. (1) with F_L' = 0, x_c' = 0."""
     return (c.n3 * force_N - c.n4) / c.n1
+
+
+def orifice_flow_gains(p: PlantParams, pressure_A_Pa: float, pressure_B_Pa: float) -> tuple[float, float]:
+    """(g+, g-): eq. (1)'s spool gain n1 times g is the square-root orifice law's at these chamber
+    pressures, for x_v >= 0 (P -> A, B -> T) and x_v < 0 (P -> B, A -> T).
+
+    Eq. (1) linearises the valve at the null, both drops p_s/2. A servo valve's port flow is
+    Kq_i x_v sqrt(drop / (p_s/2)); with the port gains matched to the areas (Kq_i ~ A_i, the
+    two-chamber plant's valve) the rate of F_L = A1 p_A - A2 p_B it gives is n1 x_v times the
+    area-weighted root of the drops: g+ = (A1 sqrt((p_s - p_A)/h) + A2 sqrt(p_B/h)) / (A1 + A2),
+    g- = (A1 sqrt(p_A/h) + A2 sqrt((p_s - p_B)/h)) / (A1 + A2), h = p_s/2 (1 at the null). At a
+    load away from the null g+ != g-: the flow gain steps where the spool crosses zero.
+    Pressures are clipped into [0, p_s] (the drops cannot be negative)."""
+    ps, a1, a2 = p.supply_pressure_Pa, p.area_A_m2, p.area_B_m2
+    inv_h = 2.0 / ps
+    pa, pb = min(max(pressure_A_Pa, 0.0), ps), min(max(pressure_B_Pa, 0.0), ps)
+    s = 1.0 / (a1 + a2)
+    sq = math.sqrt
+    return ((a1 * sq((ps - pa) * inv_h) + a2 * sq(pb * inv_h)) * s,
+            (a1 * sq(pa * inv_h) + a2 * sq((ps - pb) * inv_h)) * s)
+

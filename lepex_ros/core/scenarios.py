@@ -10,7 +10,9 @@
   the joint); x_c', phi', x_c'' from the angle/position channels as the rig's A/D gives them
   (``joint_sensing='kinematic'``, core.closed_loop.KinematicSimDriver); the controller tracks the `gait` assistive force (250 N peak) phase-locked to the motion: the
   same 1 Hz cadence, stride phase 0 = heel strike in both, so the force peaks at push-off (50 % of
-  stride), where the ankle plantarflexes fastest; 10 s.
+  stride), where the ankle plantarflexes fastest; the observer and controller see the valve through
+  the square-root orifice law at the measured chamber pressures (``model_valve_flow='orifice'``,
+  core.loop.ValveFlowMap); 10 s.
 """
 from __future__ import annotations
 
@@ -41,6 +43,10 @@ class Scenario:
     # kinematic_bandwidth_hz, whose x_c'' replaces the joint model's; core.closed_loop.sim_driver)
     joint_sensing: str = "truth"
     kinematic_bandwidth_hz: float = 20.0
+    # the observer's and controller's valve flow model: 'linear' (eq. (1)'s constant n1) or 'orifice'
+    # (n1 times the square-root law's gain at the measured chamber pressures, by the spool's sign;
+    # core.model.orifice_flow_gains); core.closed_loop.ClosedLoop passes it to both
+    model_valve_flow: str = "linear"
 
     def model_params(self, truth: PlantParams) -> PlantParams:
         """The observer's and controller's model: the truth (with ``model_values`` in place of its own
@@ -66,6 +72,9 @@ SCENARIOS["wearer"] = dataclasses.replace(
     SCENARIOS["robust"], name="wearer", plant="wearer",
     reference=GaitReference(peak_N=250.0, cadence_hz=Wearer().motion.cadence_hz),
     joint_sensing="kinematic", kinematic_bandwidth_hz=40.0,   # 40 Hz: the best of 10-80 Hz (docs/results.md)
+    # the valve's square-root law at the measured pressures around eq. (1): its gain step where the
+    # spool crosses zero at a load away from the null was the largest part of the error (docs/results.md)
+    model_valve_flow="orifice",
     description="robust's model errors and sensors; the ankle driven by a walking person (imposed gait)")
 
 
