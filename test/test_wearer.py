@@ -129,6 +129,20 @@ def test_kinematic_filter_exact_on_a_parabola_and_checked():
     assert_allclose((v, a), (3.0 * t[-1] + 0.1, 3.0), rtol=1e-9)
     with pytest.raises(ParameterError, match="bandwidth_hz"):
         KinematicFilter(T, 600.0)
+    with pytest.raises(ParameterError, match="order"):
+        KinematicFilter(T, 20.0, order=5)
+
+
+def test_constant_jerk_filter_exact_on_a_cubic():
+    f = KinematicFilter(T, 20.0, order=4)
+    t = np.arange(0.0, 1.0, T)
+    for tk in t:
+        v, a = f.update(2.0 * tk**3 - 0.5 * tk * tk + 0.1 * tk)
+    assert_allclose((v, a), (6.0 * t[-1] ** 2 - t[-1] + 0.1, 12.0 * t[-1] - 1.0), rtol=1e-7)
+    g = KinematicFilter(T, 20.0)              # constant acceleration: lags a cubic by its jerk
+    for tk in t:
+        v3, a3 = g.update(2.0 * tk**3 - 0.5 * tk * tk + 0.1 * tk)
+    assert abs(a3 - (12.0 * t[-1] - 1.0)) > 0.1
 
 
 def test_scenario_wires_the_measured_kinematics(cfg):
@@ -144,8 +158,8 @@ def test_scenario_wires_the_measured_kinematics(cfg):
 
 
 def test_measured_acceleration_is_what_makes_the_wearer_trackable(cfg):
-    """The logic, not a design target met (docs/results.md "The wearer": 2.7 N at 10 s against the 2 N
-    target): with the joint model's x_c'' (the cuff torque is not in eq. (1) line 1) the loop is off by
+    """The logic (the 2 N target is test_wearer_meets_the_2N_target): with the joint model's x_c''
+    (the cuff torque is not in eq. (1) line 1) the loop is off by
     ~140 N; with x_c' and x_c'' from the measured position it is within a few N. 2 s runs."""
     sc = SCENARIOS["wearer"]
     good = run_closed_loop(cfg, sc, "adaptive", duration_s=2.0).metrics
@@ -188,16 +202,19 @@ def test_valve_flow_map_round_trip_and_identity(cfg):
     assert vm.command(100.0, g) == cfg.plant.valve_voltage_limit_V
 
 
-def test_wearer_within_3N_with_the_orifice_map(cfg):
-    """The regression of the orifice map (docs/results.md "The wearer"): 10 s, max |F_L - r| over
-    t >= 1 s, 2.41 N measured with it; eq. (1)'s linear valve instead 4.45 N (the gain step where the
-    spool crosses zero at loads away from the null, phase 0.15-0.25 and 0.65-0.75 of the stride)."""
+def test_wearer_meets_the_2N_target(cfg):
+    """The wearer target (docs/results.md "The wearer"): 10 s, max |F_L - r| over t >= 1 s <= 2 N,
+    1.874 N measured (PID 15.68 N); each of its two parts is needed: eq. (1)'s linear valve instead of
+    the orifice map 3.63 N (the gain step where the spool crosses zero at loads away from the null),
+    the constant-acceleration kinematic filter at 40 Hz instead of the constant-jerk one at 20 Hz
+    2.41 N (its x_c', x_c'' lag the gait by its jerk)."""
     sc = SCENARIOS["wearer"]
-    assert sc.model_valve_flow == "orifice"
+    assert sc.model_valve_flow == "orifice" and sc.kinematic_filter_order == 4
     cl = ClosedLoop(cfg, sc, "adaptive")
     assert cl.loop.valve.active and cl.estimator.valve.active
     assert not ClosedLoop(cfg, sc, "pid").loop.valve.active          # the baseline keeps eq. (1)
-    on = run_closed_loop(cfg, sc, "adaptive").metrics
-    off = run_closed_loop(cfg, dataclasses.replace(sc, model_valve_flow="linear"), "adaptive").metrics
-    assert on["max_abs_error_N"] < 3.0
-    assert off["max_abs_error_N"] > 4.0
+    assert run_closed_loop(cfg, sc, "adaptive").metrics["max_abs_error_N"] <= 2.0
+    linear = dataclasses.replace(sc, model_valve_flow="linear")
+    assert run_closed_loop(cfg, linear, "adaptive").metrics["max_abs_error_N"] > 3.0
+    accel_filter = dataclasses.replace(sc, kinematic_filter_order=3, kinematic_bandwidth_hz=40.0)
+    assert run_closed_loop(cfg, accel_filter, "adaptive").metrics["max_abs_error_N"] > 2.2

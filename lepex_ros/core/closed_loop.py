@@ -46,7 +46,8 @@ class KinematicSimDriver(SimDriver):
         daq = load_daq_config(default_daq_config_path())
         cal = (daq.inputs["joint_angle"], daq.inputs["cylinder_position"])
         lsb = tuple(abs(c.gain) * (c.range_max_V - c.range_min_V) / (2**c.bits - 1) for c in cal)
-        self.joint = JointChannels(self.T, scenario.kinematic_bandwidth_hz, lsb, tuple(c.noise_std for c in cal))
+        self.joint = JointChannels(self.T, scenario.kinematic_bandwidth_hz, lsb, tuple(c.noise_std for c in cal),
+                                   order=scenario.kinematic_filter_order)
         self._sampled = -1
 
     def sample(self) -> Measurement:

@@ -43,6 +43,7 @@ class Scenario:
     # kinematic_bandwidth_hz, whose x_c'' replaces the joint model's; core.closed_loop.sim_driver)
     joint_sensing: str = "truth"
     kinematic_bandwidth_hz: float = 20.0
+    kinematic_filter_order: int = 3       # the kinematic filter's model: 3 constant acceleration, 4 constant jerk
     # the observer's and controller's valve flow model: 'linear' (eq. (1)'s constant n1) or 'orifice'
     # (n1 times the square-root law's gain at the measured chamber pressures, by the spool's sign;
     # core.model.orifice_flow_gains); core.closed_loop.ClosedLoop passes it to both
@@ -71,7 +72,9 @@ SCENARIOS: dict[str, Scenario] = {
 SCENARIOS["wearer"] = dataclasses.replace(
     SCENARIOS["robust"], name="wearer", plant="wearer",
     reference=GaitReference(peak_N=250.0, cadence_hz=Wearer().motion.cadence_hz),
-    joint_sensing="kinematic", kinematic_bandwidth_hz=40.0,   # 40 Hz: the best of 10-80 Hz (docs/results.md)
+    # a constant-jerk filter at 20 Hz: the gait's x_c', x_c'' lag a constant-acceleration one by its jerk
+    # (40 Hz, the best of 10-80 Hz for that filter: 2.41 N; this one 1.87 N; docs/results.md)
+    joint_sensing="kinematic", kinematic_bandwidth_hz=20.0, kinematic_filter_order=4,
     # the valve's square-root law at the measured pressures around eq. (1): its gain step where the
     # spool crosses zero at a load away from the null was the largest part of the error (docs/results.md)
     model_valve_flow="orifice",

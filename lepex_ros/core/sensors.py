@@ -1,7 +1,7 @@
 """Pressure transducers and A/D: white noise and quantisation on p_A, p_B, then F_L = A1 p_A - A2 p_B.
 
 Also the joint's angle and position channels and a model-free velocity/acceleration filter for them
-(:class:`JointChannels`, :class:`KinematicFilter`; the ``wearer`` scenario, issue 13 item 7).
+(:class:`JointChannels`, :class:`KinematicFilter` of order 3 or 4; the ``wearer`` scenario, issue 13 item 7).
 """
 from __future__ import annotations
 
@@ -58,31 +58,52 @@ class KinematicFilter:
     gains (numerically, Ackermann) that put the error poles (I - K C) Phi at a triple pole
     exp(-2 pi f_b T). Its errors come from jerk (lag ~ jerk / (2 pi f_b)^2 in velocity) and from the
     position noise (amplified ~ (2 pi f_b)^k in the k-th derivative).
+
+    ``order`` 4: constant jerk instead (a fourth state j, x- adds T^3/6 j, v- T^2/2 j, a- T j; a
+    quadruple pole): exact on a cubic, its lag comes from the snap. On the `wearer` gait (harmonics
+    up to ~4 Hz) it lags less at a lower bandwidth, so it passes less position noise: measured x_c'
+    error rms 5.9e-4 m/s at 20 Hz against 7.4e-4 m/s for order 3 at 40 Hz, x_c'' 0.12 against 0.20 m/s^2
+    (docs/results.md, "The wearer").
     """
 
-    def __init__(self, period_s: float, bandwidth_hz: float):
+    def __init__(self, period_s: float, bandwidth_hz: float, order: int = 3):
         from .discrete import ackermann
         from .params import ParameterError
 
         if not (isinstance(bandwidth_hz, (int, float)) and 0.0 < bandwidth_hz < 0.5 / period_s):
             raise ParameterError("kinematic filter", "bandwidth_hz", bandwidth_hz,
                                  f"(0, {0.5 / period_s:g}) Hz (below the Nyquist frequency)")
+        if order not in (3, 4):
+            raise ParameterError("kinematic filter", "order", order, "3 (constant acceleration) or 4 (constant jerk)")
         T = period_s
-        phi = np.array([[1.0, T, 0.5 * T * T], [0.0, 1.0, T], [0.0, 0.0, 1.0]])
-        c = np.array([1.0, 0.0, 0.0])
+        # the Taylor model of constant acceleration (order 3) or constant jerk (order 4)
+        phi = np.array([[T ** (j - i) / math.factorial(j - i) if j >= i else 0.0 for j in range(order)]
+                        for i in range(order)])
+        c = np.zeros(order)
+        c[0] = 1.0
         z = math.exp(-2.0 * math.pi * bandwidth_hz * T)
         # observer of the pair (Phi, C Phi): eig(Phi - K C Phi) = eig((I - K C) Phi)
-        k = ackermann(phi.T, (c @ phi), [z, z, z])
-        self.T, self.gain = T, tuple(float(g) for g in k)
-        self.x = self.v = self.a = 0.0
+        k = ackermann(phi.T, (c @ phi), [z] * order)
+        self.T, self.gain, self.order = T, tuple(float(g) for g in k), order
+        self._phi = phi
+        self.x = self.v = self.a = self.j = 0.0
         self.started = False
 
     def update(self, y: float) -> tuple[float, float]:
         """Correct with the position ``y`` at this sample; return (velocity, acceleration)."""
         if not self.started:
-            self.x, self.v, self.a, self.started = y, 0.0, 0.0, True
+            self.x, self.v, self.a, self.j, self.started = y, 0.0, 0.0, 0.0, True
             return 0.0, 0.0
         T = self.T
+        if self.order == 4:
+            h2, h3 = 0.5 * T * T, T * T * T / 6.0
+            x = self.x + T * self.v + h2 * self.a + h3 * self.j
+            v = self.v + T * self.a + h2 * self.j
+            a = self.a + T * self.j
+            r = y - x
+            kx, kv, ka, kj = self.gain
+            self.x, self.v, self.a, self.j = x + kx * r, v + kv * r, a + ka * r, self.j + kj * r
+            return self.v, self.a
         x = self.x + T * self.v + 0.5 * T * T * self.a
         v = self.v + T * self.a
         r = y - x
@@ -100,9 +121,9 @@ class JointChannels:
     """
 
     def __init__(self, period_s: float, bandwidth_hz: float, lsb: tuple[float, float], noise: tuple[float, float],
-                 seed: int = 13):
-        self.phi = KinematicFilter(period_s, bandwidth_hz)
-        self.xc = KinematicFilter(period_s, bandwidth_hz)
+                 seed: int = 13, order: int = 3):
+        self.phi = KinematicFilter(period_s, bandwidth_hz, order)
+        self.xc = KinematicFilter(period_s, bandwidth_hz, order)
         self.lsb, self.noise = lsb, noise
         self._rng = np.random.default_rng(seed)
         self.cylinder_accel_m_s2 = 0.0
