@@ -196,3 +196,27 @@ def test_valve_mismatch_stable_with_the_fallback():
     assert m["max_abs_error_N"] <= 5.0 and m["rms_error_N"] < 2.0
     nofb = _run(VALVE, controller__robust_fallback=False)
     assert nofb["max_abs_error_N"] > 100.0
+
+
+def _campaign_sample(shipped_box, index: int, **over) -> dict:
+    """Sample ``index`` of the 32-sample campaign of the shipped box (seed 1), 3 s, as `lepex campaign` runs it."""
+    from lepex_ros.app.campaign import load_box, draw_samples
+
+    s = draw_samples(load_box(shipped_box), 32, 1)[index - 1]
+    assert s.reference == "scenario" and s.noise_seed is not None
+    cfg = load_config("config/paper_rig.yaml").replace(**{"sensors.seed": s.noise_seed},
+                                                     **{k.replace("__", "."): v for k, v in over.items()})
+    a = apply(cfg, get_scenario("robust"), s.mismatch(cfg))
+    return run_closed_loop(a.cfg, a.scenario, "adaptive", duration_s=3.0).metrics
+
+
+def test_campaign_sample_20_nn_no_worse_than_without(shipped_box):
+    """Campaign sample 20 (model beta 1.44x, Kq 1.23x, truth Coulomb friction 156 N, 60 kg): the NN
+    carries ~0.026 V at the sine's negative peak; an error excursion moved its input alpha_1 =
+    -K1 z_1 + r' off the learnt support, its output fell to 0 and the error grew to 43.4 N (24.9 N with
+    the NN off). With z_1 clipped to +-10 N in the NN's input: 15.3 N (docs/results.md)."""
+    on = _campaign_sample(shipped_box, 20)
+    off = _campaign_sample(shipped_box, 20, controller__nn_enabled=False)
+    unclipped = _campaign_sample(shipped_box, 20, controller__nn_input_error_clip_N=0.0)
+    assert on["max_abs_error_N"] <= 0.8 * off["max_abs_error_N"]
+    assert unclipped["max_abs_error_N"] > 1.5 * off["max_abs_error_N"]

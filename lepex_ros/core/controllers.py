@@ -499,7 +499,13 @@ class AdaptiveBackstepping:
         dfl0 = c.n1 * inp.spool_hat_A - c.n2 * inp.cylinder_velocity_m_s - c.n3 * inp.force_hat_N + c.n4 + inp.nn_force_rate_N_s
         alpha0 = -self.cp.K1 * zh1 + inp.ref_rate_N_s
         zh2 = dfl0 - alpha0
-        u = u_nom + self.nn.output(inp.spool_hat_A, alpha0)
+        zc = self.cp.nn_input_error_clip_N
+        if zc > 0.0 and abs(zh1) > zc:
+            # the NN's input alpha_1 with the error part clipped: the weights learnt at small errors
+            # stay in use during an excursion instead of the input leaving their support (docs/results.md)
+            u = u_nom + self.nn.output(inp.spool_hat_A, -self.cp.K1 * math.copysign(zc, zh1) + inp.ref_rate_N_s)
+        else:
+            u = u_nom + self.nn.output(inp.spool_hat_A, alpha0)
         if not self.fallback and inp.time_s >= self._rearm_s and self.monitor(zh1, inp.time_s):
             self._tripped(inp.time_s)
         if self.hold_level > 0.0:
