@@ -218,3 +218,15 @@ def test_wearer_meets_the_2N_target(cfg):
     assert run_closed_loop(cfg, linear, "adaptive").metrics["max_abs_error_N"] > 3.0
     accel_filter = dataclasses.replace(sc, kinematic_filter_order=3, kinematic_bandwidth_hz=40.0)
     assert run_closed_loop(cfg, accel_filter, "adaptive").metrics["max_abs_error_N"] > 2.2
+
+
+def test_node_components_build_the_scenarios_valve_map(cfg):
+    """The observer and controller components build their Estimator/ForceLoop with the scenario's valve
+    flow model, as ClosedLoop does (the driver still refuses `wearer` on the node stack)."""
+    from lepex_ros.core.components.controller import ControllerComponent
+    from lepex_ros.core.components.observer import ObserverComponent
+
+    assert ObserverComponent._new_estimator(cfg, SCENARIOS["wearer"]).valve.active
+    assert ControllerComponent._new_loop(cfg, SCENARIOS["wearer"], "adaptive").valve.active
+    assert not ObserverComponent._new_estimator(cfg, SCENARIOS["robust"]).valve.active
+    assert not ControllerComponent._new_loop(cfg, SCENARIOS["robust"], "adaptive").valve.active

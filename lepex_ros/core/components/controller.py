@@ -270,7 +270,7 @@ class ControllerComponent:
     @staticmethod
     def _new_loop(cfg: Config, scenario: Scenario, kind: str) -> ForceLoop:
         try:
-            return ForceLoop(kind, scenario.model_params(cfg.plant), cfg)
+            return ForceLoop(kind, scenario.model_params(cfg.plant), cfg, valve_flow=scenario.model_valve_flow)
         except (ArithmeticError, ValueError) as exc:
             raise ValueError(f"cannot build the {kind} controller from these values: {exc}") from None
 

@@ -160,7 +160,8 @@ class ObserverComponent:
     @staticmethod
     def _new_estimator(cfg: Config, scenario: Scenario) -> Estimator:
         try:
-            est = Estimator(scenario.model_params(cfg.plant), cfg, scenario.initial_force_N)
+            est = Estimator(scenario.model_params(cfg.plant), cfg, scenario.initial_force_N,
+                            valve_flow=scenario.model_valve_flow)
         except (ArithmeticError, ValueError) as exc:     # numpy's LinAlgError is a ValueError
             raise ValueError(f"cannot build the observer from these values: {exc}") from None
         gains = est.observer.ld
