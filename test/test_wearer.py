@@ -129,6 +129,20 @@ def test_kinematic_filter_exact_on_a_parabola_and_checked():
     assert_allclose((v, a), (3.0 * t[-1] + 0.1, 3.0), rtol=1e-9)
     with pytest.raises(ParameterError, match="bandwidth_hz"):
         KinematicFilter(T, 600.0)
+    with pytest.raises(ParameterError, match="order"):
+        KinematicFilter(T, 20.0, order=5)
+
+
+def test_constant_jerk_filter_exact_on_a_cubic():
+    f = KinematicFilter(T, 20.0, order=4)
+    t = np.arange(0.0, 1.0, T)
+    for tk in t:
+        v, a = f.update(2.0 * tk**3 - 0.5 * tk * tk + 0.1 * tk)
+    assert_allclose((v, a), (6.0 * t[-1] ** 2 - t[-1] + 0.1, 12.0 * t[-1] - 1.0), rtol=1e-7)
+    g = KinematicFilter(T, 20.0)              # constant acceleration: lags a cubic by its jerk
+    for tk in t:
+        v3, a3 = g.update(2.0 * tk**3 - 0.5 * tk * tk + 0.1 * tk)
+    assert abs(a3 - (12.0 * t[-1] - 1.0)) > 0.1
 
 
 def test_scenario_wires_the_measured_kinematics(cfg):
@@ -144,8 +158,8 @@ def test_scenario_wires_the_measured_kinematics(cfg):
 
 
 def test_measured_acceleration_is_what_makes_the_wearer_trackable(cfg):
-    """The logic, not a design target met (docs/results.md "The wearer": 2.7 N at 10 s against the 2 N
-    target): with the joint model's x_c'' (the cuff torque is not in eq. (1) line 1) the loop is off by
+    """The logic (the 2 N target is test_wearer_meets_the_2N_target): with the joint model's x_c''
+    (the cuff torque is not in eq. (1) line 1) the loop is off by
     ~140 N; with x_c' and x_c'' from the measured position it is within a few N. 2 s runs."""
     sc = SCENARIOS["wearer"]
     good = run_closed_loop(cfg, sc, "adaptive", duration_s=2.0).metrics
@@ -153,3 +167,66 @@ def test_measured_acceleration_is_what_makes_the_wearer_trackable(cfg):
     assert good["max_abs_error_N"] < 5.0
     assert bad["max_abs_error_N"] > 50.0
     assert good["max_abs_error_N"] < bad["max_abs_error_N"] / 10.0
+
+
+# ----------------------------------------------------------------- the valve's orifice law (issue 13 item 7, the 2 N target)
+def test_orifice_flow_gains_are_the_two_chamber_valve(cfg):
+    """n1 g+- x_v is the rate of F_L the two-chamber plant's square-root valve gives at the joint's
+    neutral position, no motion and no leakage; both gains are 1 at the null (eq. (1)'s linearisation)."""
+    from lepex_ros.core.model import coefficients, orifice_flow_gains
+
+    p = dataclasses.replace(cfg.plant, flow_pressure_coeff_m3_per_s_Pa=0.0, leakage_m3_per_s_Pa=0.0)
+    half = 0.5 * p.supply_pressure_Pa
+    assert_allclose(orifice_flow_gains(p, half, half), (1.0, 1.0), rtol=1e-12)
+    plant = TwoChamberPlant(p, force_N=0.0, spool_A=0.0)
+    n1 = coefficients(p).n1
+    for pa, pb in ((2.18e6, 3.32e6), (1.9e6, 3.6e6), (3.0e6, 2.0e6)):
+        gp, gn = orifice_flow_gains(p, pa, pb)
+        assert (gp > 1.0 > gn) == (pa < half < pb)        # a load below the null: the opening side is stronger
+        for xv, g in ((1e-3, gp), (-1e-3, gn)):
+            _, _, dpa, dpb, _ = plant._f(0.0, 0.0, pa, pb, xv, 0.0)
+            assert_allclose(p.area_A_m2 * dpa - p.area_B_m2 * dpb, n1 * g * xv, rtol=1e-9)
+
+
+def test_valve_flow_map_round_trip_and_identity(cfg):
+    from lepex_ros.core.loop import Measurement, ValveFlowMap
+
+    with pytest.raises(ValueError, match="valve flow"):
+        ValveFlowMap(cfg.plant, "cubic")
+    assert not ValveFlowMap(cfg.plant).active
+    vm = ValveFlowMap(cfg.plant, "orifice")
+    g = vm.gains(Measurement(pressure_A_Pa=2.18e6, pressure_B_Pa=3.32e6))
+    assert g[0] != g[1]
+    for ue in (1.3, -0.7, 0.0):
+        assert_allclose(vm.effective(vm.command(ue, g), g), ue, rtol=1e-15)
+    assert vm.command(100.0, g) == cfg.plant.valve_voltage_limit_V
+
+
+def test_wearer_meets_the_2N_target(cfg):
+    """The wearer target (docs/results.md "The wearer"): 10 s, max |F_L - r| over t >= 1 s <= 2 N,
+    1.874 N measured (PID 15.68 N); each of its two parts is needed: eq. (1)'s linear valve instead of
+    the orifice map 3.63 N (the gain step where the spool crosses zero at loads away from the null),
+    the constant-acceleration kinematic filter at 40 Hz instead of the constant-jerk one at 20 Hz
+    2.41 N (its x_c', x_c'' lag the gait by its jerk)."""
+    sc = SCENARIOS["wearer"]
+    assert sc.model_valve_flow == "orifice" and sc.kinematic_filter_order == 4
+    cl = ClosedLoop(cfg, sc, "adaptive")
+    assert cl.loop.valve.active and cl.estimator.valve.active
+    assert not ClosedLoop(cfg, sc, "pid").loop.valve.active          # the baseline keeps eq. (1)
+    assert run_closed_loop(cfg, sc, "adaptive").metrics["max_abs_error_N"] <= 2.0
+    linear = dataclasses.replace(sc, model_valve_flow="linear")
+    assert run_closed_loop(cfg, linear, "adaptive").metrics["max_abs_error_N"] > 3.0
+    accel_filter = dataclasses.replace(sc, kinematic_filter_order=3, kinematic_bandwidth_hz=40.0)
+    assert run_closed_loop(cfg, accel_filter, "adaptive").metrics["max_abs_error_N"] > 2.2
+
+
+def test_node_components_build_the_scenarios_valve_map(cfg):
+    """The observer and controller components build their Estimator/ForceLoop with the scenario's valve
+    flow model, as ClosedLoop does (the driver still refuses `wearer` on the node stack)."""
+    from lepex_ros.core.components.controller import ControllerComponent
+    from lepex_ros.core.components.observer import ObserverComponent
+
+    assert ObserverComponent._new_estimator(cfg, SCENARIOS["wearer"]).valve.active
+    assert ControllerComponent._new_loop(cfg, SCENARIOS["wearer"], "adaptive").valve.active
+    assert not ObserverComponent._new_estimator(cfg, SCENARIOS["robust"]).valve.active
+    assert not ControllerComponent._new_loop(cfg, SCENARIOS["robust"], "adaptive").valve.active

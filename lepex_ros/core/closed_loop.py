@@ -46,7 +46,8 @@ class KinematicSimDriver(SimDriver):
         daq = load_daq_config(default_daq_config_path())
         cal = (daq.inputs["joint_angle"], daq.inputs["cylinder_position"])
         lsb = tuple(abs(c.gain) * (c.range_max_V - c.range_min_V) / (2**c.bits - 1) for c in cal)
-        self.joint = JointChannels(self.T, scenario.kinematic_bandwidth_hz, lsb, tuple(c.noise_std for c in cal))
+        self.joint = JointChannels(self.T, scenario.kinematic_bandwidth_hz, lsb, tuple(c.noise_std for c in cal),
+                                   order=scenario.kinematic_filter_order)
         self._sampled = -1
 
     def sample(self) -> Measurement:
@@ -108,8 +109,9 @@ class ClosedLoop:
                  reference: Reference | None = None, driver=None, clock: Callable[[], float] | None = None):
         model = scenario.model_params(cfg.plant)
         self.driver = driver if driver is not None else sim_driver(cfg, scenario)
-        self.estimator = Estimator(model, cfg, scenario.initial_force_N)
-        self.loop = ForceLoop(controller, model, cfg)
+        flow = scenario.model_valve_flow
+        self.estimator = Estimator(model, cfg, scenario.initial_force_N, valve_flow=flow)
+        self.loop = ForceLoop(controller, model, cfg, valve_flow=flow)
         if isinstance(self.driver, KinematicSimDriver):     # the measured x_c'', not the joint model's
             self.estimator.accel = MeasuredAccel(model, self.driver.joint)
             self.loop.accel = MeasuredAccel(model, self.driver.joint)
