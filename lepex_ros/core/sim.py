@@ -54,7 +54,18 @@ def run_closed_loop(cfg: Config, scenario: Scenario, controller: str = "adaptive
     wall = clock() - wall0
     table = np.array(rows, dtype=float).reshape(len(rows), len(TRACE_FIELDS))
     tr = {k: table[:, i].copy() for i, k in enumerate(TRACE_FIELDS)}
+    m = closed_loop_metrics(cfg, scenario, controller, duration, tr, wall,
+                            float(ctrl.nn.weight_norm()) if hasattr(ctrl, "nn") else None,
+                            estimator.observer.weight_norm())
+    return SimResult(tr, m)
 
+
+def closed_loop_metrics(cfg: Config, scenario: Scenario, controller: str, duration: float, tr: dict, wall: float,
+                        controller_weight_norm: float | None, observer_weight_norm: float) -> dict:
+    """The metrics dict of one run's trace ``tr`` (TRACE_FIELDS arrays; ``force_N`` replaced by the
+    measured force when there is no truth): run_closed_loop's, shared with core.batch_loop."""
+    T = cfg.loop.sample_period_s
+    truth = cfg.plant
     # a run shorter than the evaluation start is evaluated whole (the metrics say so in eval_start_s)
     eval_start = cfg.loop.eval_start_s if duration > cfg.loop.eval_start_s else 0.0
     if np.isnan(tr["force_N"]).all():           # no truth (a rig): the measured force
@@ -73,7 +84,7 @@ def run_closed_loop(cfg: Config, scenario: Scenario, controller: str = "adaptive
         "compute_per_tick_median_s": float(np.median(compute)),
         "compute_per_tick_p99_s": float(np.percentile(compute, 99)),
         "compute_fraction_of_budget": float(np.median(compute) / T),
-        "controller_weight_norm": float(ctrl.nn.weight_norm()) if hasattr(ctrl, "nn") else None,
-        "observer_weight_norm": estimator.observer.weight_norm(),
+        "controller_weight_norm": controller_weight_norm,
+        "observer_weight_norm": observer_weight_norm,
     })
-    return SimResult(tr, m)
+    return m

@@ -1,0 +1,717 @@
+"""B independent closed loops advanced together, one tick per sample (issue 15 item 1, no ROS).
+
+:class:`BatchLoop` holds B loops of one plant kind, sample period, sub-steps, integrator and length,
+each with its own :class:`~.params.Config`, :class:`~.scenarios.Scenario` (truth, model errors,
+sensor seed) and reference, and steps them in :class:`~.closed_loop.ClosedLoop`'s per-sample order:
+
+1. sample the :class:`~.batch_plant.BatchPlant` at t_k through the pressure sensors (one seeded
+   generator per element drawing the blocks its scalar :class:`~.sensors.PressureSensors` draws);
+2. the RBF observer, eq. (8) + (11), advanced from t_k-1 to t_k (arrays (B,), weights (B, 2, 16));
+3. the references at t_k (each distinct reference sampled once per tick by its scalar ``sample``);
+4. the adaptive law (:class:`~.controllers.AdaptiveBackstepping`, ``delay_samples`` 1): residual
+   regression RLS with (B, n, n) covariances, residual filter, delay-compensated prediction, flat or
+   exact feedforward, state feedback, NN term eq. (18) with update (20) (dead zone, projection),
+   oscillation monitor (freeze, decay, robust fallback) and quiet hold, every branch a mask;
+5. integrate [t_k, t_k+1) with the committed voltages, then commit the new ones (ZOH, one sample).
+
+Every constant is taken from the scalar objects built for each element (the same constructors, so
+the same gains), and the arithmetic is the scalar code's in its order, over arrays: each element
+equals its own :func:`~.sim.run_closed_loop` to float rounding (test/test_batch_loop.py, <= 1e-9 N).
+Not batched (:func:`unsupported` names why; callers run those loops with the scalar path):
+controllers other than ``adaptive``, ``loop.delay_samples`` > 1, the observer's residual learning,
+``joint_sensing`` other than ``truth`` (the wearer), and a batch whose elements differ in plant kind,
+period, sub-steps, integrator, length or neuron counts.
+
+Throughput against B: ``python -m lepex_ros.core.batch_loop`` (``lepex bench --offline`` too).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .batch_plant import BatchPlant
+from .controllers import AdaptiveBackstepping
+from .loop import Estimator, ForceLoop
+from .metrics import observer_metrics, tracking_metrics
+from .model import Geometry
+from .params import Config
+from .references import Reference
+from .scenarios import Scenario
+from .sensors import PressureSensors
+
+__all__ = ["BatchElement", "BatchLoop", "run_batch_closed_loop", "unsupported", "batch_key"]
+
+# the trace fields run_closed_loop records (core/sim.py TRACE_FIELDS); compute_s is the batch tick / B
+TRACE_FIELDS = ("t_s", "ref_N", "force_N", "force_meas_N", "force_hat_N", "spool_A", "spool_hat_A",
+                "u_V", "u_cmd_V", "joint_angle_rad", "cylinder_velocity_m_s", "compute_s")
+
+
+@dataclass(frozen=True)
+class BatchElement:
+    """One loop of a batch: what :func:`~.sim.run_closed_loop` takes (``controller`` 'adaptive')."""
+
+    cfg: Config
+    scenario: Scenario
+    reference: Reference | None = None
+    duration_s: float | None = None
+    controller: str = "adaptive"
+
+
+def _n_samples(el: BatchElement) -> int:
+    duration = el.scenario.duration_s if el.duration_s is None else el.duration_s
+    return int(round(duration / el.cfg.loop.sample_period_s)) + 1
+
+
+def unsupported(el: BatchElement) -> str:
+    """Why ``el`` cannot run in a :class:`BatchLoop` (``''``: it can)."""
+    cfg = el.cfg
+    if el.controller != "adaptive":
+        return f"controller {el.controller!r} (only 'adaptive' is batched)"
+    if cfg.loop.delay_samples != 1:
+        return f"loop.delay_samples {cfg.loop.delay_samples} (only 1 is batched)"
+    if el.scenario.joint_sensing != "truth":
+        return f"joint_sensing {el.scenario.joint_sensing!r} (only 'truth' is batched)"
+    if el.scenario.plant not in ("eq1", "two_chamber"):
+        return f"plant {el.scenario.plant!r} (only eq1, two_chamber are batched)"
+    op = cfg.observer
+    if op.residual_learning_rate > 0.0 and op.nn_output_scale > 0.0 and op.disturbance_pole_rad_s > 0.0:
+        return "observer residual learning (observer.residual_learning_rate > 0)"
+    return ""
+
+
+def batch_key(el: BatchElement) -> tuple:
+    """Elements with equal keys (and :func:`unsupported` empty) can share one :class:`BatchLoop`."""
+    cfg = el.cfg
+    return (el.scenario.plant, cfg.loop.sample_period_s, cfg.loop.plant_substeps, cfg.loop.plant_integrator,
+            _n_samples(el), cfg.observer.neurons, cfg.controller.neurons, cfg.controller.residual_regression_order)
+
+
+def _arr(values) -> np.ndarray:
+    return np.array(values, dtype=float)
+
+
+class _Rbf:
+    """B Gaussian RBF layers on one grid (:class:`~.rbf.RbfLayer`'s centres and widths), each with its
+    own input scales; activations (B, neurons), the scalar layer's expressions in its order."""
+
+    def __init__(self, layers):
+        first = layers[0]
+        self.centres_T = first.centres.T.copy()                       # (dims, N)
+        self.neg_w = tuple(first._neg_inv_2w2.tolist())
+        self.scale = np.array([lay._scale_f for lay in layers], dtype=float).T.copy()   # (dims, B)
+        self.out = None
+
+    def __call__(self, *x: np.ndarray) -> np.ndarray:
+        acc = None
+        for i, (xi, w) in enumerate(zip(x, self.neg_w)):
+            d = self.centres_T[i][None, :] - (xi * self.scale[i])[:, None]
+            d *= d
+            d *= w
+            acc = d if acc is None else acc + d
+        np.exp(acc, out=acc)
+        self.out = acc
+        return acc
+
+
+def _ahead(r, dr, ddr, h: float):
+    """(r, r') at t_k + h from the Taylor series (controllers._ref_ahead, same operation order)."""
+    return r + h * dr + 0.5 * h * h * ddr, dr + h * ddr
+
+
+class BatchLoop:
+    """B closed loops (see the module docstring); ``run()`` advances them all to the end.
+
+    ``elements``: :class:`BatchElement` each (all :func:`unsupported` empty and one :func:`batch_key`).
+    """
+
+    def __init__(self, elements: Sequence[BatchElement]):
+        els = list(elements)
+        if not els:
+            raise ValueError("batch loop: no elements (B >= 1 loops)")
+        for i, el in enumerate(els):
+            why = unsupported(el)
+            if why:
+                raise ValueError(f"batch loop element {i}: {why}")
+        keys = {batch_key(el) for el in els}
+        if len(keys) > 1:
+            raise ValueError(f"batch loop: elements differ in (plant, period, substeps, integrator, samples, "
+                             f"neurons, regression order): {sorted(keys)}")
+        self.elements, self.B = els, len(els)
+        cfg0 = els[0].cfg
+        self.T = T = cfg0.loop.sample_period_s
+        self.substeps = cfg0.loop.plant_substeps
+        self.n = _n_samples(els[0])
+        models = [el.scenario.model_params(el.cfg.plant) for el in els]
+        truths = [el.cfg.plant for el in els]
+        # --- plant, sensors, valve hold (SimDriver) -------------------------------------------------
+        self.plant = BatchPlant(els[0].scenario.plant, truths, force_N=[el.scenario.initial_force_N for el in els],
+                                integrator=cfg0.loop.plant_integrator)
+        self.u_limit = _arr([p.valve_voltage_limit_V for p in truths])
+        self.u_now = self.plant.spool_A / _arr([p.valve_gain_A_per_V for p in truths])   # hold_V
+        sensors = [PressureSensors(el.scenario.sensor_params(el.cfg), p) for el, p in zip(els, truths)]
+        self._sensors = sensors
+        self._exact = np.array([s.exact for s in sensors])
+        self._s_a1, self._s_a2 = _arr([s.a1 for s in sensors]), _arr([s.a2 for s in sensors])
+        self._lsb = _arr([s.lsb_Pa for s in sensors])
+        self._quant = self._lsb > 0.0
+        self._lsb_safe = np.where(self._quant, self._lsb, 1.0)
+        self._range = _arr([s.sp.pressure_range_Pa for s in sensors])
+        self._noise_std = _arr([s.sp.pressure_noise_std_Pa for s in sensors])
+        self._noise = np.array([np.asarray(s._noise) for s in sensors])      # (B, BLOCK, 2): the first blocks
+        self._ni = 0
+        # --- observer (Estimator + RbfObserver) ----------------------------------------------------
+        ests = [Estimator(m, el.cfg, el.scenario.initial_force_N) for m, el in zip(models, els)]
+        obs = [e.observer for e in ests]
+        self._est_x0 = _arr([e.x0_A for e in ests])
+        self._start_at_rest = np.array([e.start_at_rest for e in ests])
+        oc = [o.c for o in obs]
+        self.o_n1, self.o_n2, self.o_n3, self.o_n4 = (_arr([getattr(c, k) for c in oc]) for k in ("n1", "n2", "n3", "n4"))
+        self.o_ks = _arr([c.ks for c in oc])
+        self.o_lin = self._lin([o.lin for o in obs])
+        self.o_ld = _arr([o.ld for o in obs]).T.copy()                     # (4, B)
+        self.o_out = _arr([o._out for o in obs]).T.copy()                  # (2, B)
+        self.o_dir = _arr([o._dir for o in obs])                            # (B, 2)
+        self.o_by_vel = np.array([o._by_velocity for o in obs])
+        self.o_dist = np.array([o.disturbance_order >= 1 for o in obs])
+        self.o_force_range = _arr([o.op.force_range_N for o in obs])
+        self.o_lr = _arr([o.op.learning_rate for o in obs])
+        self.o_damp = _arr([o.op.damping for o in obs])
+        self.o_basis = _Rbf([o.basis for o in obs])
+        self.o_W0 = np.array([o.W for o in obs])                             # (B, 2, N): seeded W0
+        # --- controller (ForceLoop + AdaptiveBackstepping) -----------------------------------------
+        ctrls: list[AdaptiveBackstepping] = [ForceLoop("adaptive", m, el.cfg).ctrl for m, el in zip(models, els)]
+        self._ctrls = ctrls
+        cc = [c.c for c in ctrls]
+        self.c_n1, self.c_n2, self.c_n3, self.c_n4 = (_arr([getattr(c, k) for c in cc]) for k in ("n1", "n2", "n3", "n4"))
+        self.c_ks, self.c_tau = _arr([c.ks for c in cc]), _arr([c.tau for c in cc])
+        self.c_lin = self._lin([c.lin for c in ctrls])
+        cps = [c.cp for c in ctrls]
+        self.exact_ff = np.array([cp.feedforward == "exact" for cp in cps])
+        self.K1 = _arr([cp.K1 for cp in cps])
+        self.k_nom = _arr([c._k_nominal for c in ctrls]).T.copy()
+        self.k_fb = _arr([c._k_fallback for c in ctrls]).T.copy()
+        self.k_hold = _arr([c._k_hold for c in ctrls]).T.copy()
+        self.a_nom = _arr([c._a_res_nominal for c in ctrls])
+        self.a_fb = _arr([c._a_res_fallback for c in ctrls])
+        self.a_hold = _arr([c._a_res_hold for c in ctrls])
+        self.hold_on = np.array([cp.hold_detect_s > 0.0 for cp in cps])
+        self.hold_h = _arr([cp.hold_detect_s for cp in cps])
+        self.hold_band = _arr([cp.hold_band_N for cp in cps])
+        self.hold_vel = _arr([cp.hold_velocity_m_s for cp in cps])
+        self.hold_ramp = _arr([c._hold_ramp for c in ctrls])
+        self.gain = _arr([cp.adaptation_gain for cp in cps])
+        self.hold_gain = _arr([cp.hold_adaptation_gain for cp in cps])
+        self.sigma = _arr([cp.sigma for cp in cps])
+        self.volts_per_N = _arr([c._volts_per_N for c in ctrls])
+        self.apf = _arr([c._accel_per_force for c in ctrls])
+        self.apv = _arr([c._accel_per_vel for c in ctrls])
+        self.c_ulim = _arr([c.u_limit_V for c in ctrls])
+        nns = [c.nn for c in ctrls]
+        self.nn_on = np.array([cp.nn_enabled for cp in cps])
+        self.nn_basis = _Rbf([nn.basis for nn in nns])
+        self.nn_W0 = np.array([nn.W for nn in nns])                           # (B, N)
+        self.nn_dead = _arr([nn._dead_V for nn in nns])
+        self.nn_a_err = _arr([nn._a_err for nn in nns])
+        self.nn_r2 = _arr([nn._radius2 for nn in nns])
+        self.nn_decay = _arr([nn._decay for nn in nns])
+        self.nn_freeze_s = _arr([cp.nn_freeze_decay_s for cp in cps])
+        self.robust_fallback = np.array([cp.robust_fallback for cp in cps])
+        mons = [c.monitor for c in ctrls]
+        self.mon_step = _arr([m.step_N for m in mons])
+        self.mon_a = _arr([m._a for m in mons])
+        self.mon_max = _arr([m._rate_max for m in mons])
+        regs = [c.regression for c in ctrls]
+        self.reg_on = np.array([r is not None for r in regs])
+        self.reg_gate = _arr([cp.residual_regression_gate_N for cp in cps])
+        order = cps[0].residual_regression_order
+        self.reg_nf = 3 if order == 1 else 6
+        ref_reg = next((r for r in regs if r is not None), None)
+        self.reg_sr = _arr([(r or ref_reg).scale_r if (r or ref_reg) else 1.0 for r in regs])
+        self.reg_sdr = _arr([(r or ref_reg).scale_dr if (r or ref_reg) else 1.0 for r in regs])
+        self.reg_lam = _arr([r.lam if r else 1.0 for r in regs])
+        self.reg_p0 = _arr([r._p0 if r else 1.0 for r in regs])
+        self.reg_trace_max = _arr([r._trace_max if r else 1.0 for r in regs])
+        # --- the joint model's x_c'' (loop._ModelAccel) per element ----------------------------------
+        tg = [Geometry.from_params(p) for p in truths]        # the truth's, for x_c' = M phi'
+        self.t_a, self.t_b, self.t_g0 = _arr([g.a_m for g in tg]), _arr([g.b_m for g in tg]), _arr([g.gamma0_rad for g in tg])
+        geoms = [Geometry.from_params(m) for m in models]
+        self.g_a, self.g_b = _arr([g.a_m for g in geoms]), _arr([g.b_m for g in geoms])
+        self.g_g0 = _arr([g.gamma0_rad for g in geoms])
+        self.m_fv = _arr([m.viscous_friction_N_s_per_m for m in models])
+        self.m_fc = _arr([m.coulomb_friction_N for m in models])
+        self.m_vs = _arr([m.coulomb_smoothing_m_per_s for m in models])
+        self.m_inertia = _arr([m.mass_kg * m.mass_center_m**2 for m in models])
+        self.m_mg = _arr([m.mass_kg * m.gravity_m_s2 for m in models])
+        self.m_r = _arr([m.mass_center_m for m in models])
+        # --- references: each distinct one sampled once per tick ------------------------------------
+        refs = [el.reference or el.scenario.reference for el in els]
+        self._ref_objs, self._ref_idx = [], np.zeros(self.B, dtype=int)
+        index: dict = {}
+        for i, r in enumerate(refs):
+            try:
+                key = ("eq", r)
+                j = index.get(key)
+            except TypeError:      # an unhashable reference: by identity
+                key = ("id", id(r))
+                j = index.get(key)
+            if j is None:
+                j = index[key] = len(self._ref_objs)
+                self._ref_objs.append(r)
+            self._ref_idx[i] = j
+        self.reset_state()
+
+    @staticmethod
+    def _lin(lins):
+        """LinearStep constants per element: (p11, p12, p21, p22, u1, u2, a1, a2, b1, b2, x1, x2), each (B,)."""
+        rows = []
+        for lin in lins:
+            (p11, p12), (p21, p22) = lin._phi
+            (u1, u2), (a1, a2), (b1, b2), (x1, x2) = lin._g
+            rows.append((p11, p12, p21, p22, u1, u2, a1, a2, b1, b2, x1, x2))
+        return tuple(np.array(col, dtype=float) for col in zip(*rows))
+
+    @staticmethod
+    def _propagate(lin, f, xv, u, d0, d1, ex):
+        """LinearStep.propagate over arrays, the same sums in the same order."""
+        p11, p12, p21, p22, u1, u2, a1, a2, b1, b2, x1, x2 = lin
+        return (p11 * f + p12 * xv + u1 * u + a1 * d0 + b1 * d1 + x1 * ex,
+                p21 * f + p22 * xv + u2 * u + a2 * d0 + b2 * d1 + x2 * ex)
+
+    def reset_state(self) -> None:
+        B = self.B
+        z = np.zeros(B)
+        self.k = 0
+        # observer
+        self.o_W = self.o_W0.copy()
+        self.o_f, self.o_x = z.copy(), z.copy()
+        self.o_d, self.o_dr = z.copy(), z.copy()
+        self.o_innov = z.copy()
+        self.o_rate = (z.copy(), z.copy())
+        self._prev = None       # (u, x_c', x_c'') of the previous measurement
+        # controller
+        self.kf, self.kx = self.k_nom[0].copy(), self.k_nom[1].copy()
+        self.a_res = self.a_nom.copy()
+        self.fallback = np.zeros(B, dtype=bool)
+        self.rearm = np.full(B, -math.inf)
+        self.still_s = z.copy()
+        self.hold_level = z.copy()
+        self.xi, self.u_ff, self.nf, self.fit_k = z.copy(), z.copy(), z.copy(), z.copy()
+        self.nn_W = self.nn_W0.copy()
+        self.nn_ef = z.copy()
+        self.nn_out = z.copy()
+        self.frozen = np.zeros(B, dtype=bool)
+        self.freeze_time_s = np.full(B, math.nan)      # when the NN froze (the monitor's first trip)
+        self.fallback_time_s = np.full(B, math.nan)
+        self.projections = np.zeros(B, dtype=int)
+        self.mon_has = np.zeros(B, dtype=bool)
+        self.mon_z, self.mon_dz, self.mon_rate = z.copy(), z.copy(), z.copy()
+        nf = self.reg_nf
+        self.reg_theta = np.zeros((B, nf))
+        self.reg_P = np.eye(nf)[None, :, :] * self.reg_p0[:, None, None]
+        self.reg_box = np.tile(np.array([math.inf, -math.inf, math.inf, -math.inf]), (B, 1))
+        self.max_hold_level = z.copy()
+
+    # ------------------------------------------------------------------ pieces
+    def _measure(self):
+        """PressureSensors.measure per element: (p_A, p_B, F_L) measured."""
+        pl = self.plant
+        pa, pb = pl.pressure_A_Pa, pl.pressure_B_Pa
+        if self._exact.all():
+            return pa, pb, self._s_a1 * pa - self._s_a2 * pb
+        if self._ni == PressureSensors.BLOCK:
+            self._noise = np.array([s._rng.standard_normal((PressureSensors.BLOCK, 2)) * s.sp.pressure_noise_std_Pa
+                                    for s in self._sensors])
+            self._ni = 0
+        noise = self._noise[:, self._ni, :]
+        self._ni += 1
+        out = []
+        for p, nz in ((pa, noise[:, 0]), (pb, noise[:, 1])):
+            q = np.minimum(np.maximum(p + nz, 0.0), self._range)
+            q = np.where(self._quant, np.round(q / self._lsb_safe) * self._lsb_safe, q)
+            out.append(np.where(self._exact, p, q))
+        ma, mb = out
+        return ma, mb, self._s_a1 * ma - self._s_a2 * mb
+
+    def _accel(self, phi, dphi, force):
+        """(x_c'' m/s^2, M m) from the joint model (loop._ModelAccel, model.Geometry.kinematics)."""
+        a, b = self.g_a, self.g_b
+        g = self.g_g0 + phi
+        sg, cg = np.sin(g), np.cos(g)
+        length = np.sqrt(a * a + b * b - 2.0 * a * b * cg)
+        arm = a * b * sg / length
+        darm = (a * b * cg - arm * arm) / length
+        dxc = arm * dphi
+        friction = -self.m_fv * dxc - self.m_fc * np.tanh(dxc / self.m_vs)
+        ja = (arm * (force + friction) - self.m_mg * self.m_r * np.sin(phi)) / self.m_inertia
+        return arm * ja + darm * dphi * dphi, arm
+
+    def _nn_term(self, f, x, third):
+        s = self.o_basis(f, x, third)
+        g = np.einsum("bij,bj->bi", self.o_W, s)
+        return g[:, 0] * self.o_out[0], g[:, 1] * self.o_out[1], s
+
+    def _observe(self, y, u_meas, v, acc):
+        """Estimator.update: reset + start at rest at the first sample, else eq. (8) + (11) one sample."""
+        if self._prev is None:
+            self.o_W = self.o_W0.copy()
+            self.o_f, self.o_x = y.copy(), self._est_x0.copy()
+            z = np.zeros(self.B)
+            self.o_d, self.o_dr, self.o_innov = z.copy(), z.copy(), z.copy()
+            self.o_rate = (z.copy(), z.copy())
+            sar = self._start_at_rest
+            if sar.any():
+                x_rest = self.o_ks * u_meas
+                self.o_x = np.where(sar, x_rest, self.o_x)
+                third = np.where(self.o_by_vel, v, u_meas)
+                nf, _, _ = self._nn_term(self.o_f, self.o_x, third)
+                d = -(self.o_n1 * self.o_x - self.o_n2 * v - self.o_n3 * self.o_f + self.o_n4 + nf)
+                dist = sar & self.o_dist
+                self.o_d = np.where(dist, d, self.o_d)
+                self.o_rate = (np.where(dist, nf + d, self.o_rate[0]), self.o_rate[1])
+        else:
+            u_p, v_p, acc_p = self._prev
+            third = np.where(self.o_by_vel, v_p, u_p)
+            nf, nx, s = self._nn_term(self.o_f, self.o_x, third)
+            d0 = -self.o_n2 * v_p + self.o_n4 + nf + self.o_d
+            d1 = -self.o_n2 * acc_p + self.o_dr
+            fp, xp = self._propagate(self.o_lin, self.o_f, self.o_x, u_p, d0, d1, nx)
+            innov = y - fp
+            ld = self.o_ld
+            self.o_f = fp + ld[0] * innov
+            self.o_x = xp + ld[1] * innov
+            self.o_d = self.o_d + (self.T * self.o_dr + ld[2] * innov)
+            self.o_dr = self.o_dr + ld[3] * innov
+            # eq. (11): W' = -eta (y~^T C A_c^-1)^T S^T - theta |y~| W (normalised y~), one Euler step
+            yn = innov / self.o_force_range
+            dw = self.o_dir[:, :, None] * s[:, None, :]
+            dw *= (self.T * self.o_lr * yn)[:, None, None]
+            W = self.o_W - dw
+            W *= (1.0 - self.T * self.o_damp * np.abs(yn))[:, None, None]
+            self.o_W = W
+            self.o_innov, self.o_rate = innov, (nf + self.o_d, nx)
+        self._prev = (u_meas, v, acc)
+
+    def _reg_features(self, x, v):
+        cols = [np.ones_like(x), x, v]
+        if self.reg_nf == 6:
+            cols += [x * x, x * v, v * v]
+        return np.stack(cols, axis=1)
+
+    def _reg_eval(self, r, dr):
+        """_ResidualRegression.__call__: the fit at (r, r') clipped into the learnt box (0 before any data)."""
+        b, sr, sdr = self.reg_box, self.reg_sr, self.reg_sdr
+        x, v = r * sr, dr * sdr
+        x, v = np.minimum(np.maximum(x, b[:, 0]), b[:, 1]), np.minimum(np.maximum(v, b[:, 2]), b[:, 3])
+        ph = self._reg_features((x / sr) * sr, (v / sdr) * sdr)
+        with np.errstate(invalid="ignore"):
+            val = np.einsum("bi,bi->b", ph, self.reg_theta)
+        return np.where(b[:, 0] > b[:, 1], 0.0, val)
+
+    def _reg_update(self, mask, r, dr, d):
+        """_ResidualRegression.update (one RLS step) where ``mask``."""
+        b = self.reg_box
+        x, v = r * self.reg_sr, dr * self.reg_sdr
+        nb = np.stack((np.minimum(b[:, 0], x), np.maximum(b[:, 1], x), np.minimum(b[:, 2], v),
+                       np.maximum(b[:, 3], v)), axis=1)
+        self.reg_box = np.where(mask[:, None], nb, b)
+        ph = self._reg_features(x, v)
+        P, th = self.reg_P, self.reg_theta
+        Pp = np.einsum("bij,bj->bi", P, ph)
+        k = Pp / (self.reg_lam + np.einsum("bi,bi->b", ph, Pp))[:, None]
+        th_new = th + k * (d - np.einsum("bi,bi->b", ph, th))[:, None]
+        P_new = P - k[:, :, None] * Pp[:, None, :]
+        shrink = np.trace(P_new, axis1=1, axis2=2) < self.reg_trace_max
+        P_new = np.where(shrink[:, None, None], P_new / self.reg_lam[:, None, None], P_new)
+        self.reg_theta = np.where(mask[:, None], th_new, th)
+        self.reg_P = np.where(mask[:, None, None], P_new, P)
+
+    def _update_hold(self, r_dr, r_ddr, v) -> None:
+        """AdaptiveBackstepping._update_hold over the batch (quiet hold, issue 13 item 6)."""
+        on = self.hold_on
+        fb = on & self.fallback
+        self.hold_level = np.where(fb, 0.0, self.hold_level)
+        live = on & ~self.fallback
+        h = self.hold_h
+        still = ((np.abs(r_dr) * h + 0.5 * np.abs(r_ddr) * h * h <= self.hold_band)
+                 & ((self.hold_vel <= 0.0) | (np.abs(v) <= self.hold_vel)))
+        self.still_s = np.where(live, np.where(still, self.still_s + self.T, 0.0), self.still_s)
+        level = np.where(self.still_s >= h, np.minimum(1.0, self.hold_level + self.hold_ramp), 0.0)
+        changed = live & (level != self.hold_level)
+        if not changed.any():
+            return
+        self.hold_level = np.where(changed, level, self.hold_level)
+        kf, kx = self.k_nom
+        hf, hx = self.k_hold
+        a = self.a_nom
+        pos = level > 0.0
+        bkf = np.where(pos, kf + level * (hf - kf), kf)
+        bkx = np.where(pos, kx + level * (hx - kx), kx)
+        ba = np.where(pos, a + level * (self.a_hold - a), a)
+        self.kf = np.where(changed, bkf, self.kf)
+        self.kx = np.where(changed, bkx, self.kx)
+        self.a_res = np.where(changed, ba, self.a_res)
+
+    def _control(self, t, y, v, acc, arm, fh, xh, nfr, nx, nfa, r, dr, ddr, u_app):
+        """AdaptiveBackstepping.compute (delay 1) over the batch: the voltage for [t_k+1, t_k+2)."""
+        T = self.T
+        first = self.k == 0
+        if self.hold_on.any():
+            self._update_hold(dr, ddr, v)
+        n1, n2, n3, n4 = self.c_n1, self.c_n2, self.c_n3, self.c_n4
+        lin = self.c_lin
+        p11, p12, _, p22, gu0, gu1 = lin[:6]
+        # residual regression (not on the fallback)
+        reg = self.reg_on & ~self.fallback
+        use_reg = bool(reg.any())
+        if use_reg:
+            upd = reg & (np.abs(y - r) <= self.reg_gate)
+            if upd.any():
+                self._reg_update(upd, r, dr, nfr)
+            self.fit_k = np.where(reg, self._reg_eval(r, dr), self.fit_k)
+        # residual filter
+        if first:
+            self.nf = nfr.copy()
+        else:
+            self.nf = np.where(self.a_res >= 1.0, nfr, self.nf + self.a_res * (nfr - self.nf))
+        nf = self.nf
+        d0_k = -n2 * v + n4 + nf
+        f1_free, _ = self._propagate(lin, fh, xh, u_app, d0_k, -n2 * acc, nx)
+        arm2 = arm * arm
+        acc1 = acc + self.apf * arm2 * (f1_free - fh) - self.apv * arm2 * T * acc
+        d1 = -n2 * 0.5 * (acc + acc1)
+        d0_1 = d0_k - n2 * T * 0.5 * (acc + acc1)
+        d1_next = -n2 * acc1
+        r1, dr1 = _ahead(r, dr, ddr, T)
+        if use_reg:
+            reg1 = self._reg_eval(r1, dr1)
+            d1 = np.where(reg, d1 + (reg1 - self.fit_k) / T, d1)
+            d0_1 = np.where(reg, d0_1 + (reg1 - self.fit_k), d0_1)
+        r2, _ = _ahead(r, dr, ddr, 2.0 * T)
+        if first:
+            self.xi = (dr + n3 * r - d0_k) / n1
+            self.u_ff = u_app.copy()
+        f1, x1 = self._propagate(lin, fh, xh, u_app, d0_k, d1, nx)
+        # 2'. flat-output feedforward (eq. (1) inverted at mid-interval)
+        xi1 = (dr1 + n3 * r1 - d0_1) / n1
+        rm, drm = _ahead(r, dr, ddr, 1.5 * T)
+        d0_m = d0_1 - n2 * 0.5 * T * acc1
+        if use_reg:
+            d0_m = np.where(reg, d0_m + (self._reg_eval(rm, drm) - reg1), d0_m)
+        xim = (drm + n3 * rm - d0_m) / n1
+        dxim = (ddr + n3 * drm + n2 * acc1 - nfa) / n1
+        u_ff = (self.c_tau * (dxim - nx) + xim) / self.c_ks
+        if self.exact_ff.any():
+            # 2. exact: the one-step model inverse holding F = x_r at t_k+2
+            z = np.zeros(self.B)
+            _, w1 = self._propagate(lin, z, z, z, d0_k, d1, nx)
+            xe = p22 * self.xi + gu1 * self.u_ff + w1
+            w0, _ = self._propagate(lin, z, z, z, d0_1, d1_next, nx)
+            ue = (r2 - p11 * r1 - p12 * xe - w0) / gu0
+            xi1, u_ff = np.where(self.exact_ff, xe, xi1), np.where(self.exact_ff, ue, u_ff)
+        self.xi, self.u_ff = xi1, u_ff
+        u_nom = u_ff - self.kf * (f1 - r1) - self.kx * (x1 - xi1)
+        # 4. NN compensation, eq. (18) + (20), driven by the measured error now
+        zh1 = y - r
+        alpha0 = -self.K1 * zh1 + dr
+        on = self.nn_on
+        if on.any():
+            S = self.nn_basis(xh, alpha0)
+            out = np.einsum("bi,bi->b", self.nn_W, S)
+            self.nn_out = np.where(on, out, self.nn_out)
+            u = u_nom + np.where(on, out, 0.0)
+        else:
+            S = None
+            u = u_nom + 0.0
+        self._monitor(zh1, t)
+        if on.any():
+            self._adapt(S, zh1 * self.volts_per_N)
+        return np.where(np.isfinite(u), np.minimum(np.maximum(u, -self.c_ulim), self.c_ulim), 0.0)
+
+    def _monitor(self, e, t: float) -> None:
+        """OscillationMonitor fed where not on the fallback and past the re-arm time; trips -> _tripped."""
+        fed = ~self.fallback & (t >= self.rearm) & (self.mon_step > 0.0)
+        if not fed.any():
+            return
+        step = self.mon_step
+        was = fed & self.mon_has
+        dz = e - self.mon_z
+        dzp = self.mon_dz
+        hit = ((dz * dzp < 0.0) & (np.abs(dz) > step) & (np.abs(dzp) > step)).astype(float)
+        rate = np.where(was, self.mon_rate + self.mon_a * (hit - self.mon_rate), self.mon_rate)
+        self.mon_dz = np.where(was, dz, self.mon_dz)
+        self.mon_z = np.where(fed, e, self.mon_z)
+        self.mon_has = self.mon_has | fed
+        self.mon_rate = rate
+        trip = was & (rate > self.mon_max)
+        if not trip.any():
+            return
+        # first trip with the NN on: freeze it (it decays to 0), watch again after 3 decay times
+        freeze = trip & self.nn_on & ~self.frozen
+        self.frozen = self.frozen | freeze
+        self.freeze_time_s = np.where(freeze, t, self.freeze_time_s)
+        self.rearm = np.where(freeze, t + 3.0 * self.nn_freeze_s, self.rearm)
+        # a trip with the NN frozen or off: the robust fallback (latched), nothing more to fall back to
+        fall = trip & ~freeze
+        to_fb = fall & self.robust_fallback
+        self.fallback = self.fallback | to_fb
+        self.fallback_time_s = np.where(to_fb, t, self.fallback_time_s)
+        self.kf = np.where(to_fb, self.k_fb[0], self.kf)
+        self.kx = np.where(to_fb, self.k_fb[1], self.kx)
+        self.a_res = np.where(to_fb, self.a_fb, self.a_res)
+        self.rearm = np.where(fall, math.inf, self.rearm)
+        self.mon_has = self.mon_has & ~trip
+        self.mon_dz = np.where(trip, 0.0, self.mon_dz)
+        self.mon_rate = np.where(trip, 0.0, self.mon_rate)
+
+    def _adapt(self, S, error_V) -> None:
+        """_NnCompensator.adapt: eq. (20) with filter, dead zone and projection; decay where frozen."""
+        on, frozen = self.nn_on, self.frozen
+        g = np.where(self.hold_level > 0.0, self.gain + self.hold_level * (self.hold_gain - self.gain), self.gain)
+        act = on & ~frozen & (g > 0.0)
+        dec = on & frozen
+        T = self.T
+        ef = np.where(act, self.nn_ef + self.nn_a_err * (error_V - self.nn_ef), self.nn_ef)
+        self.nn_ef = ef
+        dead = self.nn_dead
+        e = np.where(ef > dead, ef - dead, np.where(ef < -dead, ef + dead, 0.0))
+        step = act & (e != 0.0)
+        W = self.nn_W
+        if step.any():
+            W = np.where(step[:, None], W - S * (g * T * e)[:, None], W)
+        factor = np.where(act, np.exp(-g * self.sigma * T), np.where(dec, self.nn_decay, 1.0))
+        W = W * factor[:, None]
+        w2 = np.einsum("bi,bi->b", W, W)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            proj = act & (w2 > self.nn_r2)
+            if proj.any():
+                W = np.where(proj[:, None], W * np.sqrt(self.nn_r2 / w2)[:, None], W)
+        self.projections += proj
+        self.nn_W = W
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, record: bool = True, fields: Sequence[str] = TRACE_FIELDS):
+        """All n samples (t_0 .. t_n-1); returns ({field: (n, B) array}, wall_s). No advance after the last."""
+        n, B, T = self.n, self.B, self.T
+        pl = self.plant
+        names = [f for f in fields if f not in ("t_s", "compute_s")] if record else []
+        trace = {f: np.empty((n, B)) for f in names}
+        refs = [np.array([ref.sample(k * T) for k in range(n)], dtype=float) for ref in self._ref_objs]
+        table = np.stack(refs)                                    # (G, n, 3)
+        clock = time.perf_counter
+        wall0 = clock()
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+            for k in range(n):
+                self.k = k
+                t = k * T
+                # 1. sample the plant at t_k
+                _, _, y = self._measure()
+                phi, dphi = pl.joint_angle_rad, pl.joint_velocity_rad_s
+                v = self._cyl_velocity(phi, dphi)
+                u_meas = self.u_now
+                acc, arm = self._accel(phi, dphi, y)
+                # 2. observer
+                self._observe(y, u_meas, v, acc)
+                # 3. references at t_k
+                rr = table[self._ref_idx, k]
+                r, dr, ddr = rr[:, 0], rr[:, 1], rr[:, 2]
+                # 4. controller
+                u_cmd = self._control(t, y, v, acc, arm, self.o_f, self.o_x, self.o_rate[0], self.o_rate[1],
+                                      self.o_dr, r, dr, ddr, u_meas)
+                if record:
+                    row = {"ref_N": r, "force_N": pl.force_N, "force_meas_N": y, "force_hat_N": self.o_f,
+                           "spool_A": pl.spool_A, "spool_hat_A": self.o_x, "u_V": u_meas, "u_cmd_V": u_cmd,
+                           "joint_angle_rad": phi, "cylinder_velocity_m_s": v}
+                    for f in names:
+                        trace[f][k] = row[f]
+                # 5. integrate [t_k, t_k+1) with the committed voltage, then commit (saturated; non-finite -> 0 V)
+                if k < n - 1:
+                    pl.step(self.u_now, T, self.substeps)
+                    self.u_now = np.where(np.isfinite(u_cmd), np.minimum(np.maximum(u_cmd, -self.u_limit),
+                                                                         self.u_limit), 0.0)
+        wall = clock() - wall0
+        if record:
+            if "t_s" in fields:
+                trace["t_s"] = np.broadcast_to((np.arange(n) * T)[:, None], (n, B))
+            if "compute_s" in fields:
+                trace["compute_s"] = np.full((n, B), wall / (n * B))
+        return trace, wall
+
+    def _cyl_velocity(self, phi, dphi):
+        """x_c' = M(phi) phi' of the truth plant (plants._Plant._fill_kinematics' expressions)."""
+        a, b = self.t_a, self.t_b
+        g = self.t_g0 + phi
+        length = np.sqrt(a * a + b * b - 2.0 * a * b * np.cos(g))
+        return a * b * np.sin(g) / length * dphi
+
+
+def run_batch_closed_loop(elements: Sequence[BatchElement]) -> list:
+    """Each element's :class:`~.sim.SimResult` (trace and metrics as :func:`~.sim.run_closed_loop` gives
+    them) from one :class:`BatchLoop`; an element whose metrics raise (a diverged loop: non-finite
+    signals) gets the exception in its place. ``wall_s`` is the batch's wall time / B (its share),
+    ``compute_s`` the batch tick / B; ``batch_size`` says B."""
+    from .sim import SimResult, closed_loop_metrics
+
+    bl = BatchLoop(elements)
+    trace, wall = bl.run()
+    out = []
+    for i, el in enumerate(bl.elements):
+        tr = {f: np.ascontiguousarray(trace[f][:, i]) for f in TRACE_FIELDS}
+        try:
+            duration = el.scenario.duration_s if el.duration_s is None else el.duration_s
+            m = closed_loop_metrics(el.cfg, el.scenario, el.controller, duration, tr, wall / bl.B,
+                                    controller_weight_norm=float(np.linalg.norm(bl.nn_W[i])),
+                                    observer_weight_norm=float(np.linalg.norm(bl.o_W[i])))
+            m["batch_size"] = bl.B
+            out.append(SimResult(tr, m))
+        except Exception as exc:      # as run_closed_loop raises for this element alone
+            out.append(exc)
+    return out
+
+
+def throughput_plant_s_per_s(cfg: Config, scenario: Scenario, batch: int, duration_s: float = 0.2,
+                             repeats: int = 2, integrator: str | None = None, substeps: int | None = None) -> float:
+    """Plant-seconds per wall-second of a :class:`BatchLoop` of ``batch`` copies of ``scenario`` (sensor
+    seeds 1..B; best of ``repeats``), without trace recording."""
+    sets = {}
+    if integrator is not None:
+        sets["loop.plant_integrator"] = integrator
+    if substeps is not None:
+        sets["loop.plant_substeps"] = substeps
+    base = cfg.replace(**sets) if sets else cfg
+    els = [BatchElement(base.replace(**{"sensors.seed": 1 + i}), scenario, duration_s=duration_s) for i in range(batch)]
+    best = math.inf
+    for _ in range(repeats):
+        bl = BatchLoop(els)
+        _, wall = bl.run(record=False)
+        best = min(best, wall)
+    return batch * (bl.n - 1) * bl.T / best
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    from .params import load_config
+    from .scenarios import get_scenario
+
+    ap = argparse.ArgumentParser(prog="python -m lepex_ros.core.batch_loop", description="batch loop throughput")
+    ap.add_argument("--config", default="config/paper_rig.yaml")
+    ap.add_argument("--scenario", default="robust")
+    ap.add_argument("--batch", type=int, nargs="*", default=[1, 8, 32, 128, 512])
+    ap.add_argument("--duration", type=float, default=0.2)
+    a = ap.parse_args(argv)
+    cfg = load_config(a.config)
+    sc = get_scenario(a.scenario)
+    print(f"{'scenario':<10} {'integrator':<10} {'substeps':>8} " + " ".join(f"{'B=' + str(b):>9}" for b in a.batch)
+          + "   (plant-s per wall-s)")
+    for integ, n in (("rk4", 10), ("etd4", 3)):
+        rates = [throughput_plant_s_per_s(cfg, sc, b, a.duration, integrator=integ, substeps=n) for b in a.batch]
+        print(f"{a.scenario:<10} {integ:<10} {n:>8} " + " ".join(f"{r:>9.1f}" for r in rates), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,122 @@
+"""lepex_ros.core.batch_loop: B closed loops per tick equal B scalar runs (issue 15 item 1).
+
+Each element of a batch of mixed model errors (model_scale), truths (truth_set / truth_scale),
+references, sensor seeds and controller settings must equal its own :func:`run_closed_loop` to
+<= 1e-9 N in force (true, measured, estimated), the command to <= 1e-9 V, and give the same metrics.
+The `paper` batch exercises every masked branch of the law: an NN freeze by the oscillation monitor,
+the robust fallback after a second trip, the quiet hold on a step, the exact feedforward, the NN off
+(controller and observer ablations) and noisy quantised sensors; the `robust` batch is a campaign's
+(two-chamber truth, noisy sensors, the box's factors). Short runs (1-1.5 s).
+"""
+import numpy as np
+import pytest
+
+from lepex_ros.core.batch_loop import BatchElement, BatchLoop, batch_key, run_batch_closed_loop, unsupported
+from lepex_ros.core.mismatch import Mismatch, apply
+from lepex_ros.core.references import make_reference, parse_reference_spec
+from lepex_ros.core.scenarios import get_scenario
+from lepex_ros.core.sim import run_closed_loop
+
+MISMATCH = "bulk_modulus_Pa=0.5,flow_gain_m3_per_s_A=1.5,flow_pressure_coeff_m3_per_s_Pa=0.4,valve_time_constant_s=1.5"
+VALVE = "valve_time_constant_s=2,valve_gain_A_per_V=0.7"
+SIGNALS_N = ("force_N", "force_meas_N", "force_hat_N", "ref_N")
+SIGNALS_V = ("u_cmd_V", "u_V")
+TIMING = {"wall_s", "real_time_factor", "compute_per_tick_median_s", "compute_per_tick_p99_s",
+          "compute_fraction_of_budget", "batch_size"}
+
+
+def _element(cfg, scenario, model_scale=None, truth_set=None, reference=None, duration_s=1.5, **sets):
+    c = cfg.replace(**{k.replace("__", "."): v for k, v in sets.items()}) if sets else cfg
+    a = apply(c, get_scenario(scenario), Mismatch.parse(model_scale, truth_set))
+    return BatchElement(a.cfg, a.scenario, reference, duration_s)
+
+
+def _assert_each_equals_its_scalar_run(elements):
+    got = run_batch_closed_loop(elements)
+    assert len(got) == len(elements)
+    for i, (el, rb) in enumerate(zip(elements, got)):
+        rs = run_closed_loop(el.cfg, el.scenario, "adaptive", duration_s=el.duration_s, reference=el.reference)
+        for f in SIGNALS_N:
+            np.testing.assert_allclose(rb.trace[f], rs.trace[f], rtol=0, atol=1e-9, err_msg=f"element {i} {f}")
+        for f in SIGNALS_V:
+            np.testing.assert_allclose(rb.trace[f], rs.trace[f], rtol=0, atol=1e-9, err_msg=f"element {i} {f}")
+        np.testing.assert_allclose(rb.trace["spool_hat_A"], rs.trace["spool_hat_A"], rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(rb.trace["t_s"], rs.trace["t_s"])
+        mb = {k: v for k, v in rb.metrics.items() if k not in TIMING}
+        ms = {k: v for k, v in rs.metrics.items() if k not in TIMING}
+        assert mb.keys() == ms.keys()
+        for k, v in ms.items():
+            if isinstance(v, float):
+                assert mb[k] == pytest.approx(v, rel=1e-9, abs=1e-9), f"element {i} metric {k}"
+            else:
+                assert mb[k] == v, f"element {i} metric {k}"
+    return got
+
+
+@pytest.fixture(scope="module")
+def paper_batch(cfg):
+    step = make_reference("step", amplitude_N=120.0, time_s=0.3)
+    return [
+        _element(cfg, "paper"),                                          # nominal
+        _element(cfg, "paper", MISMATCH),                                # the monitor freezes the NN
+        _element(cfg, "paper", VALVE),                                   # freeze, then the robust fallback
+        _element(cfg, "paper", reference=step),                          # quiet hold on the step
+        _element(cfg, "paper", VALVE, reference=step),                   # fallback: no hold
+        _element(cfg, "paper", reference=parse_reference_spec("multisine"),
+                 sensors__pressure_noise_std_Pa=300.0, sensors__adc_bits=16, sensors__seed=5),
+        _element(cfg, "paper", MISMATCH, controller__nn_enabled=False),  # ablation controller_nn_off
+        _element(cfg, "paper", observer__nn_output_scale=0.0),           # ablation observer_nn_off
+        _element(cfg, "paper", "valve_gain_A_per_V=1.2", "coulomb_friction_N=200", step,
+                 controller__feedforward="exact"),
+    ]
+
+
+def test_paper_batch_exercises_every_masked_branch(paper_batch):
+    bl = BatchLoop(paper_batch)
+    bl.run(record=False)
+    froze, fell = np.isfinite(bl.freeze_time_s), np.isfinite(bl.fallback_time_s)
+    assert froze.tolist() == [False, True, True, False, True, False, False, False, False]
+    assert fell.tolist() == [False, False, True, False, True, False, False, False, False]
+    assert bl.hold_level.tolist() == [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]   # the step is held
+    assert bool(bl.fallback[4]) and bl.hold_level[4] == 0.0                          # never on the fallback
+    assert np.linalg.norm(bl.nn_W[1]) < 1e-6 < np.linalg.norm(bl.nn_W[0])            # frozen and decayed
+
+
+def test_each_paper_element_equals_its_scalar_run(paper_batch):
+    _assert_each_equals_its_scalar_run(paper_batch)
+
+
+def test_each_robust_element_equals_its_scalar_run(cfg):
+    """A campaign's mix on the two-chamber truth: box factors, truth changes, references, seeds, ablations."""
+    els = [
+        _element(cfg, "robust", duration_s=1.0, sensors__seed=7),
+        _element(cfg, "robust", "bulk_modulus_Pa=1.3,flow_gain_m3_per_s_A=0.8,leakage_m3_per_s_Pa=3.0",
+                 "mass_kg=90,coulomb_friction_N=250", parse_reference_spec("multisine"), 1.0, sensors__seed=123),
+        _element(cfg, "robust", "valve_time_constant_s=1.8,valve_gain_A_per_V=0.75", None,
+                 parse_reference_spec("gait"), 1.0, sensors__seed=999),
+        _element(cfg, "robust", "flow_pressure_coeff_m3_per_s_Pa=0.3", "coulomb_friction_N=40",
+                 make_reference("step", amplitude_N=80.0, time_s=0.2), 1.0, sensors__seed=42,
+                 controller__nn_enabled=False),
+    ]
+    _assert_each_equals_its_scalar_run(els)
+
+
+@pytest.mark.parametrize("scenario,integrator", [("paper", "rk4"), ("robust", "etd4")])
+def test_a_batch_of_one_equals_the_scalar_run(cfg, scenario, integrator):
+    c = cfg.replace(**{"loop.plant_integrator": integrator, "loop.plant_substeps": 10 if integrator == "rk4" else 3})
+    _assert_each_equals_its_scalar_run([BatchElement(c, get_scenario(scenario), None, 0.5)])
+
+
+def test_what_is_not_batched_is_named(cfg):
+    sc = get_scenario("robust")
+    assert unsupported(BatchElement(cfg, sc)) == ""
+    assert "pid" in unsupported(BatchElement(cfg, sc, controller="pid"))
+    assert "delay_samples" in unsupported(BatchElement(cfg.replace(**{"loop.delay_samples": 2}), sc))
+    assert "kinematic" in unsupported(BatchElement(cfg, get_scenario("wearer")))
+    assert "residual learning" in unsupported(BatchElement(cfg.replace(**{"observer.residual_learning_rate": 1.0}), sc))
+    a, b = BatchElement(cfg, sc, duration_s=0.5), BatchElement(cfg, get_scenario("paper"), duration_s=0.5)
+    assert batch_key(a) != batch_key(b)
+    with pytest.raises(ValueError, match="differ"):
+        BatchLoop([a, b])
+    with pytest.raises(ValueError, match="pid"):
+        BatchLoop([BatchElement(cfg, sc, controller="pid")])
