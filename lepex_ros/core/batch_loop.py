@@ -26,6 +26,7 @@ Throughput against B: ``python -m lepex_ros.core.batch_loop`` (``lepex bench --o
 """
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass
@@ -96,24 +97,45 @@ def _arr(values) -> np.ndarray:
 
 class _Rbf:
     """B Gaussian RBF layers on one grid (:class:`~.rbf.RbfLayer`'s centres and widths), each with its
-    own input scales; activations (B, neurons), the scalar layer's expressions in its order."""
+    own input scales; activations (B, neurons), the scalar layer's exponent sum_i (c_i - x_i s_i)^2 w_i
+    term by term. Why per axis: the centres are a product grid (itertools.product of the axes), so
+    each term is computed on its axis ((B, 16) for the 16 x 16 controller grid) and broadcast; the
+    exponent gets the same operands in the same order, at 1/16 of the squares."""
 
     def __init__(self, layers):
         first = layers[0]
-        self.centres_T = first.centres.T.copy()                       # (dims, N)
+        c = first.centres                                               # (N, dims)
+        self.axes = [np.unique(c[:, i]) for i in range(c.shape[1])]
+        self.shape = tuple(len(a) for a in self.axes)
+        grid = np.array(list(itertools.product(*self.axes)))
+        self.product = grid.shape == c.shape and np.array_equal(grid, c)
+        self.centres_T = c.T.copy()                                     # (dims, N)
         self.neg_w = tuple(first._neg_inv_2w2.tolist())
         self.scale = np.array([lay._scale_f for lay in layers], dtype=float).T.copy()   # (dims, B)
-        self.out = None
+        self.n = c.shape[0]
 
     def __call__(self, *x: np.ndarray) -> np.ndarray:
-        acc = None
-        for i, (xi, w) in enumerate(zip(x, self.neg_w)):
-            d = self.centres_T[i][None, :] - (xi * self.scale[i])[:, None]
-            d *= d
-            d *= w
-            acc = d if acc is None else acc + d
+        B = x[0].shape[0]
+        if self.product:
+            dims = len(self.shape)
+            acc = None
+            for i, (xi, w) in enumerate(zip(x, self.neg_w)):
+                d = self.axes[i][None, :] - (xi * self.scale[i])[:, None]      # (B, n_i)
+                d *= d
+                d *= w
+                shape = [B] + [1] * dims
+                shape[1 + i] = self.shape[i]
+                d = d.reshape(shape)
+                acc = d if acc is None else acc + d
+            acc = acc.reshape(B, self.n)
+        else:
+            acc = None
+            for i, (xi, w) in enumerate(zip(x, self.neg_w)):
+                d = self.centres_T[i][None, :] - (xi * self.scale[i])[:, None]
+                d *= d
+                d *= w
+                acc = d if acc is None else acc + d
         np.exp(acc, out=acc)
-        self.out = acc
         return acc
 
 
@@ -401,14 +423,17 @@ class BatchLoop:
             cols += [x * x, x * v, v * v]
         return np.stack(cols, axis=1)
 
-    def _reg_eval(self, r, dr):
-        """_ResidualRegression.__call__: the fit at (r, r') clipped into the learnt box (0 before any data)."""
-        b, sr, sdr = self.reg_box, self.reg_sr, self.reg_sdr
+    def _reg_eval(self, r, dr, copies: int = 1):
+        """_ResidualRegression.__call__: the fit at (r, r') clipped into the learnt box (0 before any data);
+        ``copies`` points per element stacked as [all elements' first, ..., all elements' last]."""
+        b, sr, sdr, theta = self.reg_box, self.reg_sr, self.reg_sdr, self.reg_theta
+        if copies > 1:
+            b, sr, sdr, theta = np.tile(b, (copies, 1)), np.tile(sr, copies), np.tile(sdr, copies), np.tile(theta, (copies, 1))
         x, v = r * sr, dr * sdr
         x, v = np.minimum(np.maximum(x, b[:, 0]), b[:, 1]), np.minimum(np.maximum(v, b[:, 2]), b[:, 3])
         ph = self._reg_features((x / sr) * sr, (v / sdr) * sdr)
         with np.errstate(invalid="ignore"):
-            val = np.einsum("bi,bi->b", ph, self.reg_theta)
+            val = np.einsum("bi,bi->b", ph, theta)
         return np.where(b[:, 0] > b[:, 1], 0.0, val)
 
     def _reg_update(self, mask, r, dr, d):
@@ -459,20 +484,27 @@ class BatchLoop:
         """AdaptiveBackstepping.compute (delay 1) over the batch: the voltage for [t_k+1, t_k+2)."""
         T = self.T
         first = self.k == 0
-        if self.hold_on.any():
+        if self.hold_on.any():          # 6. quiet hold
             self._update_hold(dr, ddr, v)
         n1, n2, n3, n4 = self.c_n1, self.c_n2, self.c_n3, self.c_n4
         lin = self.c_lin
         p11, p12, _, p22, gu0, gu1 = lin[:6]
-        # residual regression (not on the fallback)
+        # the reference's Taylor series at t_k+1, mid-interval and t_k+2
+        r1, dr1 = _ahead(r, dr, ddr, T)
+        rm, drm = _ahead(r, dr, ddr, 1.5 * T)
+        r2, _ = _ahead(r, dr, ddr, 2.0 * T)
+        # 5. residual regression (not on the fallback)
         reg = self.reg_on & ~self.fallback
         use_reg = bool(reg.any())
         if use_reg:
             upd = reg & (np.abs(y - r) <= self.reg_gate)
             if upd.any():
                 self._reg_update(upd, r, dr, nfr)
-            self.fit_k = np.where(reg, self._reg_eval(r, dr), self.fit_k)
-        # residual filter
+            # the fit at t_k, t_k+1 and mid-interval, in one evaluation (the same theta: after the update)
+            fit = self._reg_eval(np.concatenate((r, r1, rm)), np.concatenate((dr, dr1, drm)), 3)
+            fit0, reg1, regm = fit[:self.B], fit[self.B:2 * self.B], fit[2 * self.B:]
+            self.fit_k = np.where(reg, fit0, self.fit_k)
+        # residual filter (noise of the observer's residual vs the lag the NN learns)
         if first:
             self.nf = nfr.copy()
         else:
@@ -485,22 +517,19 @@ class BatchLoop:
         d1 = -n2 * 0.5 * (acc + acc1)
         d0_1 = d0_k - n2 * T * 0.5 * (acc + acc1)
         d1_next = -n2 * acc1
-        r1, dr1 = _ahead(r, dr, ddr, T)
-        if use_reg:
-            reg1 = self._reg_eval(r1, dr1)
+        if use_reg:   # the fitted residual where the law uses it, not held from t_k
             d1 = np.where(reg, d1 + (reg1 - self.fit_k) / T, d1)
             d0_1 = np.where(reg, d0_1 + (reg1 - self.fit_k), d0_1)
-        r2, _ = _ahead(r, dr, ddr, 2.0 * T)
         if first:
             self.xi = (dr + n3 * r - d0_k) / n1
             self.u_ff = u_app.copy()
+        # 1. predicted state at t_k+1 under the committed voltage
         f1, x1 = self._propagate(lin, fh, xh, u_app, d0_k, d1, nx)
         # 2'. flat-output feedforward (eq. (1) inverted at mid-interval)
         xi1 = (dr1 + n3 * r1 - d0_1) / n1
-        rm, drm = _ahead(r, dr, ddr, 1.5 * T)
         d0_m = d0_1 - n2 * 0.5 * T * acc1
         if use_reg:
-            d0_m = np.where(reg, d0_m + (self._reg_eval(rm, drm) - reg1), d0_m)
+            d0_m = np.where(reg, d0_m + (regm - reg1), d0_m)
         xim = (drm + n3 * rm - d0_m) / n1
         dxim = (ddr + n3 * drm + n2 * acc1 - nfa) / n1
         u_ff = (self.c_tau * (dxim - nx) + xim) / self.c_ks
@@ -513,6 +542,7 @@ class BatchLoop:
             ue = (r2 - p11 * r1 - p12 * xe - w0) / gu0
             xi1, u_ff = np.where(self.exact_ff, xe, xi1), np.where(self.exact_ff, ue, u_ff)
         self.xi, self.u_ff = xi1, u_ff
+        # 3. feedback with the design's error poles (nominal, blended hold, or fallback gains)
         u_nom = u_ff - self.kf * (f1 - r1) - self.kx * (x1 - xi1)
         # 4. NN compensation, eq. (18) + (20), driven by the measured error now
         zh1 = y - r
