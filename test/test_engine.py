@@ -1,7 +1,9 @@
 """Where offline runs execute (issue 15, item 2): local vs dask, workers, batch size, chunks, --resume.
 
 The campaigns are 3 samples x 3 variants of 0.3 s runs (a fraction of a second each); the dask runs
-start a LocalCluster of 2 worker processes inside the command.
+start a LocalCluster of 2 worker processes inside the command. ``--batch B`` > 1 runs a task's runs in
+the vectorised batch loop (core/batch_loop.py, issue 15 item 1), equal to the scalar runs to float
+rounding: its figures are compared to 1e-9 (relative and absolute), everything else exactly.
 """
 from __future__ import annotations
 
@@ -37,6 +39,22 @@ def _numbers(doc: dict) -> dict:
     return {k: v for k, v in doc.items() if k not in META_KEYS}
 
 
+def assert_close(a, b, path: str = "") -> None:
+    """``a == b`` with floats to 1e-9 (relative or absolute): the batch loop's rounding, nothing more."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            assert_close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list) and isinstance(b, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-9), path
+    else:
+        assert a == b, path
+
+
 @pytest.fixture(scope="module")
 def runs(rig, box, tmp_path_factory):
     base = tmp_path_factory.mktemp("engine")
@@ -51,8 +69,27 @@ def test_numbers_do_not_depend_on_engine_workers_or_batch(runs):
     a, b, c = runs["local_w1_b1"], runs["dask_w2_b2"], runs["local_w2_b3"]
     assert (a["engine"], b["engine"], c["engine"]) == ("local", "dask", "local")
     assert (a["batch"], b["batch"], c["batch"]) == (1, 2, 3)
-    assert _numbers(a) == _numbers(b) == _numbers(c)
+    assert_close(_numbers(a), _numbers(b))
+    assert_close(_numbers(a), _numbers(c))
     assert len(a["rows"]) == 3 and all(r["max_abs_error_N"] is not None for r in a["rows"])
+
+
+def test_batch_runs_share_the_vectorised_loop_and_equal_the_scalar_runs(rig, box, tmp_path, runs, monkeypatch):
+    """In this process (--workers 1), --batch 9: the 9 runs (3 samples x 3 variants, one scenario and
+    length) go through one BatchLoop of 9; the figures equal B = 1's to 1e-9."""
+    import lepex_ros.core.batch_loop as bl
+
+    sizes = []
+    real = bl.run_batch_closed_loop
+
+    def spy(elements):
+        sizes.append(len(elements))
+        return real(elements)
+
+    monkeypatch.setattr(bl, "run_batch_closed_loop", spy)
+    doc = _campaign(rig, box, tmp_path / "b9", "--workers", "1", "--batch", "9")
+    assert sizes == [9]
+    assert_close(_numbers(runs["local_w1_b1"]), _numbers(doc))
 
 
 def test_parts_are_written_per_batch_and_hold_every_run(runs):
@@ -165,7 +202,9 @@ def test_sweep_on_dask_equals_local(repo_root, tmp_path):
     skip = {"wall_s", "real_time_factor", "compute_per_tick_median_s", "compute_per_tick_p99_s",
             "compute_fraction_of_budget"}
     assert docs["dask"]["engine"] == "dask" and docs["dask"]["batch"] == 3
+    # 4 points in batches of 3: the first three ran in one batch loop, the fourth alone (scalar)
+    assert [p["metrics"].get("batch_size") for p in docs["dask"]["points"]] == [3, 3, 3, None]
     for a, b in zip(docs["local"]["points"], docs["dask"]["points"]):
         assert a["values"] == b["values"] and a["status"] == b["status"] == "ok"
-        assert {k: v for k, v in a["metrics"].items() if k not in skip} == \
-               {k: v for k, v in b["metrics"].items() if k not in skip}
+        assert_close({k: v for k, v in a["metrics"].items() if k not in skip},
+                     {k: v for k, v in b["metrics"].items() if k not in skip | {"batch_size"}})

@@ -271,36 +271,90 @@ def _command(task: RunTask, config_path: str) -> str:
     return shlex.join(argv)
 
 
-def run_one(task: RunTask) -> dict:
-    """One run's figures (top level, so spawned workers can import it); never raises for a failing run."""
-    from ..core.mismatch import apply
-    from ..core.sim import run_closed_loop
+def _empty(task: RunTask) -> dict:
+    return {"sample": task.sample.index, "variant": task.variant, "max_abs_error_N": None, "rms_error_N": None,
+            "peak_abs_u_V": None, "saturation_fraction_eval": None, "stable": False, "saturated": False,
+            "success": False, "error": ""}
 
-    out = {"sample": task.sample.index, "variant": task.variant, "max_abs_error_N": None, "rms_error_N": None,
-           "peak_abs_u_V": None, "saturation_fraction_eval": None, "stable": False, "saturated": False,
-           "success": False, "error": ""}
-    try:
-        sets = dict(VARIANTS[task.variant])
-        if task.sample.noise_seed is not None:
-            sets["sensors.seed"] = task.sample.noise_seed
-        cfg = task.cfg.replace(**sets) if sets else task.cfg
-        mm = apply(cfg, get_scenario(task.scenario), task.sample.mismatch(cfg))
-        ref = None if task.sample.reference == SCENARIO_REFERENCE else parse_reference_spec(task.sample.reference)
-        res = run_closed_loop(mm.cfg, mm.scenario, "adaptive", duration_s=task.duration_s, reference=ref)
-    except Exception as exc:   # non-finite signals (a diverged loop) raise in the metrics: unstable
-        out["error"] = f"{type(exc).__name__}: {exc}"
-        return out
+
+def _prepare(task: RunTask):
+    """(truth config, model scenario, reference or None) of a run: the variant's sets, the sample's seed
+    and mismatch applied (raises ParameterError for a value out of range)."""
+    from ..core.mismatch import apply
+
+    sets = dict(VARIANTS[task.variant])
+    if task.sample.noise_seed is not None:
+        sets["sensors.seed"] = task.sample.noise_seed
+    cfg = task.cfg.replace(**sets) if sets else task.cfg
+    mm = apply(cfg, get_scenario(task.scenario), task.sample.mismatch(cfg))
+    ref = None if task.sample.reference == SCENARIO_REFERENCE else parse_reference_spec(task.sample.reference)
+    return mm.cfg, mm.scenario, ref
+
+
+def _figures(task: RunTask, out: dict, res, limit_V: float) -> dict:
     tr, m = res.trace, res.metrics
     finite = all(bool(np.all(np.isfinite(tr[k]))) for k in ("force_N", "force_hat_N", "spool_hat_A", "u_V", "u_cmd_V"))
     window = tr["t_s"] >= m["eval_start_s"]
-    limit = mm.cfg.plant.valve_voltage_limit_V
-    sat = float(np.mean(np.abs(tr["u_V"][window]) >= limit * (1.0 - 1e-9)))
+    sat = float(np.mean(np.abs(tr["u_V"][window]) >= limit_V * (1.0 - 1e-9)))
     out.update(max_abs_error_N=float(m["max_abs_error_N"]), rms_error_N=float(m["rms_error_N"]),
                peak_abs_u_V=float(m["peak_abs_u_V"]), saturation_fraction_eval=sat, stable=finite,
                saturated=sat > task.saturation_fraction)
     if not finite:
         out["error"] = "non-finite signal in the trace"
     return out
+
+
+def run_one(task: RunTask) -> dict:
+    """One run's figures (top level, so spawned workers can import it); never raises for a failing run."""
+    from ..core.sim import run_closed_loop
+
+    out = _empty(task)
+    try:
+        cfg, scenario, ref = _prepare(task)
+        res = run_closed_loop(cfg, scenario, "adaptive", duration_s=task.duration_s, reference=ref)
+    except Exception as exc:   # non-finite signals (a diverged loop) raise in the metrics: unstable
+        out["error"] = f"{type(exc).__name__}: {exc}"
+        return out
+    return _figures(task, out, res, cfg.plant.valve_voltage_limit_V)
+
+
+def run_many(tasks: list[RunTask]) -> list[dict]:
+    """The figures of several runs (one submitted batch, ``--batch B``): the runs that can share a
+    :class:`~lepex_ros.core.batch_loop.BatchLoop` (same plant kind, period, sub-steps, integrator,
+    length) run vectorised together, any other (and a group of one) by :func:`run_one`. Equal to
+    :func:`run_one` per task to float rounding (test_engine.py)."""
+    from ..core.batch_loop import BatchElement, batch_key, run_batch_closed_loop, unsupported
+
+    results: list[dict | None] = [None] * len(tasks)
+    groups: dict[tuple, list] = {}
+    for i, task in enumerate(tasks):
+        try:
+            cfg, scenario, ref = _prepare(task)
+        except Exception:          # run_one records the error as the scalar path does
+            results[i] = run_one(task)
+            continue
+        el = BatchElement(cfg, scenario, ref, task.duration_s)
+        if unsupported(el):
+            results[i] = run_one(task)
+            continue
+        groups.setdefault(batch_key(el), []).append((i, el))
+    for members in groups.values():
+        try:
+            batch = run_batch_closed_loop([el for _, el in members]) if len(members) > 1 else None
+        except Exception:              # e.g. an element's plant has no rest state: each on its own, as scalar runs
+            batch = None
+        if batch is None:
+            for i, _ in members:
+                results[i] = run_one(tasks[i])
+            continue
+        for (i, el), res in zip(members, batch):
+            out = _empty(tasks[i])
+            if isinstance(res, Exception):   # this element's metrics raised (non-finite): unstable
+                out["error"] = f"{type(res).__name__}: {res}"
+                results[i] = out
+            else:
+                results[i] = _figures(tasks[i], out, res, el.cfg.plant.valve_voltage_limit_V)
+    return results
 
 
 RESULT_COLUMNS = ("sample", "variant", "max_abs_error_N", "rms_error_N", "peak_abs_u_V", "saturation_fraction_eval",
@@ -324,7 +378,7 @@ def run_campaign(tasks: list[RunTask], engine: EngineSpec | int, progress: bool 
     (results in task order, interrupted). The bar's rate is in plant-seconds per second."""
     spec = engine if isinstance(engine, EngineSpec) else EngineSpec("local", int(engine))
     return run_tasks(run_one, tasks, spec, on_error=_failed, done=done, store=store, weight=_plant_seconds,
-                     unit="plant-s", desc=PROG, progress=progress)
+                     unit="plant-s", desc=PROG, progress=progress, batch_fn=run_many)
 
 
 # --------------------------------------------------------------------------- figures

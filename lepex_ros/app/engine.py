@@ -9,13 +9,17 @@
   (nothing to set up); with ``--scheduler tcp://HOST:8786`` the runs go to that cluster (started with
   ``dask scheduler`` on one machine and ``dask worker tcp://HOST:8786 --nthreads 1`` on each, every
   machine with this package installed: docs/campaign.md).
-- ``--batch B``: B runs per submitted task (fewer, larger tasks: less scheduling per run). A batch
-  runs its B closed loops one after the other inside one worker call; the vectorised batch loop of
-  issue 15 item 1 is not built yet, so B changes the overhead, never the numbers.
+- ``--batch B``: B runs per submitted task (fewer, larger tasks: less scheduling per run). A command
+  that passes ``batch_fn`` (campaign, sweep) runs a task's runs that can share one
+  :class:`~lepex_ros.core.batch_loop.BatchLoop` (same plant kind, period, sub-steps, integrator,
+  length; the default adaptive law) vectorised, B closed loops per tick, and the rest one after the
+  other; ``batch_fn`` absent, B changes only the overhead.
 
 Every run is deterministic in its inputs (all draws seeded), and results are put back in task order,
-so the numbers do not depend on the engine, the worker count or the batch size (test_engine.py runs
-local vs dask and B = 1, 2, 3 and compares). A :class:`ChunkStore` writes each finished batch to disk
+so the numbers do not depend on the engine or the worker count; the batch loop equals the scalar
+loop to float rounding (<= 1e-9 N, test_batch_loop.py), so B > 1 changes the figures by rounding
+only (test_engine.py runs local vs dask and B = 1, 2, 3 and compares: exactly at B = 1, to 1e-9
+relative with the batch loop). A :class:`ChunkStore` writes each finished batch to disk
 at once (CSV for people, JSON for an exact ``--resume``), atomically, so a campaign stopped by
 Ctrl-C, a kill or a power cut resumes without redoing what finished.
 """
@@ -93,7 +97,8 @@ def add_engine_options(p, *, workers_aliases: Sequence[str] = ()) -> None:
     p.add_argument(*workers_aliases, "--workers", dest="workers", type=int, default=None, metavar="N",
                    help="worker processes (default: the CPUs available; 1 with --engine local: in this process)")
     p.add_argument("--batch", type=int, default=1, metavar="B",
-                   help="runs per submitted task (default 1; the numbers do not depend on it)")
+                   help="runs per submitted task (default 1); runs that can, share one vectorised batch loop "
+                        "(the numbers change by float rounding only, <= 1e-9 N)")
 
 
 def engine_from_args(args) -> EngineSpec:
@@ -183,8 +188,12 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's: running batches finish
 
 
-def run_batch(fn: Callable[[Any], dict], tasks: Sequence) -> list[dict]:
-    """One submitted task: ``fn`` over ``tasks`` in order (top level, so workers can import it)."""
+def run_batch(fn: Callable[[Any], dict], tasks: Sequence,
+              batch_fn: Callable[[Sequence], list[dict]] | None = None) -> list[dict]:
+    """One submitted task: ``batch_fn(tasks)`` (several runs at once, e.g. the vectorised batch loop) when
+    given and there is more than one, else ``fn`` over ``tasks`` in order (top level, so workers can import it)."""
+    if batch_fn is not None and len(tasks) > 1:
+        return list(batch_fn(list(tasks)))
     return [fn(t) for t in tasks]
 
 
@@ -207,8 +216,12 @@ def run_tasks(fn: Callable[[Any], dict], tasks: Sequence, spec: EngineSpec, *,
               on_error: Callable[[Any, BaseException], dict], done: dict[int, dict] | None = None,
               store: ChunkStore | None = None, weight: Callable[[Any], float] = lambda t: 1.0,
               unit: str = "run", desc: str = "", progress: bool = True,
-              on_result: Callable[[dict], None] | None = None) -> tuple[list[dict | None], bool]:
+              on_result: Callable[[dict], None] | None = None,
+              batch_fn: Callable[[Sequence], list[dict]] | None = None) -> tuple[list[dict | None], bool]:
     """``fn`` over every task not in ``done``; returns (results in task order, interrupted).
+
+    ``batch_fn``: runs a submitted batch of tasks at once (a list of results, one per task, in order);
+    None: ``fn`` per task.
 
     A batch whose worker dies (or whose ``fn`` raises, which ``fn`` should not) gets ``on_error(task,
     exc)`` for each of its tasks. The progress bar counts ``weight`` (e.g. plant seconds) per task, so
@@ -241,12 +254,12 @@ def run_tasks(fn: Callable[[Any], dict], tasks: Sequence, spec: EngineSpec, *,
             pass
         elif spec.engine == "local" and (spec.n_workers <= 1 or len(batches) == 1):
             for idx in batches:
-                finished(idx, run_batch(fn, [tasks[i] for i in idx]), None)
+                finished(idx, run_batch(fn, [tasks[i] for i in idx], batch_fn), None)
         elif spec.engine == "local":
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=min(spec.n_workers, len(batches)), mp_context=ctx,
                                      initializer=_ignore_sigint) as pool:
-                futures = {pool.submit(run_batch, fn, [tasks[i] for i in idx]): idx for idx in batches}
+                futures = {pool.submit(run_batch, fn, [tasks[i] for i in idx], batch_fn): idx for idx in batches}
                 try:
                     for fut in as_completed(futures):
                         _collect(fut, futures[fut], finished)
@@ -263,7 +276,7 @@ def run_tasks(fn: Callable[[Any], dict], tasks: Sequence, spec: EngineSpec, *,
                 from distributed import as_completed as dask_completed
 
                 futures = client.map(run_batch, [fn] * len(batches), [[tasks[i] for i in idx] for idx in batches],
-                                     pure=False)
+                                     [batch_fn] * len(batches), pure=False)
                 index = {f.key: idx for f, idx in zip(futures, batches)}
                 try:
                     for fut in dask_completed(futures):

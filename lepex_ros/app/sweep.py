@@ -265,19 +265,65 @@ def run_point(task: PointTask) -> dict:
 
     t0 = time.perf_counter()
     try:
-        reference = parse_reference_spec(task.reference) if task.reference else None
-        cfg, scenario = task.cfg, get_scenario(task.scenario)
-        if task.mismatch is not None:
-            from ..core.mismatch import apply
-
-            mm = apply(cfg, scenario, task.mismatch)
-            cfg, scenario = mm.cfg, mm.scenario
+        cfg, scenario, reference = _point_inputs(task)
         result = sim.run_closed_loop(cfg, scenario, task.controller, duration_s=task.duration_s, reference=reference)
         metrics, status, error = result.metrics, "ok", ""
     except Exception as exc:   # the run failed: record it, the sweep goes on
         metrics, status, error = {}, "error", f"{type(exc).__name__}: {exc}"
     return {"point": task.index, "values": dict(task.values), "status": status, "error": error,
             "point_wall_s": time.perf_counter() - t0, "metrics": metrics}
+
+
+def _point_inputs(task: PointTask):
+    reference = parse_reference_spec(task.reference) if task.reference else None
+    cfg, scenario = task.cfg, get_scenario(task.scenario)
+    if task.mismatch is not None:
+        from ..core.mismatch import apply
+
+        mm = apply(cfg, scenario, task.mismatch)
+        cfg, scenario = mm.cfg, mm.scenario
+    return cfg, scenario, reference
+
+
+def run_points(tasks: list[PointTask]) -> list[dict]:
+    """Several points (one submitted batch, ``--batch B``): those that can share a
+    :class:`~lepex_ros.core.batch_loop.BatchLoop` run vectorised together (``point_wall_s``: their
+    share of its wall time), any other (and a group of one) by :func:`run_point`."""
+    from ..core.batch_loop import BatchElement, batch_key, run_batch_closed_loop, unsupported
+
+    rows: list[dict | None] = [None] * len(tasks)
+    groups: dict[tuple, list] = {}
+    for i, task in enumerate(tasks):
+        try:
+            cfg, scenario, reference = _point_inputs(task)
+        except Exception:
+            rows[i] = run_point(task)
+            continue
+        el = BatchElement(cfg, scenario, reference, task.duration_s, task.controller)
+        if unsupported(el):
+            rows[i] = run_point(task)
+        else:
+            groups.setdefault(batch_key(el), []).append((i, el))
+    for members in groups.values():
+        t0 = time.perf_counter()
+        try:
+            batch = run_batch_closed_loop([el for _, el in members]) if len(members) > 1 else None
+        except Exception:
+            batch = None
+        if batch is None:
+            for i, _ in members:
+                rows[i] = run_point(tasks[i])
+            continue
+        share = (time.perf_counter() - t0) / len(members)
+        for (i, _), res in zip(members, batch):
+            task = tasks[i]
+            if isinstance(res, Exception):
+                metrics, status, error = {}, "error", f"{type(res).__name__}: {res}"
+            else:
+                metrics, status, error = res.metrics, "ok", ""
+            rows[i] = {"point": task.index, "values": dict(task.values), "status": status, "error": error,
+                       "point_wall_s": share, "metrics": metrics}
+    return rows
 
 
 def _not_run(task: PointTask, status: str, error: str) -> dict:
@@ -312,7 +358,8 @@ def run_sweep(spec: GridSpec, jobs: EngineSpec | int, progress: bool = True) -> 
     t0 = time.perf_counter()
     results, interrupted = run_tasks(
         run_point, spec.points, engine, weight=_plant_seconds, unit="plant-s", desc=PROG, progress=progress,
-        on_error=lambda t, exc: _not_run(t, "error", f"{type(exc).__name__}: {exc}"), on_result=done)
+        on_error=lambda t, exc: _not_run(t, "error", f"{type(exc).__name__}: {exc}"), on_result=done,
+        batch_fn=run_points)
     total = time.perf_counter() - t0
     rows = [r if r is not None else _not_run(t, "cancelled", "not run (interrupted)")
             for t, r in zip(spec.points, results)]

@@ -56,7 +56,7 @@ def engine_throughput(cfg, runs: int = 8, run_duration_s: float = 2.0,
                       settings=(("local", 1, 1), ("local", 2, 1), ("local", 2, 4), ("dask", 2, 1), ("dask", 2, 4))) -> dict:
     """Plant-seconds per wall-second of the same runs on each (engine, workers, batch)."""
     from ..engine import EngineSpec, run_tasks
-    from ..sweep import _not_run, run_point
+    from ..sweep import _not_run, run_point, run_points
 
     tasks = _points(cfg, runs, run_duration_s)
     plant_s = runs * run_duration_s
@@ -65,17 +65,25 @@ def engine_throughput(cfg, runs: int = 8, run_duration_s: float = 2.0,
     for engine, workers, batch in settings:
         t0 = time.perf_counter()
         res, _ = run_tasks(run_point, tasks, EngineSpec(engine, workers, batch=batch), progress=False,
-                           on_error=lambda t, e: _not_run(t, "error", str(e)))
+                           on_error=lambda t, e: _not_run(t, "error", str(e)), batch_fn=run_points)
         wall = time.perf_counter() - t0
         errors = sorted({r["metrics"].get("max_abs_error_N") for r in res if r["status"] == "ok"})
         if reference is None:
             reference = [r["metrics"].get("max_abs_error_N") for r in res]
-        same = [r["metrics"].get("max_abs_error_N") for r in res] == reference
+        same = _same([r["metrics"].get("max_abs_error_N") for r in res], reference)
         rows.append({"engine": engine, "workers": workers, "batch": batch, "runs": runs, "plant_s": plant_s,
                      "wall_s": wall, "plant_s_per_s": plant_s / wall, "n_ok": sum(r["status"] == "ok" for r in res),
                      "same_numbers_as_first": same, "distinct_errors": len(errors)})
     return {"runs": runs, "run_duration_s": run_duration_s, "scenario": "robust", "rows": rows,
             "dask_local_cluster_start_stop_s": _cluster_start(2)}
+
+
+def _same(errors: list, reference: list) -> bool:
+    """The same figures as the first setting's: equal, or to 1e-9 relative (batch > 1 runs in the batch
+    loop, equal to the scalar loop to float rounding)."""
+    return len(errors) == len(reference) and all(
+        a == b or (isinstance(a, float) and isinstance(b, float) and abs(a - b) <= 1e-9 * max(abs(a), abs(b), 1.0))
+        for a, b in zip(errors, reference))
 
 
 def _cluster_start(workers: int) -> float | None:
