@@ -20,9 +20,11 @@ def test_markdown_section_is_replaced_and_the_rest_kept():
          "engines": {"runs": 2, "run_duration_s": 1.0, "scenario": "robust", "dask_local_cluster_start_stop_s": 1.5,
                      "rows": [{"engine": "dask", "workers": 2, "batch": 1, "wall_s": 4.0, "plant_s_per_s": 0.5,
                                "same_numbers_as_first": True}]},
-         "batch_loop": {"batch_sizes": [1, 8], "why": "not built"}}
+         "batch_loop": {"batch_sizes": [1, 8], "scenario": "robust", "duration_s": 0.2, "repeats": 2,
+                        "rows": [{"integrator": "rk4", "substeps": 10, "plant_s_per_s": [0.81, 6.46]}]}}
     sec = markdown_section(r, "lepex bench --offline")
     assert "| `paper` | 10 | 2.000 | 5.00x |" in sec and "| dask | 2 | 1 | 4.00 | 0.50 | yes |" in sec
+    assert "| integrator | sub-steps | B=1 | B=8 |" in sec and "| rk4 | 10 | 0.8 | 6.5 |" in sec
     text = update_markdown("# B\n\nhand-written\n", sec)
     assert text.startswith("# B\n\nhand-written\n") and BEGIN in text and END in text
     again = update_markdown(text.replace("5.00x", "OLD"), sec.replace("5.00x", "6.00x"))
@@ -36,7 +38,10 @@ def test_cli_quick_writes_json_and_section(repo_root, tmp_path):
     assert main(["bench", "--offline", "--quick", "--config", str(repo_root / "config" / "paper_rig.yaml"),
                  "--json", str(js), "--markdown", str(md)]) == 0
     doc = json.loads(js.read_text())
-    assert set(doc["scalar"]) == {"paper", "robust"} and doc["batch_loop"]["plant_s_per_s"] is None
+    assert set(doc["scalar"]) == {"paper", "robust"}
+    b = doc["batch_loop"]
+    assert b["batch_sizes"] == [1, 8] and [(r["integrator"], r["substeps"]) for r in b["rows"]] == [("rk4", 10), ("etd4", 3)]
+    assert all(v > 0.0 for r in b["rows"] for v in r["plant_s_per_s"])
     rows = doc["engines"]["rows"]
     assert [(r["engine"], r["workers"], r["batch"]) for r in rows] == [("local", 1, 1), ("local", 2, 2), ("dask", 2, 2)]
     for r in rows:

@@ -8,8 +8,10 @@ In one invocation, side by side:
   points of a sweep) on the local engine with 1 and 2 workers and on dask (a LocalCluster started
   inside the measurement, its start-up included) with 2 workers, at batch sizes 1 and 4: plant-seconds
   per wall-second; and the start-up of an empty LocalCluster alone;
-- **batch loop**: the vectorised batch loop of issue 15 item 1 is not built, so its throughput against
-  the batch size is reported as not measured (null), not guessed.
+- **batch loop**: the vectorised batch loop of issue 15 item 1 (:class:`lepex_ros.core.batch_loop.BatchLoop`,
+  B closed loops of ``robust`` per tick, sensor seeds 1..B, no trace recorded) against B = 1, 8, 32,
+  128, 512, with the default integrator (rk4 @10) and etd4 @3: plant-seconds per wall-second, best
+  of ``repeats`` runs of ``batch_duration_s``, one process.
 
 The JSON (``--json``) holds every figure; the Markdown section between this module's markers in
 docs/BENCHMARKS.md (``--markdown``) is rewritten, the rest of the file kept.
@@ -101,15 +103,33 @@ def _cluster_start(workers: int) -> float | None:
     return time.perf_counter() - t0
 
 
+BATCH_INTEGRATORS = (("rk4", 10), ("etd4", 3))
+
+
+def batch_loop_throughput(cfg, batch_sizes=BATCH_SIZES, duration_s: float = 0.2, repeats: int = 2,
+                          scenario: str = "robust") -> dict:
+    """Plant-seconds per wall-second of the batch loop at each B, per (integrator, sub-steps)."""
+    from ...core.batch_loop import throughput_plant_s_per_s
+    from ...core.scenarios import get_scenario
+
+    sc = get_scenario(scenario)
+    rows = []
+    for integ, n in BATCH_INTEGRATORS:
+        rates = [throughput_plant_s_per_s(cfg, sc, b, duration_s, repeats=repeats, integrator=integ, substeps=n)
+                 for b in batch_sizes]
+        rows.append({"integrator": integ, "substeps": n, "plant_s_per_s": rates})
+    return {"batch_sizes": list(batch_sizes), "scenario": scenario, "duration_s": duration_s, "repeats": repeats,
+            "rows": rows}
+
+
 def run_offline(cfg, *, duration_s: float = 10.0, repeats: int = 3, runs: int = 8, run_duration_s: float = 2.0,
-                settings=None) -> dict:
+                settings=None, batch_sizes=BATCH_SIZES, batch_duration_s: float = 0.2) -> dict:
     return {"host": platform.node(), "python": platform.python_version(),
             "when_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "scalar": scalar_rtf(cfg, duration_s=duration_s, repeats=repeats),
             "engines": engine_throughput(cfg, runs=runs, run_duration_s=run_duration_s,
                                          **({} if settings is None else {"settings": settings})),
-            "batch_loop": {"batch_sizes": list(BATCH_SIZES), "plant_s_per_s": None,
-                           "why": "the vectorised batch loop (issue 15 item 1) is not built; --batch groups scalar runs"}}
+            "batch_loop": batch_loop_throughput(cfg, batch_sizes, batch_duration_s)}
 
 
 def markdown_section(r: dict, command: str) -> str:
@@ -127,7 +147,14 @@ def markdown_section(r: dict, command: str) -> str:
         lines.append(f"| {row['engine']} | {row['workers']} | {row['batch']} | {row['wall_s']:.2f} | "
                      f"{row['plant_s_per_s']:.2f} | {'yes' if row['same_numbers_as_first'] else 'NO'} |")
     b = r["batch_loop"]
-    lines += ["", f"Batch loop throughput at B = {', '.join(map(str, b['batch_sizes']))}: not measured ({b['why']})."]
+    lines += ["", f"Batch loop (`core/batch_loop.py`): B closed loops of `{b['scenario']}` per tick in one process, "
+              f"best of {b['repeats']} runs of {b['duration_s']:g} s, plant-seconds per wall-second "
+              "(the scalar loop's is its real-time factor above).", "",
+              "| integrator | sub-steps | " + " | ".join(f"B={n}" for n in b["batch_sizes"]) + " |",
+              "|---|---|" + "---|" * len(b["batch_sizes"])]
+    for row in b["rows"]:
+        lines.append(f"| {row['integrator']} | {row['substeps']} | "
+                     + " | ".join(f"{v:.1f}" for v in row["plant_s_per_s"]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -147,8 +174,9 @@ def cmd_offline(args) -> int:
     cfg = load_config(args.config)
     quick = bool(getattr(args, "quick", False))
     kw = dict(duration_s=1.0, repeats=1, runs=4, run_duration_s=0.3,
-              settings=(("local", 1, 1), ("local", 2, 2), ("dask", 2, 2))) if quick else {}
-    print("lepex bench --offline: scalar loop, then the engines (no ROS)", flush=True)
+              settings=(("local", 1, 1), ("local", 2, 2), ("dask", 2, 2)), batch_sizes=(1, 8),
+              batch_duration_s=0.05) if quick else {}
+    print("lepex bench --offline: scalar loop, the engines, the batch loop (no ROS)", flush=True)
     r = run_offline(cfg, **kw)
     command = "lepex bench --offline" + (" --quick" if quick else "")
     r["command"] = command
@@ -157,6 +185,10 @@ def cmd_offline(args) -> int:
     for row in r["engines"]["rows"]:
         print(f"  {row['engine']} workers {row['workers']} batch {row['batch']}: {row['plant_s_per_s']:.2f} plant-s/s"
               f" ({row['wall_s']:.2f} s){'' if row['same_numbers_as_first'] else '  DIFFERENT NUMBERS'}")
+    b = r["batch_loop"]
+    for row in b["rows"]:
+        print(f"  batch loop {b['scenario']} {row['integrator']} @{row['substeps']}: "
+              + ", ".join(f"B={n} {v:.1f}" for n, v in zip(b["batch_sizes"], row["plant_s_per_s"])) + " plant-s/s")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(r, indent=2) + "\n")
