@@ -667,7 +667,7 @@ class BatchLoop:
             if "t_s" in fields:
                 trace["t_s"] = np.broadcast_to((np.arange(n) * T)[:, None], (n, B))
             if "compute_s" in fields:
-                trace["compute_s"] = np.full((n, B), wall / (n * B))
+                trace["compute_s"] = np.broadcast_to(wall / (n * B), (n, B))
         return trace, wall
 
     def _cyl_velocity(self, phi, dphi):
@@ -689,7 +689,7 @@ def run_batch_closed_loop(elements: Sequence[BatchElement]) -> list:
     trace, wall = bl.run()
     out = []
     for i, el in enumerate(bl.elements):
-        tr = {f: np.ascontiguousarray(trace[f][:, i]) for f in TRACE_FIELDS}
+        tr = {f: trace[f][:, i] for f in TRACE_FIELDS}     # views into the (n, B) arrays: no copy per element
         try:
             duration = el.scenario.duration_s if el.duration_s is None else el.duration_s
             m = closed_loop_metrics(el.cfg, el.scenario, el.controller, duration, tr, wall / bl.B,
