@@ -549,6 +549,7 @@ class BatchLoop:
         alpha0 = -self.K1 * zh1 + dr
         on = self.nn_on
         if on.any():
+            self._finite_basis = bool(np.isfinite(xh).all() and np.isfinite(alpha0).all())
             S = self.nn_basis(xh, alpha0)
             out = np.einsum("bi,bi->b", self.nn_W, S)
             self.nn_out = np.where(on, out, self.nn_out)
@@ -611,14 +612,17 @@ class BatchLoop:
         step = act & (e != 0.0)
         W = self.nn_W
         if step.any():
-            W = np.where(step[:, None], W - S * (g * T * e)[:, None], W)
-        factor = np.where(act, np.exp(-g * self.sigma * T), np.where(dec, self.nn_decay, 1.0))
-        W = W * factor[:, None]
+            coef = np.where(step, g * T * e, 0.0)
+            if self._finite_basis:      # S finite: S * 0 = 0 leaves the other rows exactly as they are
+                W -= S * coef[:, None]
+            else:                       # a diverged element's NaN activations must not reach the others
+                W = np.where(step[:, None], W - S * coef[:, None], W)
+        W *= np.where(act, np.exp(-g * self.sigma * T), np.where(dec, self.nn_decay, 1.0))[:, None]
         w2 = np.einsum("bi,bi->b", W, W)
         with np.errstate(invalid="ignore", divide="ignore"):
-            proj = act & (w2 > self.nn_r2)
+            proj = act & (w2 > self.nn_r2)     # projection onto the ball (NaN skips it, as the scalar's)
             if proj.any():
-                W = np.where(proj[:, None], W * np.sqrt(self.nn_r2 / w2)[:, None], W)
+                W *= np.where(proj, np.sqrt(self.nn_r2 / w2), 1.0)[:, None]
         self.projections += proj
         self.nn_W = W
 
