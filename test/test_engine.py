@@ -18,6 +18,23 @@ from lepex_ros.app.engine import ChunkStore, EngineSpec, run_tasks
 META_KEYS = ("wall_s", "workers", "engine", "scheduler", "batch", "chunks", "resumed_runs")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _batch_loop_from_two():
+    """Batches of 2 and 3 go through the batch loop here (its default minimum, 16, is for speed); the
+    variable reaches the pool's and dask's worker processes, started after it is set."""
+    import os
+
+    from lepex_ros.core.batch_loop import MIN_BATCH_ENV
+
+    old = os.environ.get(MIN_BATCH_ENV)
+    os.environ[MIN_BATCH_ENV] = "2"
+    yield
+    if old is None:
+        del os.environ[MIN_BATCH_ENV]
+    else:
+        os.environ[MIN_BATCH_ENV] = old
+
+
 @pytest.fixture(scope="module")
 def box(shipped_box):
     return shipped_box
@@ -134,6 +151,19 @@ def test_existing_parts_need_resume_and_the_same_campaign(rig, box, tmp_path, ca
     assert main(_argv(rig, box, out, "--workers", "1", "--resume", seed=12)) == 2
     err = capsys.readouterr().err
     assert "different campaign" in err and "seed" in err
+
+
+def test_small_batches_stay_scalar_by_default(rig, box, tmp_path, runs, monkeypatch):
+    """Without the variable, groups under MIN_BATCH (16) run the scalar loop: --batch 9 equals B = 1 exactly."""
+    from lepex_ros.core.batch_loop import MIN_BATCH, MIN_BATCH_ENV, min_batch
+
+    monkeypatch.delenv(MIN_BATCH_ENV)
+    assert min_batch() == MIN_BATCH == 16
+    doc = _campaign(rig, box, tmp_path / "s9", "--workers", "1", "--batch", "9")
+    assert _numbers(doc) == _numbers(runs["local_w1_b1"])
+    monkeypatch.setenv(MIN_BATCH_ENV, "x")
+    with pytest.raises(ValueError, match=MIN_BATCH_ENV):
+        min_batch()
 
 
 def test_engine_options_are_checked(rig, box, tmp_path, capsys):

@@ -321,9 +321,10 @@ def run_one(task: RunTask) -> dict:
 def run_many(tasks: list[RunTask]) -> list[dict]:
     """The figures of several runs (one submitted batch, ``--batch B``): the runs that can share a
     :class:`~lepex_ros.core.batch_loop.BatchLoop` (same plant kind, period, sub-steps, integrator,
-    length) run vectorised together, any other (and a group of one) by :func:`run_one`. Equal to
+    length) run vectorised together, any other (and a group smaller than
+    :func:`~lepex_ros.core.batch_loop.min_batch`, 16: the scalar loop is faster there) by :func:`run_one`. Equal to
     :func:`run_one` per task to float rounding (test_engine.py)."""
-    from ..core.batch_loop import BatchElement, batch_key, run_batch_closed_loop, unsupported
+    from ..core.batch_loop import BatchElement, batch_key, min_batch, run_batch_closed_loop, unsupported
 
     results: list[dict | None] = [None] * len(tasks)
     groups: dict[tuple, list] = {}
@@ -338,9 +339,10 @@ def run_many(tasks: list[RunTask]) -> list[dict]:
             results[i] = run_one(task)
             continue
         groups.setdefault(batch_key(el), []).append((i, el))
+    smallest = min_batch()
     for members in groups.values():
         try:
-            batch = run_batch_closed_loop([el for _, el in members]) if len(members) > 1 else None
+            batch = run_batch_closed_loop([el for _, el in members]) if len(members) >= max(2, smallest) else None
         except Exception:              # e.g. an element's plant has no rest state: each on its own, as scalar runs
             batch = None
         if batch is None:

@@ -288,8 +288,9 @@ def _point_inputs(task: PointTask):
 def run_points(tasks: list[PointTask]) -> list[dict]:
     """Several points (one submitted batch, ``--batch B``): those that can share a
     :class:`~lepex_ros.core.batch_loop.BatchLoop` run vectorised together (``point_wall_s``: their
-    share of its wall time), any other (and a group of one) by :func:`run_point`."""
-    from ..core.batch_loop import BatchElement, batch_key, run_batch_closed_loop, unsupported
+    share of its wall time), any other (and a group smaller than
+    :func:`~lepex_ros.core.batch_loop.min_batch`, 16: the scalar loop is faster there) by :func:`run_point`."""
+    from ..core.batch_loop import BatchElement, batch_key, min_batch, run_batch_closed_loop, unsupported
 
     rows: list[dict | None] = [None] * len(tasks)
     groups: dict[tuple, list] = {}
@@ -304,10 +305,11 @@ def run_points(tasks: list[PointTask]) -> list[dict]:
             rows[i] = run_point(task)
         else:
             groups.setdefault(batch_key(el), []).append((i, el))
+    smallest = min_batch()
     for members in groups.values():
         t0 = time.perf_counter()
         try:
-            batch = run_batch_closed_loop([el for _, el in members]) if len(members) > 1 else None
+            batch = run_batch_closed_loop([el for _, el in members]) if len(members) >= max(2, smallest) else None
         except Exception:
             batch = None
         if batch is None:

@@ -44,7 +44,25 @@ from .references import Reference
 from .scenarios import Scenario
 from .sensors import PressureSensors
 
-__all__ = ["BatchElement", "BatchLoop", "run_batch_closed_loop", "unsupported", "batch_key"]
+__all__ = ["BatchElement", "BatchLoop", "run_batch_closed_loop", "unsupported", "batch_key", "min_batch"]
+
+# Below this many loops the scalar loop is faster: measured on this 2-core machine (lepex bench
+# --offline, `robust`, rk4 @10): scalar 7.5 plant-s/s, batch loop B=8 5.3, B=32 21.8 (crossover ~12).
+MIN_BATCH = 16
+MIN_BATCH_ENV = "LEPEX_BATCH_LOOP_MIN"
+
+
+def min_batch() -> int:
+    """The smallest group that callers (campaign, sweep) run in a :class:`BatchLoop`: ``$LEPEX_BATCH_LOOP_MIN``
+    if set (read in each worker process: tests set 2; a faster or slower machine has another crossover),
+    else :data:`MIN_BATCH`."""
+    import os
+
+    v = os.environ.get(MIN_BATCH_ENV, "")
+    try:
+        return max(1, int(v)) if v else MIN_BATCH
+    except ValueError:
+        raise ValueError(f"${MIN_BATCH_ENV}: got {v!r}; allowed: integer >= 1") from None
 
 # the trace fields run_closed_loop records (core/sim.py TRACE_FIELDS); compute_s is the batch tick / B
 TRACE_FIELDS = ("t_s", "ref_N", "force_N", "force_meas_N", "force_hat_N", "spool_A", "spool_hat_A",
