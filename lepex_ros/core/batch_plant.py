@@ -147,6 +147,40 @@ class BatchPlant:
                 self.beta / (self.vb0 - self.a2 * xc) * (-qb - self.cb * (pb - self.half) + self.a2 * dxc),
                 (self.ks * u - xv) / self.tau)
 
+    def _f_stacked(self, x: np.ndarray, u: np.ndarray, ku: np.ndarray) -> np.ndarray:
+        """:meth:`_f` on the state as one (n_states, B) array, returning one: the same expressions element
+        by element, with the two chambers as (2, B) rows (signs +-1 folded into the constants: x - (-y)
+        and (-1) y are exact, so every float is :meth:`_f`'s). ``ku`` = k_s u (constant over a sample)."""
+        out = np.empty_like(x)
+        if self.kind == "eq1":
+            phi, w, force, xv = x
+            _, dxc, dw = self._joint(phi, w, force)
+            out[0], out[1] = w, dw
+            out[2] = self.n1 * xv - self.n2 * dxc - self.n3 * force + self.n4
+            out[3] = (ku - xv) / self.tau
+            return out
+        phi, w = x[0], x[1]
+        p, xv = x[2:4], x[4]
+        xc, dxc, dw = self._joint(phi, w, self.a1 * x[2] - self.a2 * x[3])
+        pos = xv >= 0.0
+        st = self._stacked
+        d = np.where(np.stack((pos, ~pos)), st["ps"] - p, p)
+        q = st["kq"] * xv * np.sqrt(np.maximum(d, 0.0))
+        out[0], out[1] = w, dw
+        out[2:4] = self.beta / (st["v0"] + st["sa"] * xc) * (st["sign"] * q - st["c"] * (p - self.half) - st["sa"] * dxc)
+        out[4] = (ku - xv) / self.tau
+        return out
+
+    @property
+    def _stacked(self) -> dict:
+        st = self.__dict__.get("_stacked_c")
+        if st is None:
+            st = self.__dict__["_stacked_c"] = {
+                "ps": self.ps, "kq": np.stack((self.kqa, self.kqb)), "v0": np.stack((self.va0, self.vb0)),
+                "sa": np.stack((self.a1, -self.a2)), "sign": np.array([[1.0], [-1.0]]),
+                "c": np.stack((self.ca, self.cb))}
+        return st
+
     def chamber_rates_1_s(self) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`~.plants.TwoChamberPlant.chamber_rates_1_s` per element."""
         _, _, pa, pb, xv = self.x
@@ -179,15 +213,20 @@ class BatchPlant:
         return x
 
     def _rk4(self, u, h, n):
-        f, hh, h6 = self._f, 0.5 * h, h / 6.0
-        x = list(self.x)
+        """Classical RK4 with the state stacked (n_states, B): each stage one array expression, the same
+        floats per element as the scalar plant's (x + h/2 k, x + h/6 (k1 + 2 k2 + 2 k3 + k4))."""
+        f, hh, h6 = self._f_stacked, 0.5 * h, h / 6.0
+        ku = self.ks * u
+        x = np.array(self.x, dtype=float)
         for _ in range(n):
-            a = f(x, u)
-            b = f([xi + hh * ai for xi, ai in zip(x, a)], u)
-            c = f([xi + hh * bi for xi, bi in zip(x, b)], u)
-            d = f([xi + h * ci for xi, ci in zip(x, c)], u)
-            x = self._clamp([xi + h6 * (ai + 2.0 * bi + 2.0 * ci + di) for xi, ai, bi, ci, di in zip(x, a, b, c, d)])
-        self.x = np.array(x)
+            a = f(x, u, ku)
+            b = f(x + hh * a, u, ku)
+            c = f(x + hh * b, u, ku)
+            d = f(x + h * c, u, ku)
+            x = x + h6 * (a + 2.0 * b + 2.0 * c + d)
+            if self.kind == "two_chamber":      # pressures clamped at zero after each sub-step
+                np.maximum(x[2:4], 0.0, out=x[2:4])
+        self.x = x
 
     def _etd_stack(self, h):
         """Rates (1/s) of the linear states as an (m, B) array (eq1: F_L, x_v; two-chamber: p_A, p_B, x_v)
