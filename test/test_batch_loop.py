@@ -120,3 +120,20 @@ def test_what_is_not_batched_is_named(cfg):
         BatchLoop([a, b])
     with pytest.raises(ValueError, match="pid"):
         BatchLoop([BatchElement(cfg, sc, controller="pid")])
+
+
+def test_sensor_noise_blocks_are_each_elements_scalar_draws(cfg):
+    """The first block and the refills (every 4096 samples, past these tests' runs) per element are the
+    blocks its scalar PressureSensors draws from the same seed."""
+    from lepex_ros.core.sensors import PressureSensors
+
+    sc = get_scenario("robust")
+    els = [BatchElement(cfg.replace(**{"sensors.seed": s}), sc, duration_s=0.01) for s in (3, 77)]
+    bl = BatchLoop(els)
+    first, second = bl._noise.copy(), bl._draw_noise()
+    for i, el in enumerate(els):
+        ps = PressureSensors(sc.sensor_params(el.cfg), el.cfg.plant)
+        np.testing.assert_array_equal(first[i], np.array(ps._noise))
+        std = ps.sp.pressure_noise_std_Pa
+        np.testing.assert_array_equal(second[i], ps._rng.standard_normal((PressureSensors.BLOCK, 2)) * std)
+        assert bl._lsb[i] == ps.lsb_Pa and bool(bl._exact[i]) == ps.exact

@@ -192,16 +192,18 @@ class BatchLoop:
                                 integrator=cfg0.loop.plant_integrator)
         self.u_limit = _arr([p.valve_voltage_limit_V for p in truths])
         self.u_now = self.plant.spool_A / _arr([p.valve_gain_A_per_V for p in truths])   # hold_V
-        sensors = [PressureSensors(el.scenario.sensor_params(el.cfg), p) for el, p in zip(els, truths)]
-        self._sensors = sensors
-        self._exact = np.array([s.exact for s in sensors])
-        self._s_a1, self._s_a2 = _arr([s.a1 for s in sensors]), _arr([s.a2 for s in sensors])
-        self._lsb = _arr([s.lsb_Pa for s in sensors])
+        # PressureSensors' constants and generators per element, without its first block's tolist (half of
+        # the build time): the same seeded Generator draws the same blocks (test_batch_loop compares)
+        sps = [el.scenario.sensor_params(el.cfg) for el in els]
+        self._rngs = [np.random.default_rng(sp.seed) for sp in sps]
+        self._exact = np.array([sp.pressure_noise_std_Pa == 0.0 and sp.adc_bits == 0 for sp in sps])
+        self._s_a1, self._s_a2 = _arr([p.area_A_m2 for p in truths]), _arr([p.area_B_m2 for p in truths])
+        self._lsb = _arr([sp.pressure_range_Pa / (2**sp.adc_bits - 1) if sp.adc_bits else 0.0 for sp in sps])
         self._quant = self._lsb > 0.0
         self._lsb_safe = np.where(self._quant, self._lsb, 1.0)
-        self._range = _arr([s.sp.pressure_range_Pa for s in sensors])
-        self._noise_std = _arr([s.sp.pressure_noise_std_Pa for s in sensors])
-        self._noise = np.array([np.asarray(s._noise) for s in sensors])      # (B, BLOCK, 2): the first blocks
+        self._range = _arr([sp.pressure_range_Pa for sp in sps])
+        self._noise_std = _arr([sp.pressure_noise_std_Pa for sp in sps])
+        self._noise = self._draw_noise()                 # (B, BLOCK, 2): the first blocks
         self._ni = 0
         # --- observer (Estimator + RbfObserver) ----------------------------------------------------
         ests = [Estimator(m, el.cfg, el.scenario.initial_force_N) for m, el in zip(models, els)]
@@ -363,8 +365,7 @@ class BatchLoop:
         if self._exact.all():
             return pa, pb, self._s_a1 * pa - self._s_a2 * pb
         if self._ni == PressureSensors.BLOCK:
-            self._noise = np.array([s._rng.standard_normal((PressureSensors.BLOCK, 2)) * s.sp.pressure_noise_std_Pa
-                                    for s in self._sensors])
+            self._noise = self._draw_noise()
             self._ni = 0
         noise = self._noise[:, self._ni, :]
         self._ni += 1
@@ -375,6 +376,11 @@ class BatchLoop:
             out.append(np.where(self._exact, p, q))
         ma, mb = out
         return ma, mb, self._s_a1 * ma - self._s_a2 * mb
+
+    def _draw_noise(self) -> np.ndarray:
+        """Each element's next block of PressureSensors.BLOCK x 2 noise samples (Pa), from its own generator."""
+        return np.array([rng.standard_normal((PressureSensors.BLOCK, 2)) * std
+                         for rng, std in zip(self._rngs, self._noise_std.tolist())])
 
     def _accel(self, phi, dphi, force):
         """(x_c'' m/s^2, M m) from the joint model (loop._ModelAccel, model.Geometry.kinematics)."""
