@@ -115,10 +115,12 @@ def _arr(values) -> np.ndarray:
 
 class _Rbf:
     """B Gaussian RBF layers on one grid (:class:`~.rbf.RbfLayer`'s centres and widths), each with its
-    own input scales; activations (B, neurons), the scalar layer's exponent sum_i (c_i - x_i s_i)^2 w_i
-    term by term. Why per axis: the centres are a product grid (itertools.product of the axes), so
-    each term is computed on its axis ((B, 16) for the 16 x 16 controller grid) and broadcast; the
-    exponent gets the same operands in the same order, at 1/16 of the squares."""
+    own input scales; activations (B, neurons). The centres are a product grid (itertools.product of
+    the axes), so the Gaussian factorises: S_j = prod_i exp(-(c_ji - x_i s_i)^2 / (2 w_i^2)), one
+    exponential per axis value ((B, 16) twice for the 16 x 16 controller grid) and a product, instead
+    of B x 256 exponentials (measured at B = 384: 0.96 -> 0.11 ms a call). Why it is allowed: exp(a + b)
+    and exp(a) exp(b) differ by a few ulp (<= 8e-16 relative measured), far inside the batch's 1e-9 N;
+    a grid that is not a product takes the scalar layer's exponent sum."""
 
     def __init__(self, layers):
         first = layers[0]
@@ -131,28 +133,37 @@ class _Rbf:
         self.neg_w = tuple(first._neg_inv_2w2.tolist())
         self.scale = np.array([lay._scale_f for lay in layers], dtype=float).T.copy()   # (dims, B)
         self.n = c.shape[0]
+        self._buf = None
 
     def __call__(self, *x: np.ndarray) -> np.ndarray:
         B = x[0].shape[0]
         if self.product:
             dims = len(self.shape)
-            acc = None
+            out = None
             for i, (xi, w) in enumerate(zip(x, self.neg_w)):
                 d = self.axes[i][None, :] - (xi * self.scale[i])[:, None]      # (B, n_i)
                 d *= d
                 d *= w
+                np.exp(d, out=d)
                 shape = [B] + [1] * dims
                 shape[1 + i] = self.shape[i]
                 d = d.reshape(shape)
-                acc = d if acc is None else acc + d
-            acc = acc.reshape(B, self.n)
-        else:
-            acc = None
-            for i, (xi, w) in enumerate(zip(x, self.neg_w)):
-                d = self.centres_T[i][None, :] - (xi * self.scale[i])[:, None]
-                d *= d
-                d *= w
-                acc = d if acc is None else acc + d
+                if out is None:
+                    out = d
+                elif i < dims - 1:
+                    out = out * d
+                else:       # the last factor into a buffer kept between calls (no 0.8 MB allocation a tick)
+                    buf = self._buf
+                    if buf is None or buf.shape[0] != B:
+                        buf = self._buf = np.empty((B, *self.shape))
+                    out = np.multiply(out, d, out=buf)
+            return out.reshape(B, self.n)
+        acc = None
+        for i, (xi, w) in enumerate(zip(x, self.neg_w)):
+            d = self.centres_T[i][None, :] - (xi * self.scale[i])[:, None]
+            d *= d
+            d *= w
+            acc = d if acc is None else acc + d
         np.exp(acc, out=acc)
         return acc
 
@@ -638,7 +649,10 @@ class BatchLoop:
         if step.any():
             coef = np.where(step, g * T * e, 0.0)
             if self._finite_basis:      # S finite: S * 0 = 0 leaves the other rows exactly as they are
-                W -= S * coef[:, None]
+                tmp = self.__dict__.get("_dw")
+                if tmp is None or tmp.shape != W.shape:
+                    tmp = self._dw = np.empty_like(W)
+                W -= np.multiply(S, coef[:, None], out=tmp)
             else:                       # a diverged element's NaN activations must not reach the others
                 W = np.where(step[:, None], W - S * coef[:, None], W)
         W *= np.where(act, np.exp(-g * self.sigma * T), np.where(dec, self.nn_decay, 1.0))[:, None]
