@@ -37,7 +37,6 @@ import numpy as np
 from .batch_plant import BatchPlant
 from .controllers import AdaptiveBackstepping
 from .loop import Estimator, ForceLoop
-from .metrics import observer_metrics, tracking_metrics
 from .model import Geometry
 from .params import Config
 from .references import Reference
@@ -237,7 +236,6 @@ class BatchLoop:
         self.o_W0 = np.array([o.W for o in obs])                             # (B, 2, N): seeded W0
         # --- controller (ForceLoop + AdaptiveBackstepping) -----------------------------------------
         ctrls: list[AdaptiveBackstepping] = [ForceLoop("adaptive", m, el.cfg).ctrl for m, el in zip(models, els)]
-        self._ctrls = ctrls
         cc = [c.c for c in ctrls]
         self.c_n1, self.c_n2, self.c_n3, self.c_n4 = (_arr([getattr(c, k) for c in cc]) for k in ("n1", "n2", "n3", "n4"))
         self.c_ks, self.c_tau = _arr([c.ks for c in cc]), _arr([c.tau for c in cc])

@@ -39,7 +39,6 @@ def run_closed_loop(cfg: Config, scenario: Scenario, controller: str = "adaptive
     T = cfg.loop.sample_period_s
     duration = scenario.duration_s if duration_s is None else duration_s
     n = int(round(duration / T)) + 1
-    truth = cfg.plant
     clock = time.perf_counter
     cl = ClosedLoop(cfg, scenario, controller, reference, driver, clock=clock)
     cl.driver.enable()
