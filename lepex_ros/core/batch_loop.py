@@ -15,8 +15,12 @@ sensor seed) and reference, and steps them in :class:`~.closed_loop.ClosedLoop`'
 5. integrate [t_k, t_k+1) with the committed voltages, then commit the new ones (ZOH, one sample).
 
 Every constant is taken from the scalar objects built for each element (the same constructors, so
-the same gains), and the arithmetic is the scalar code's in its order, over arrays: each element
-equals its own :func:`~.sim.run_closed_loop` to float rounding (test/test_batch_loop.py, <= 1e-9 N).
+the same gains), and the arithmetic is the scalar code's in its order, over arrays (the RBF layers
+factorised over their grid, a few ulp: see :class:`_Rbf`): each element equals its own
+:func:`~.sim.run_closed_loop` to float rounding (test/test_batch_loop.py, <= 1e-9 N; measured
+<= 2e-12 N). Why the scalar loop is not the batch of one: a batch of one costs ~10x the scalar loop
+(numpy's per-call overhead on arrays of one; docs/BENCHMARKS.md), so ``lepex sim``, the ROS nodes
+and small groups keep the scalar code, and the tests hold the two to each other.
 Not batched (:func:`unsupported` names why; callers run those loops with the scalar path):
 controllers other than ``adaptive``, ``loop.delay_samples`` > 1, the observer's residual learning,
 ``joint_sensing`` other than ``truth`` (the wearer), and a batch whose elements differ in plant kind,
