@@ -38,13 +38,16 @@ Running
     the ``spawn`` start method (fresh interpreters, no forked threads); ``--jobs 1`` runs them one
     after the other in this process. A point whose run raises (e.g. a diverging loop's non-finite
     signals) is recorded with ``status`` ``error`` and the exception text, and the sweep goes on.
+    With ``--batch B`` >= 16 the points of a batch that can share a vectorised batch loop
+    (core/batch_loop.py: ``adaptive``, one plant kind, period, sub-steps, integrator and length) run
+    in one (their metrics carry ``batch_size``; ``point_wall_s`` is their share of its wall time).
     A tqdm progress bar on stderr counts the points (off with ``--no-progress`` or when stderr is
     not a terminal). Ctrl-C stops the sweep: the running points finish, the others are recorded as
     ``cancelled`` and the outputs are still written (exit 130).
 Determinism
     The numbers depend only on the grid: every random draw is seeded from the configuration
     (``observer.seed``, ``controller.seed``, ``sensors.seed``), so any ``--jobs`` gives the same
-    metrics (only the timings differ). Put a seed key in ``grid`` to repeat a point with other draws.
+    metrics (only the timings differ); the batch loop changes them by float rounding only (<= 1e-9 N). Put a seed key in ``grid`` to repeat a point with other draws.
 Output
     stdout: the results as a Markdown table sorted by ``max_abs_error_N`` (failed points last),
     then the total wall time, the sum and mean of the per-point wall times (each point timed in its
