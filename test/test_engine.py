@@ -1,7 +1,9 @@
 """Where offline runs execute (issue 15, item 2): local vs dask, workers, batch size, chunks, --resume.
 
 The campaigns are 3 samples x 3 variants of 0.3 s runs (a fraction of a second each); the dask runs
-start a LocalCluster of 2 worker processes inside the command.
+start a LocalCluster of 2 worker processes inside the command. ``--batch B`` > 1 runs a task's runs in
+the vectorised batch loop (core/batch_loop.py, issue 15 item 1), equal to the scalar runs to float
+rounding: its figures are compared to 1e-9 (relative and absolute), everything else exactly.
 """
 from __future__ import annotations
 
@@ -14,6 +16,23 @@ from lepex_ros.app.cli import main
 from lepex_ros.app.engine import ChunkStore, EngineSpec, run_tasks
 
 META_KEYS = ("wall_s", "workers", "engine", "scheduler", "batch", "chunks", "resumed_runs")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _batch_loop_from_two():
+    """Batches of 2 and 3 go through the batch loop here (its default minimum, 16, is for speed); the
+    variable reaches the pool's and dask's worker processes, started after it is set."""
+    import os
+
+    from lepex_ros.core.batch_loop import MIN_BATCH_ENV
+
+    old = os.environ.get(MIN_BATCH_ENV)
+    os.environ[MIN_BATCH_ENV] = "2"
+    yield
+    if old is None:
+        del os.environ[MIN_BATCH_ENV]
+    else:
+        os.environ[MIN_BATCH_ENV] = old
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +56,22 @@ def _numbers(doc: dict) -> dict:
     return {k: v for k, v in doc.items() if k not in META_KEYS}
 
 
+def assert_close(a, b, path: str = "") -> None:
+    """``a == b`` with floats to 1e-9 (relative or absolute): the batch loop's rounding, nothing more."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            assert_close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list) and isinstance(b, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-9), path
+    else:
+        assert a == b, path
+
+
 @pytest.fixture(scope="module")
 def runs(rig, box, tmp_path_factory):
     base = tmp_path_factory.mktemp("engine")
@@ -51,8 +86,27 @@ def test_numbers_do_not_depend_on_engine_workers_or_batch(runs):
     a, b, c = runs["local_w1_b1"], runs["dask_w2_b2"], runs["local_w2_b3"]
     assert (a["engine"], b["engine"], c["engine"]) == ("local", "dask", "local")
     assert (a["batch"], b["batch"], c["batch"]) == (1, 2, 3)
-    assert _numbers(a) == _numbers(b) == _numbers(c)
+    assert_close(_numbers(a), _numbers(b))
+    assert_close(_numbers(a), _numbers(c))
     assert len(a["rows"]) == 3 and all(r["max_abs_error_N"] is not None for r in a["rows"])
+
+
+def test_batch_runs_share_the_vectorised_loop_and_equal_the_scalar_runs(rig, box, tmp_path, runs, monkeypatch):
+    """In this process (--workers 1), --batch 9: the 9 runs (3 samples x 3 variants, one scenario and
+    length) go through one BatchLoop of 9; the figures equal B = 1's to 1e-9."""
+    import lepex_ros.core.batch_loop as bl
+
+    sizes = []
+    real = bl.run_batch_closed_loop
+
+    def spy(elements):
+        sizes.append(len(elements))
+        return real(elements)
+
+    monkeypatch.setattr(bl, "run_batch_closed_loop", spy)
+    doc = _campaign(rig, box, tmp_path / "b9", "--workers", "1", "--batch", "9")
+    assert sizes == [9]
+    assert_close(_numbers(runs["local_w1_b1"]), _numbers(doc))
 
 
 def test_parts_are_written_per_batch_and_hold_every_run(runs):
@@ -97,6 +151,19 @@ def test_existing_parts_need_resume_and_the_same_campaign(rig, box, tmp_path, ca
     assert main(_argv(rig, box, out, "--workers", "1", "--resume", seed=12)) == 2
     err = capsys.readouterr().err
     assert "different campaign" in err and "seed" in err
+
+
+def test_small_batches_stay_scalar_by_default(rig, box, tmp_path, runs, monkeypatch):
+    """Without the variable, groups under MIN_BATCH (16) run the scalar loop: --batch 9 equals B = 1 exactly."""
+    from lepex_ros.core.batch_loop import MIN_BATCH, MIN_BATCH_ENV, min_batch
+
+    monkeypatch.delenv(MIN_BATCH_ENV)
+    assert min_batch() == MIN_BATCH == 16
+    doc = _campaign(rig, box, tmp_path / "s9", "--workers", "1", "--batch", "9")
+    assert _numbers(doc) == _numbers(runs["local_w1_b1"])
+    monkeypatch.setenv(MIN_BATCH_ENV, "x")
+    with pytest.raises(ValueError, match=MIN_BATCH_ENV):
+        min_batch()
 
 
 def test_engine_options_are_checked(rig, box, tmp_path, capsys):
@@ -165,7 +232,9 @@ def test_sweep_on_dask_equals_local(repo_root, tmp_path):
     skip = {"wall_s", "real_time_factor", "compute_per_tick_median_s", "compute_per_tick_p99_s",
             "compute_fraction_of_budget"}
     assert docs["dask"]["engine"] == "dask" and docs["dask"]["batch"] == 3
+    # 4 points in batches of 3: the first three ran in one batch loop, the fourth alone (scalar)
+    assert [p["metrics"].get("batch_size") for p in docs["dask"]["points"]] == [3, 3, 3, None]
     for a, b in zip(docs["local"]["points"], docs["dask"]["points"]):
         assert a["values"] == b["values"] and a["status"] == b["status"] == "ok"
-        assert {k: v for k, v in a["metrics"].items() if k not in skip} == \
-               {k: v for k, v in b["metrics"].items() if k not in skip}
+        assert_close({k: v for k, v in a["metrics"].items() if k not in skip},
+                     {k: v for k, v in b["metrics"].items() if k not in skip | {"batch_size"}})
