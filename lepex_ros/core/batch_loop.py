@@ -116,22 +116,42 @@ def _arr(values) -> np.ndarray:
     return np.array(values, dtype=float)
 
 
+# Why matmul and not einsum: the scalar code's products are BLAS ddot/dgemv calls (``W @ S``,
+# ``np.dot(P, phi)``); stacked matmul gives each row the same kernel's result bit for bit (checked
+# against the scalar calls, B = 1..384), einsum and (a * b).sum() sum in another order (~1 ulp apart
+# for most rows), and a saturated oscillation amplifies one ulp to 1e-7 N within 100 samples.
+def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of (B, n) arrays, as the scalar ``a[i] @ b[i]``."""
+    return np.matmul(a[:, None, :], b[:, :, None])[:, 0, 0]
+
+
+def _matvec(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(B, m, n) @ (B, n) -> (B, m), as the scalar ``np.dot(A[i], x[i])``."""
+    return np.matmul(A, x[:, :, None])[:, :, 0]
+
+
 class _Rbf:
     """B Gaussian RBF layers on one grid (:class:`~.rbf.RbfLayer`'s centres and widths), each with its
-    own input scales; activations (B, neurons). The centres are a product grid (itertools.product of
-    the axes), so the Gaussian factorises: S_j = prod_i exp(-(c_ji - x_i s_i)^2 / (2 w_i^2)), one
-    exponential per axis value ((B, 16) twice for the 16 x 16 controller grid) and a product, instead
-    of B x 256 exponentials (measured at B = 384: 0.96 -> 0.11 ms a call). Why it is allowed: exp(a + b)
-    and exp(a) exp(b) differ by a few ulp (<= 8e-16 relative measured), far inside the batch's 1e-9 N;
-    a grid that is not a product takes the scalar layer's exponent sum."""
+    own input scales; activations (B, neurons).
 
-    def __init__(self, layers):
+    ``factorise`` False (``BatchLoop(rbf="exact")``, the default): the scalar layer's operations,
+    (c - x s)^2 then ``np.dot`` with -1/(2 w^2) (the same BLAS kernel on (B N, dims) rows: bit for bit
+    the scalar's, checked) and one exponential per neuron. True (``rbf="factorised"``): the centres
+    are a product grid (itertools.product of the axes), so the Gaussian factorises: S_j = prod_i
+    exp(-(c_ji - x_i s_i)^2 / (2 w_i^2)), one exponential per axis value ((B, 16) twice for the 16 x 16
+    controller grid) and a product instead of B x 256 exponentials (measured at B = 384: 0.96 -> 0.11
+    ms a call). exp(a + b) and exp(a) exp(b) differ by a few ulp (<= 8e-16 relative): 1e-12 N on a
+    smooth run, but a saturated oscillation amplifies any ulp (model tau 2x / k_s 0.7x on a step, before
+    its fallback: 2.9e-7 N from the scalar run), hence opt-in, for throughput."""
+
+    def __init__(self, layers, factorise: bool = False):
         first = layers[0]
         c = first.centres                                               # (N, dims)
         self.axes = [np.unique(c[:, i]) for i in range(c.shape[1])]
         self.shape = tuple(len(a) for a in self.axes)
         grid = np.array(list(itertools.product(*self.axes)))
-        self.product = grid.shape == c.shape and np.array_equal(grid, c)
+        self.product = factorise and grid.shape == c.shape and np.array_equal(grid, c)
+        self.neg_w_arr = first._neg_inv_2w2.copy()
         self.centres_T = c.T.copy()                                     # (dims, N)
         self.neg_w = tuple(first._neg_inv_2w2.tolist())
         self.scale = np.array([lay._scale_f for lay in layers], dtype=float).T.copy()   # (dims, B)
@@ -161,12 +181,14 @@ class _Rbf:
                         buf = self._buf = np.empty((B, *self.shape))
                     out = np.multiply(out, d, out=buf)
             return out.reshape(B, self.n)
-        acc = None
-        for i, (xi, w) in enumerate(zip(x, self.neg_w)):
-            d = self.centres_T[i][None, :] - (xi * self.scale[i])[:, None]
-            d *= d
-            d *= w
-            acc = d if acc is None else acc + d
+        dims = len(x)
+        D = self._buf
+        if D is None or D.shape[0] != B:
+            D = self._buf = np.empty((B, self.n, dims))
+        for i, xi in enumerate(x):
+            np.subtract(self.centres_T[i][None, :], (xi * self.scale[i])[:, None], out=D[:, :, i])
+        np.square(D, out=D)
+        acc = np.dot(D.reshape(B * self.n, dims), self.neg_w_arr).reshape(B, self.n)
         np.exp(acc, out=acc)
         return acc
 
@@ -182,7 +204,12 @@ class BatchLoop:
     ``elements``: :class:`BatchElement` each (all :func:`unsupported` empty and one :func:`batch_key`).
     """
 
-    def __init__(self, elements: Sequence[BatchElement]):
+    RBF = ("exact", "factorised")
+
+    def __init__(self, elements: Sequence[BatchElement], rbf: str = "exact"):
+        if rbf not in self.RBF:
+            raise ValueError(f"batch loop: rbf {rbf!r}; allowed: {', '.join(self.RBF)}")
+        factorise = rbf == "factorised"
         els = list(elements)
         if not els:
             raise ValueError("batch loop: no elements (B >= 1 loops)")
@@ -236,7 +263,7 @@ class BatchLoop:
         self.o_force_range = _arr([o.op.force_range_N for o in obs])
         self.o_lr = _arr([o.op.learning_rate for o in obs])
         self.o_damp = _arr([o.op.damping for o in obs])
-        self.o_basis = _Rbf([o.basis for o in obs])
+        self.o_basis = _Rbf([o.basis for o in obs], factorise)
         self.o_W0 = np.array([o.W for o in obs])                             # (B, 2, N): seeded W0
         # --- controller (ForceLoop + AdaptiveBackstepping) -----------------------------------------
         ctrls: list[AdaptiveBackstepping] = [ForceLoop("adaptive", m, el.cfg).ctrl for m, el in zip(models, els)]
@@ -247,6 +274,7 @@ class BatchLoop:
         cps = [c.cp for c in ctrls]
         self.exact_ff = np.array([cp.feedforward == "exact" for cp in cps])
         self.K1 = _arr([cp.K1 for cp in cps])
+        self.nn_clip_N = _arr([cp.nn_input_error_clip_N for cp in cps])
         self.k_nom = _arr([c._k_nominal for c in ctrls]).T.copy()
         self.k_fb = _arr([c._k_fallback for c in ctrls]).T.copy()
         self.k_hold = _arr([c._k_hold for c in ctrls]).T.copy()
@@ -267,7 +295,7 @@ class BatchLoop:
         self.c_ulim = _arr([c.u_limit_V for c in ctrls])
         nns = [c.nn for c in ctrls]
         self.nn_on = np.array([cp.nn_enabled for cp in cps])
-        self.nn_basis = _Rbf([nn.basis for nn in nns])
+        self.nn_basis = _Rbf([nn.basis for nn in nns], factorise)
         self.nn_W0 = np.array([nn.W for nn in nns])                           # (B, N)
         self.nn_dead = _arr([nn._dead_V for nn in nns])
         self.nn_a_err = _arr([nn._a_err for nn in nns])
@@ -410,7 +438,7 @@ class BatchLoop:
 
     def _nn_term(self, f, x, third):
         s = self.o_basis(f, x, third)
-        g = np.einsum("bij,bj->bi", self.o_W, s)
+        g = _matvec(self.o_W, s)
         return g[:, 0] * self.o_out[0], g[:, 1] * self.o_out[1], s
 
     def _observe(self, y, u_meas, v, acc):
@@ -470,7 +498,7 @@ class BatchLoop:
         x, v = np.minimum(np.maximum(x, b[:, 0]), b[:, 1]), np.minimum(np.maximum(v, b[:, 2]), b[:, 3])
         ph = self._reg_features((x / sr) * sr, (v / sdr) * sdr)
         with np.errstate(invalid="ignore"):
-            val = np.einsum("bi,bi->b", ph, theta)
+            val = _rowdot(ph, theta)
         return np.where(b[:, 0] > b[:, 1], 0.0, val)
 
     def _reg_update(self, mask, r, dr, d):
@@ -482,9 +510,9 @@ class BatchLoop:
         self.reg_box = np.where(mask[:, None], nb, b)
         ph = self._reg_features(x, v)
         P, th = self.reg_P, self.reg_theta
-        Pp = np.einsum("bij,bj->bi", P, ph)
-        k = Pp / (self.reg_lam + np.einsum("bi,bi->b", ph, Pp))[:, None]
-        th_new = th + k * (d - np.einsum("bi,bi->b", ph, th))[:, None]
+        Pp = _matvec(P, ph)
+        k = Pp / (self.reg_lam + _rowdot(ph, Pp))[:, None]
+        th_new = th + k * (d - _rowdot(ph, th))[:, None]
         P_new = P - k[:, :, None] * Pp[:, None, :]
         shrink = np.trace(P_new, axis1=1, axis2=2) < self.reg_trace_max
         P_new = np.where(shrink[:, None, None], P_new / self.reg_lam[:, None, None], P_new)
@@ -583,12 +611,16 @@ class BatchLoop:
         u_nom = u_ff - self.kf * (f1 - r1) - self.kx * (x1 - xi1)
         # 4. NN compensation, eq. (18) + (20), driven by the measured error now
         zh1 = y - r
-        alpha0 = -self.K1 * zh1 + dr
+        # the NN's input alpha_1 with its error part clipped (controller.nn_input_error_clip_N, as the
+        # scalar law: the weights learnt at small errors stay in use during an excursion)
+        zc = self.nn_clip_N
+        z_nn = np.where((zc > 0.0) & (np.abs(zh1) > zc), np.copysign(zc, zh1), zh1)
+        alpha0 = -self.K1 * z_nn + dr
         on = self.nn_on
         if on.any():
             self._finite_basis = bool(np.isfinite(xh).all() and np.isfinite(alpha0).all())
             S = self.nn_basis(xh, alpha0)
-            out = np.einsum("bi,bi->b", self.nn_W, S)
+            out = _rowdot(self.nn_W, S)
             self.nn_out = np.where(on, out, self.nn_out)
             u = u_nom + np.where(on, out, 0.0)
         else:
@@ -657,8 +689,11 @@ class BatchLoop:
                 W -= np.multiply(S, coef[:, None], out=tmp)
             else:                       # a diverged element's NaN activations must not reach the others
                 W = np.where(step[:, None], W - S * coef[:, None], W)
-        W *= np.where(act, np.exp(-g * self.sigma * T), np.where(dec, self.nn_decay, 1.0))[:, None]
-        w2 = np.einsum("bi,bi->b", W, W)
+        # math.exp per element, as the scalar law (numpy's exp differs from it in the last bit for ~5 % of
+        # arguments, and a saturated oscillation amplifies one ulp to 1e-7 N)
+        leak = np.array([math.exp(v) for v in (-g * self.sigma * T).tolist()])
+        W *= np.where(act, leak, np.where(dec, self.nn_decay, 1.0))[:, None]
+        w2 = _rowdot(W, W)
         with np.errstate(invalid="ignore", divide="ignore"):
             proj = act & (w2 > self.nn_r2)     # projection onto the ball (NaN skips it, as the scalar's)
             if proj.any():
@@ -747,7 +782,8 @@ def run_batch_closed_loop(elements: Sequence[BatchElement]) -> list:
 
 
 def throughput_plant_s_per_s(cfg: Config, scenario: Scenario, batch: int, duration_s: float = 0.2,
-                             repeats: int = 2, integrator: str | None = None, substeps: int | None = None) -> float:
+                             repeats: int = 2, integrator: str | None = None, substeps: int | None = None,
+                             rbf: str = "exact") -> float:
     """Plant-seconds per wall-second of a :class:`BatchLoop` of ``batch`` copies of ``scenario`` (sensor
     seeds 1..B; best of ``repeats``), without trace recording."""
     sets = {}
@@ -759,7 +795,7 @@ def throughput_plant_s_per_s(cfg: Config, scenario: Scenario, batch: int, durati
     els = [BatchElement(base.replace(**{"sensors.seed": 1 + i}), scenario, duration_s=duration_s) for i in range(batch)]
     best = math.inf
     for _ in range(repeats):
-        bl = BatchLoop(els)
+        bl = BatchLoop(els, rbf)
         _, wall = bl.run(record=False)
         best = min(best, wall)
     return batch * (bl.n - 1) * bl.T / best
@@ -776,13 +812,15 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="robust")
     ap.add_argument("--batch", type=int, nargs="*", default=[1, 8, 32, 128, 512])
     ap.add_argument("--duration", type=float, default=0.2)
+    ap.add_argument("--rbf", choices=BatchLoop.RBF, default="exact")
     a = ap.parse_args(argv)
     cfg = load_config(a.config)
     sc = get_scenario(a.scenario)
     print(f"{'scenario':<10} {'integrator':<10} {'substeps':>8} " + " ".join(f"{'B=' + str(b):>9}" for b in a.batch)
           + "   (plant-s per wall-s)")
     for integ, n in (("rk4", 10), ("etd4", 3)):
-        rates = [throughput_plant_s_per_s(cfg, sc, b, a.duration, integrator=integ, substeps=n) for b in a.batch]
+        rates = [throughput_plant_s_per_s(cfg, sc, b, a.duration, integrator=integ, substeps=n, rbf=a.rbf)
+                 for b in a.batch]
         print(f"{a.scenario:<10} {integ:<10} {n:>8} " + " ".join(f"{r:>9.1f}" for r in rates), flush=True)
     return 0
 
