@@ -8,6 +8,8 @@ the robust fallback after a second trip, the quiet hold on a step, the exact fee
 (controller and observer ablations) and noisy quantised sensors; the `robust` batch is a campaign's
 (two-chamber truth, noisy sensors, the box's factors). Short runs (1-1.5 s).
 """
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -113,6 +115,8 @@ def test_what_is_not_batched_is_named(cfg):
     assert "pid" in unsupported(BatchElement(cfg, sc, controller="pid"))
     assert "delay_samples" in unsupported(BatchElement(cfg.replace(**{"loop.delay_samples": 2}), sc))
     assert "kinematic" in unsupported(BatchElement(cfg, get_scenario("wearer")))
+    orifice = dataclasses.replace(sc, model_valve_flow="orifice")     # the wearer's valve map, on a truth-sensed plant
+    assert "model_valve_flow" in unsupported(BatchElement(cfg, orifice))
     assert "residual learning" in unsupported(BatchElement(cfg.replace(**{"observer.residual_learning_rate": 1.0}), sc))
     a, b = BatchElement(cfg, sc, duration_s=0.5), BatchElement(cfg, get_scenario("paper"), duration_s=0.5)
     assert batch_key(a) != batch_key(b)

@@ -97,6 +97,8 @@ def unsupported(el: BatchElement) -> str:
         return f"loop.delay_samples {cfg.loop.delay_samples} (only 1 is batched)"
     if el.scenario.joint_sensing != "truth":
         return f"joint_sensing {el.scenario.joint_sensing!r} (only 'truth' is batched)"
+    if el.scenario.model_valve_flow != "linear":
+        return f"model_valve_flow {el.scenario.model_valve_flow!r} (only 'linear' is batched)"
     if el.scenario.plant not in ("eq1", "two_chamber"):
         return f"plant {el.scenario.plant!r} (only eq1, two_chamber are batched)"
     op = cfg.observer
