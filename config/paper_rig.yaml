@@ -57,4 +57,5 @@ controller:                           # Table 1, adaptive controller
 loop:
   sample_period_s: 1.0e-3             # 1 kHz, Sec. 4.1
   delay_samples: 1
-  plant_substeps: 10                  # RK4; within 1e-4 N (eq1) / 6e-4 N (two_chamber) of 200 sub-steps
+  plant_integrator: etd4              # ETDRK4: the spool and chamber/leakage poles exact (core/plants.py)
+  plant_substeps: 3                   # etd4 at 3: within 8.4e-4 N (eq1) / 1.2e-3 N (two_chamber) of 200 RK4 sub-steps

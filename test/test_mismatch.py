@@ -91,9 +91,11 @@ def test_scaled_value_out_of_range_names_factor_value_and_range(base):
 
 
 def test_constraint_violations_are_refused(base):
-    # Kc x 400: the model's leakage pole needs more RK4 sub-steps than configured (the nodes check it too)
+    # Kc x 400: with RK4 the model's leakage pole needs more sub-steps than configured (the nodes check
+    # it too; etd4, the default, integrates that pole exactly and has no such bound)
+    rk4 = base.replace(**{"loop.plant_integrator": "rk4", "loop.plant_substeps": 10})
     with pytest.raises(ParameterError, match=r"--model-scale .*loop.plant_substeps"):
-        apply(base, get_scenario("paper"), Mismatch.parse("flow_pressure_coeff_m3_per_s_Pa=400"))
+        apply(rk4, get_scenario("paper"), Mismatch.parse("flow_pressure_coeff_m3_per_s_Pa=400"))
     with pytest.raises(ParameterError, match=r"--truth-set .*plant.area_B_m2"):
         apply(base, get_scenario("paper"), Mismatch.parse(truth_set="area_B_m2=4e-4"))
 

@@ -85,6 +85,7 @@ def test_explicit_euler_unstable_rk4_substeps_bounded(p, c):
     runs = {}
     for substeps in (20, 200):
         plant = Eq1Plant(p, force_N=c.null_force_N + 100.0)
+        plant.integrator = "rk4"
         runs[substeps] = np.array([plant.step(0.0, T, substeps).force_N for _ in range(20)])
     assert np.all(np.isfinite(runs[20]))
     assert np.max(np.abs(runs[20] - c.null_force_N)) <= 100.0
@@ -95,8 +96,14 @@ def test_explicit_euler_unstable_rk4_substeps_bounded(p, c):
     z = -c.n3 * T
     assert_allclose(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24, 1.4476258223, rtol=1e-9)
     plant = Eq1Plant(p, force_N=c.null_force_N + 100.0)
+    plant.integrator = "rk4"
     f1 = np.array([plant.step(0.0, T, 1).force_N for _ in range(20)])
     assert np.max(np.abs(f1 - c.null_force_N)) > 1e4
+    # etd4 integrates the leakage pole exactly: one step per sample stays bounded
+    plant = Eq1Plant(p, force_N=c.null_force_N + 100.0)
+    plant.integrator = "etd4"
+    f1 = np.array([plant.step(0.0, T, 1).force_N for _ in range(20)])
+    assert np.max(np.abs(f1 - c.null_force_N)) <= 100.0
 
 
 # ----------------------------------------------------------------- geometry
@@ -352,12 +359,15 @@ def test_end_stop_pushes_back_past_the_stroke(p, geom):
 
 @pytest.mark.parametrize("kind, tol_N", [("eq1", 1e-3), ("two_chamber", 5e-3)])
 def test_default_substeps_converged(cfg, kind, tol_N):
-    # the configured sub-steps against 200, over 2 s of a random-walk voltage (range ~700-1100 N):
-    # measured 1.0e-4 N (eq1), 5.4e-4 N (two_chamber) at 10; 5 sub-steps would give 2.1e-3 / 1.2e-2 N
+    # the configured integrator and sub-steps (etd4 at 3 since 2026-12-24; rk4 at 10 before) against
+    # RK4 at 200, over 2 s of a random-walk voltage (range ~700-1100 N): measured etd4 at 3 8.4e-4 N
+    # (eq1), 1.16e-3 N (two_chamber); at 2 3.5e-3 / 4.3e-3 N, at 1 3.3e-2 / 3.0e-2 N; rk4 at 10
+    # 1.0e-4 / 5.4e-4 N
     from lepex_ros.app.bench.plant import substep_error_N
-    assert cfg.loop.plant_substeps == 10
-    assert substep_error_N(kind, cfg.plant, cfg.loop.plant_substeps) < tol_N
-    assert substep_error_N(kind, cfg.plant, 3) > tol_N     # the check can fail: too few sub-steps do
+    assert (cfg.loop.plant_integrator, cfg.loop.plant_substeps) == ("etd4", 3)
+    assert substep_error_N(kind, cfg.plant, cfg.loop.plant_substeps, integrator="etd4") < tol_N
+    assert substep_error_N(kind, cfg.plant, 1, integrator="etd4") > tol_N   # the check can fail: too few sub-steps do
+    assert substep_error_N(kind, cfg.plant, 10, integrator="rk4") < tol_N
 
 
 # ----------------------------------------------------------------- the etd4 integrator (issue 15)
@@ -407,4 +417,4 @@ def test_integrator_choice_is_validated(p, cfg):
     # RK4's stability bound on the sub-steps does not apply to etd4 (the leakage pole is exact there)
     assert cfg.replace(**{"loop.plant_integrator": "etd4", "loop.plant_substeps": 1}).loop.plant_substeps == 1
     with pytest.raises(ParameterError, match="loop.plant_substeps"):
-        cfg.replace(**{"loop.plant_substeps": 1})
+        cfg.replace(**{"loop.plant_integrator": "rk4", "loop.plant_substeps": 1})

@@ -90,7 +90,8 @@ PAPER_REFERENCE = {
     "observer.disturbance_order": 1,
     "loop.sample_period_s": 1e-3,
     "loop.delay_samples": 1,
-    "loop.plant_substeps": 10,
+    "loop.plant_substeps": 3,
+    "loop.plant_integrator": "etd4",
 }
 
 
@@ -565,6 +566,7 @@ def test_ints_inside_range_validate_and_outside_are_refused(data):
 def test_plant_substeps_below_rk4_stability_refused(paper_cfg):
     # n3 T = 3.04 on the paper rig: one RK4 step per sample is unstable (amplification 1.45)
     with pytest.raises(ParameterError) as info:
-        paper_cfg.replace(**{"loop.plant_substeps": 1})
+        paper_cfg.replace(**{"loop.plant_integrator": "rk4", "loop.plant_substeps": 1})
     assert "loop.plant_substeps" in str(info.value) and "RK4" in str(info.value)
-    assert paper_cfg.replace(**{"loop.plant_substeps": 2}).loop.plant_substeps == 2
+    assert paper_cfg.replace(**{"loop.plant_integrator": "rk4", "loop.plant_substeps": 2}).loop.plant_substeps == 2
+    assert paper_cfg.replace(**{"loop.plant_substeps": 1}).loop.plant_substeps == 1    # etd4: no such bound

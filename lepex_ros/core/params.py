@@ -187,8 +187,8 @@ class LoopParams:
 
     sample_period_s: float = P(1e-3, "s", 1e-5, 0.1, "sample period T (1 kHz in the paper)", "Sec. 4.1", lo_open=True)
     delay_samples: int = P(1, "", 1, 5, "computation delay: the command computed at t_k acts from t_{k+delay} (>= 1: it cannot act at the sample it answers)", "sampled-data design")
-    plant_substeps: int = P(10, "", 1, 10000, "sub-steps per sample of the plant's integrator (rk4: n3 T / substeps must stay below RK4's 2.78 stability limit; etd4: no such bound)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2); rk4 at 10: <= 6e-4 N from 200 sub-steps, etd4 at 3: 1.2e-3 N (python -m lepex_ros.app.bench.plant)")
-    plant_integrator: str = P("rk4", "", choices=("rk4", "etd4"), doc="truth plant integrator: 'rk4' classical RK4 on every state; 'etd4' ETDRK4 with the stiff linear rates (valve spool, chamber/leakage pole) integrated exactly (core/plants.py)", paper="exponential integrator (Cox & Matthews 2002)")
+    plant_substeps: int = P(3, "", 1, 10000, "sub-steps per sample of the plant's integrator (rk4: n3 T / substeps must stay below RK4's 2.78 stability limit; etd4: no such bound)", "explicit Euler at 1 ms is unstable (n3 T = 3 > 2); rk4 at 10: <= 6e-4 N from 200 sub-steps, etd4 at 3: 1.2e-3 N (python -m lepex_ros.app.bench.plant)")
+    plant_integrator: str = P("etd4", "", choices=("rk4", "etd4"), doc="truth plant integrator: 'rk4' classical RK4 on every state; 'etd4' ETDRK4 with the stiff linear rates (valve spool, chamber/leakage pole) integrated exactly (core/plants.py)", paper="exponential integrator (Cox & Matthews 2002)")
     eval_start_s: float = P(1.0, "s", 0.0, 1e6, "metrics window start")
 
 

@@ -155,6 +155,7 @@ class RigEmulator:
         self.T, self.substeps = cfg.loop.sample_period_s, cfg.loop.plant_substeps
         f0 = self.scenario.initial_force_N
         self.plant = make_plant(self.scenario.plant, p, force_N=f0)     # at rest (the plant's own rest state)
+        self.plant.integrator = cfg.loop.plant_integrator
         self.channels = daq.channels()
         self.cal_in = tuple(daq.inputs[n] for n in INPUTS)
         self.cal_out = daq.outputs["valve"]
