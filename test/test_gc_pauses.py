@@ -12,7 +12,10 @@ def test_freeze_heap_moves_startup_objects_out_of_collections():
         # a full collection now walks only what is not frozen: far fewer objects than were there
         assert len(gc.get_objects()) < frozen
         mon = gc_pauses.monitor()
-        assert mon is not None and gc_pauses.freeze_heap() >= frozen and gc_pauses.monitor() is mon   # idempotent
+        again = gc_pauses.freeze_heap()
+        assert mon is not None and again >= frozen and gc_pauses.monitor() is mon   # idempotent
+        # the diagnostics report the count taken at the freeze (counting walks the frozen list under the GIL)
+        assert mon.values()["gc_frozen_objects"] == str(again)
     finally:
         gc.unfreeze()
 

@@ -9,6 +9,10 @@ permanent generation that no collection visits, and later full collections walk 
 allocated since (measured: 0.003 ms). :class:`GcMonitor` times every collection (``gc.callbacks``,
 no cost between collections) for the node's diagnostics: ``gc_pause_max_ms`` and the collection
 counts show whether the collector still costs samples.
+
+``gc.get_freeze_count()`` is not free: CPython 3.11 walks the permanent generation's list to count it
+while holding the GIL (0.6 ms idle, 6-7 ms in a loaded loop process: measured), so the count is taken
+once at :func:`freeze_heap` and the 1 Hz diagnostics report that (nothing freezes objects later).
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ class GcMonitor:
         self.pause_max_ms = 0.0          # over the process's life
         self._window_max_ms = 0.0        # since the last window_max_ms()
         self._t0 = 0.0
+        self.frozen = 0                  # gc.get_freeze_count() at the last freeze_heap (module docstring)
 
     def __call__(self, phase: str, info: dict) -> None:
         if phase == "start":
@@ -43,7 +48,7 @@ class GcMonitor:
 
     def values(self) -> dict[str, str]:
         """Diagnostics values: frozen objects, collections per generation, longest pauses."""
-        return {"gc_frozen_objects": str(gc.get_freeze_count()),
+        return {"gc_frozen_objects": str(self.frozen),
                 "gc_collections": "/".join(str(n) for n in self.collections),
                 "gc_pause_max_ms": f"{self.pause_max_ms:.3f}",
                 "gc_pause_window_max_ms": f"{self.window_max_ms():.3f}"}
@@ -65,4 +70,5 @@ def freeze_heap() -> int:
     if _MONITOR is None:
         _MONITOR = GcMonitor()
         gc.callbacks.append(_MONITOR)
-    return gc.get_freeze_count()
+    _MONITOR.frozen = gc.get_freeze_count()
+    return _MONITOR.frozen
