@@ -231,3 +231,94 @@ def test_the_window_report_logs_a_trip_naming_the_missing_input_and_new_rejects_
     c.events.clear()
     c.report_window(c.take_window(), "")
     assert not [t for _, t in c.events if "rejected" in t]     # nothing new: nothing logged
+
+
+def test_lockstep_polling_gates_the_first_sample_on_peers_and_resends_an_unanswered_one(cfg):
+    s = check_settings({"scenario": "paper", "mode": "lockstep", "lockstep_resend_s": 0.5}, cfg)
+    hw, device = open_hardware(cfg, s)
+    core = DriverComponent()
+    core.configure(cfg, s, hw, device)
+    core.activate(0)
+    core.awaiting_peers = True
+    assert core.lockstep_due(1, lambda: False) is None and core.awaiting_peers     # nobody to receive it
+    assert core.lockstep_due(2, lambda: True) == 0 and not core.awaiting_peers     # sample 0 (k T)
+    core.read(0, 2, count_misses=False)
+    assert core.lockstep_due(2 + 400_000_000, lambda: True) is None                # answered in time: nothing
+    assert core.lockstep_due(3 + 500_000_000, lambda: True) == 0 and core.resends == 1
+    assert core.lockstep_command(0, 1.0) and core.lockstep_stamp_ns == T           # the next sample's stamp
+    w = core.take_window(3 + 500_000_000 + 600_000_000)
+    assert w["stalled"] and core.inputs_in_question(w)                             # no answer for 0.6 s
+
+
+def test_status_judges_the_loop_statistics_and_places_the_node_values(cfg):
+    """The 1 Hz status: an OK policy state with late commands above the ERROR ratio is ERROR naming the
+    statistics; the node's values follow the policy's, ``tail`` follows ``missing_input``."""
+    rig = Rig(cfg)
+    for k in range(50):
+        rig.tick(answer=1.0 if k % 2 else None)     # every other sample unanswered: half the commits late
+    c = rig.core
+    w = c.take_window(rig.now)
+    level, message, values = c.status("active", w, c.values(w), "", {"timing": "t"}, {"scheduling": "s"})
+    assert level == 2 and message.startswith("loop statistics:") and "late" in message   # 50 % > the ERROR ratio
+    keys = list(values)
+    assert keys[0] == "lifecycle_state" and keys[-2:] == ["missing_input", "scheduling"] and "timing" in keys
+    assert values["missing_input"] == "none"
+
+
+def test_estop_and_reset_requests_answer_and_log_once(cfg):
+    rig = Rig(cfg)
+    c = rig.core
+    assert c.estop_request() == (True, "e-stop latched: valve 0 V")
+    assert c.estop_request() == (True, "e-stop latched: valve 0 V (already latched)")
+    assert [lvl for lvl, t in c.events if "E-STOP" in t] == ["warning"]
+    ok, message = c.reset_request()
+    assert ok and message.startswith("e-stop cleared") and c.events[-1] == ("info", message)
+
+
+def test_the_sampling_loop_ticks_under_the_lock_and_goes_safe_when_a_tick_raises(cfg):
+    """rt.timing.run_sampling with a ticker that never sleeps: each tick under the lock, the plant
+    integrated after it, deadlines skipped after a late wake-up counted as overruns; a raising tick
+    latches the thread fault with the valve at 0 V."""
+    import threading
+
+    from lepex_ros.rt.timing import Ticker, run_sampling
+
+    class Instant(Ticker):
+        def __init__(self):
+            super().__init__(T)
+            self.waits = 0
+
+        def start(self):
+            self.deadline_ns = 0
+
+        def wait(self):
+            self.waits += 1
+            self.now_ns = self.deadline_ns + (3 * T if self.waits == 2 else 0)   # the 2nd wake-up 3 T late
+            skipped = (self.now_ns - self.deadline_ns) // T
+            self.deadline_ns += skipped * T
+            return skipped
+
+    rig = Rig(cfg)
+    lock = threading.RLock()
+    seen = []
+
+    def tick(now_ns, deadline_ns):
+        assert lock._is_owned()
+        seen.append(deadline_ns)
+        rig.core.commit_tick(now_ns)
+        rig.core.read(WALL0 + deadline_ns, now_ns, count_misses=True)
+        if len(seen) == 5:
+            rig.core.sampling = False               # as the duration's last sample does
+
+    run_sampling(rig.core, lock, Instant(), tick, lambda: False)
+    assert seen == [0, 4 * T, 5 * T, 6 * T, 7 * T] and rig.core.overruns == 3
+    assert rig.hw.k == 4                            # integrated after each tick that left sampling on
+
+    rig = Rig(cfg)
+
+    def boom(now_ns, deadline_ns):
+        raise RuntimeError("boom")
+
+    run_sampling(rig.core, lock, Instant(), boom, lambda: False)
+    assert "sampling thread failed: RuntimeError('boom')" in rig.core.thread_fault
+    assert not rig.core.sampling and rig.hw.u_now_V == 0.0

@@ -235,9 +235,9 @@ def test_the_driver_treats_a_non_finite_answer_as_a_rejected_command(loop, cfg, 
     answers = iter([math.nan] * 4 + [0.5])
     monkeypatch.setattr(manager, "answer", lambda stamp, m: next(answers))
     for k in range(4):
-        driver._answer_locally(STAMP0 + k * T_NS, 0)
+        manager.answer_tick(STAMP0 + k * T_NS, None, 0)
     assert core.cmds == {} and core.rejected == 4 and core.reject_streak == 4
     assert "non-finite" in core.last_reject
     assert any("valve commands being rejected" in f for f in core.faults())   # the 0 V condition of the tick
-    driver._answer_locally(STAMP0 + 4 * T_NS, 0)
+    manager.answer_tick(STAMP0 + 4 * T_NS, None, 0)
     assert core.cmds[STAMP0 + 4 * T_NS][0] == 0.5 and core.reject_streak == 0

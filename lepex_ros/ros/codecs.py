@@ -39,6 +39,7 @@ own ``JointStateCodec(names)`` (the ``encode_*`` functions take it as ``codec``)
 from __future__ import annotations
 
 import struct
+import time
 from typing import Optional, Sequence
 
 from rclpy.serialization import deserialize_message, serialize_message
@@ -46,11 +47,12 @@ from sensor_msgs.msg import JointState
 
 from ..core.loop import Estimate, Measurement
 from ..interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES, TRUTH_NAMES
-from .conversions import LAYOUT, NAN, BadMessage
+from .conversions import LAYOUT, NAN, BadMessage, parse_command, stamp_to_ns
+from .node_utils import take_all
 
 __all__ = ["JointStateCodec", "JointStateView", "MEASUREMENT", "TRUTH", "ESTIMATE", "COMMAND",
            "encode_measurement", "encode_truth", "encode_estimate", "encode_estimate_invalid",
-           "encode_command", "stamp_ns", "deserialize_joint_state"]
+           "encode_command", "stamp_ns", "deserialize_joint_state", "decode_command", "take_commands"]
 
 CDR_LE = b"\x00\x01\x00\x00"   # encapsulation header of XCDR1 little endian (what rclpy writes)
 _STAMP_OFFSET = 4              # header.stamp is the first field of a JointState
@@ -311,3 +313,23 @@ def encode_estimate_invalid(stamp_ns: int, codec: JointStateCodec = ESTIMATE) ->
 def encode_command(u_V: float, stamp_ns: int, codec: JointStateCodec = COMMAND) -> bytes:
     """The bytes of ``fill_command(new_command_msg(), u_V, stamp_ns)``."""
     return codec.encode(stamp_ns, (u_V,))
+
+
+def decode_command(data: bytes, codec: JointStateCodec = COMMAND) -> tuple[object, int]:
+    """``(volts or the BadMessage, stamp ns or -1)`` of a raw valve command (nothing logged here)."""
+    try:
+        msg = codec.decode(data)
+        return parse_command(msg), stamp_to_ns(msg.header.stamp)
+    except BadMessage as exc:
+        return exc, -1
+
+
+def take_commands(sub, codec: JointStateCodec, now_ns: int):
+    """Every raw valve command a polled ``sub`` holds now, oldest first, as ``(stamp ns, volts or
+    BadMessage, arrival ns, latency ns)``: arrival on the monotonic clock of ``now_ns`` (from the DDS
+    reception time, system clock), latency stamp -> reception (-1 without a stamp)."""
+    wall = time.time_ns()
+    for data, info in take_all(sub):
+        item, stamp = decode_command(data, codec)
+        received = info.get("received_timestamp", 0) or wall
+        yield stamp, item, now_ns - max(0, wall - received), (received - stamp if stamp >= 0 else -1)

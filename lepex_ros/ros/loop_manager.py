@@ -12,9 +12,9 @@ sampling thread (its SCHED_FIFO priority: ``sampling_priority``) runs, in this o
     controller.step   the ControllerComponent: its own input checks, stamp matching, the command
     driver.write      commit the command for the next sample (saturation, watchdog, e-stop)
 
-``driver.read`` / ``driver.write`` are the driver's tick (``hydraulic_driver._run_realtime``); the
-three middle calls are :meth:`LoopManager.answer`, which the driver calls with the sample it just
-read. Each node's policy is exactly what the node applies to its topics in the separate-process
+The whole tick is :meth:`LoopManager.tick`, which the driver's sampling thread
+(:func:`lepex_ros.rt.timing.run_sampling`) calls instead of its own topic tick; the three middle
+calls are :meth:`LoopManager.answer`. Each node's policy is exactly what the node applies to its topics in the separate-process
 stack (the same component objects and the same value checks, ``core.checks``), so the faults
 behave alike: a bad measurement is rejected by observer and controller, counted, the sample goes
 unanswered and the driver's watchdog holds then ramps to 0 V; a diverged observer's fault flag
@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
 import traceback
 from collections import deque
 from typing import Optional
@@ -127,6 +128,7 @@ class LoopManager:
     def __init__(self, driver, observer, reference, controller, outbox: Outbox):
         self.driver, self.observer, self.reference, self.controller = driver, observer, reference, controller
         self.outbox = outbox
+        self._base = None          # (wall ns, deadline ns, plant sample) of this activation's first tick
         self.nodes = (observer, reference, controller)
         self.fault = ""            # the last step exception, until ~/reset_estop clears it
         self.faults = 0            # step exceptions in all
@@ -140,12 +142,49 @@ class LoopManager:
         return [n.loop_publisher for n in self.nodes]
 
     def reset(self) -> None:
-        """Every re-activation starts observer, reference time base and controller afresh (seeded
-        weights); the first activation finds them fresh already."""
+        """Every re-activation starts the stamps, observer, reference time base and controller afresh
+        (seeded weights); the first activation finds the nodes fresh already."""
+        self._base = None
         if not self.samples:
             return
         for n in self.nodes:
             n.restart_stepped()
+
+    def tick(self, now_ns: int, deadline_ns: int) -> None:
+        """One tick of the sampling thread (the driver's lock held), in the module docstring's order:
+        commit the answer to the previous sample, read sample k (stamped after the commit), hand
+        measurement and truth to the outbox, answer it."""
+        core = self.driver.core
+        core.commit_tick(now_ns)
+        stamp = self.stamp(deadline_ns)
+        m = core.read(stamp, now_ns, count_misses=True)
+        for pub, data in self.driver.sample_messages(m, stamp):
+            self.outbox.put(pub, data)
+        if not core.sampling:           # the last sample: no answer (and no flush) follows it
+            self.outbox.flush()
+            return
+        self.answer_tick(stamp, m, deadline_ns)
+
+    def stamp(self, deadline_ns: int) -> int:
+        """This tick's sample stamp (module docstring): sim, the plant's clock t_first + k T; daq, the
+        tick's deadline on the wall clock. The base is set at an activation's first tick."""
+        core = self.driver.core
+        hw = core.hw
+        if self._base is None:
+            self._base = (time.time_ns(), deadline_ns, hw.k)
+        wall0, deadline0, k0 = self._base
+        if core.settings.backend == "sim":
+            return wall0 + (hw.k - k0) * core.period_ns
+        return wall0 + (deadline_ns - deadline0)
+
+    def answer_tick(self, stamp_ns: int, m, deadline_ns: int) -> None:
+        """The command answering sample ``m`` given to the driver's component; none (the tick is late
+        at the next commit) if it has none. Latency: the tick's deadline -> the command computed
+        (wake-up lateness included): the stamps are the plant's clock (sim), which a stall does not
+        move, so stamp -> now would measure the stall for ever."""
+        u = self.answer(stamp_ns, m)
+        done = time.monotonic_ns()
+        self.driver.core.local_answer(stamp_ns, u, done, done - deadline_ns)
 
     def answer(self, stamp_ns: int, m) -> Optional[float]:
         """The command answering sample ``m`` (stamp ``stamp_ns``), or None if the controller has none
@@ -166,7 +205,7 @@ class LoopManager:
                 self.driver.get_logger().error(f"loop manager: {text} ({where.filename}:{where.lineno} in "
                                                f"{where.name}): valve 0 V, e-stop latched (~/reset_estop clears it)")
             self.fault = text
-            self.driver.latch_loop_fault(text)
+            self.driver.core.latch_loop_fault(text)
             return 0.0
         finally:
             self.outbox.flush()

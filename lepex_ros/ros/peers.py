@@ -1,15 +1,21 @@
-"""The driver's view of its peers: which loop input went missing, which reader is not matched yet.
+"""The driver's view of its peers: which loop input went missing, which reader is not matched yet,
+and the realtime command reader.
 
-Both are graph and DDS questions the driver asks off the 1 kHz path: the input readers are keep-last-1
-raw subscriptions on a node no executor spins, taken only when a status is due, so they cost nothing
-per sample; the reader counts are DDS matches (the graph cache lists a subscription before DDS matched
-it, and a volatile sample sent to an unmatched reader is lost to it).
+The readers live on a private node of the driver's context that no executor spins (hidden name, no
+global arguments: topics resolve with the driver's remappings first). The input readers are
+keep-last-1 raw subscriptions taken only when a status is due, so they cost nothing per sample; the
+command reader is polled by the sampling thread at each tick instead of delivered by the executor:
+the command then needs only to reach the DDS reader before the deadline, not also to be scheduled
+through the executor thread (one wake-up less on the critical path). The reader counts are DDS
+matches (the graph cache lists a subscription before DDS matched it, and a volatile sample sent to
+an unmatched reader is lost to it).
 """
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable
 
+import rclpy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
@@ -23,16 +29,24 @@ INPUT_PUBLISHERS = {ESTIMATE_TOPIC: "rbf_observer", REFERENCE_TOPIC: "force_refe
 
 
 class Peers:
-    """``node``: the driver; ``reader_node``: a node of the same context that no executor spins (the
-    input readers live there); ``monitor_inputs``: False under the loop manager (its nodes are stepped
-    in the driver's thread, and a reader would cost a delivery per sample)."""
+    """``node``: the driver; ``monitor_inputs``: False under the loop manager (its nodes are stepped in
+    the driver's thread, and a reader would cost a delivery per sample); ``poll_commands``: the
+    realtime command reader ``commands`` (else None). :meth:`close` destroys the private node."""
 
-    def __init__(self, node, reader_node, monitor_inputs: bool):
+    def __init__(self, node, monitor_inputs: bool, poll_commands: bool):
         self.node = node
+        self.reader_node = reader_node = rclpy.create_node(
+            f"_{node.get_name()}_commands", context=node.context, namespace=node.get_namespace(),
+            use_global_arguments=False, enable_rosout=False, start_parameter_services=False)
+        self.commands = None if not poll_commands else reader_node.create_subscription(
+            JointState, node.resolve_topic_name(COMMAND_TOPIC), lambda msg: None, COMMAND_QOS, raw=True)
         self.inputs = {} if not monitor_inputs else {
             topic: [None, reader_node.create_subscription(ty, node.resolve_topic_name(topic), lambda msg: None,
                                                           COMMAND_QOS, raw=True)]
             for topic, ty in ((ESTIMATE_TOPIC, JointState), (REFERENCE_TOPIC, JointTrajectory))}
+
+    def close(self) -> None:
+        self.reader_node.destroy_node()
 
     def missing_inputs(self, newest_ns: int | None, stale_ns: int) -> str:
         """Which loop input stopped: each input's newest stamp (a preview's: its end) against the newest

@@ -42,6 +42,7 @@ returned text (diagnostics ``scheduling``) and logged; the node runs on with wha
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass
 
 CHAIN_PRIORITY = {"hydraulic_driver": 80, "rbf_observer": 79, "force_controller": 78,
@@ -54,6 +55,19 @@ DEFAULT_NICE: dict[str, int] = {"foxglove_bridge": 19}   # bag_recorder: 19 is t
 # foxglove_bridge (the live view, issue 14): a display may lag, the loop must not feel it
 REAPPLY_AFTER_S = 1.0
 OWN_SCHEDULING_TIDS: set[int] = set()   # threads that set their own (the driver's sampling thread): left alone
+
+
+def setup_sampling_thread(priority: int, cpu: int, lock_memory: bool, log, process_text: str) -> str:
+    """The calling thread's (the driver's sampling thread) own SCHED_FIFO ``priority`` / ``cpu`` when
+    either is set (``rt.timing.realtime_setup``; then the process's scheduling leaves the thread
+    alone), mlockall if asked; the text for diagnostics ``timing`` (else "as the process: ...")."""
+    from ..rt.timing import realtime_setup
+
+    own = priority > 0 or cpu >= 0
+    if own:
+        OWN_SCHEDULING_TIDS.add(threading.get_native_id())
+    text = realtime_setup(priority, cpu, lock_memory, log)
+    return text if own else f"as the process: {process_text}"
 
 
 def parse_cpus(text: str) -> tuple[int, ...]:

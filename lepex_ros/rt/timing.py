@@ -4,6 +4,10 @@
   ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` through ctypes (Python has no binding; the
   call releases the GIL), or ``time.sleep`` of the remaining time to the same deadlines where
   libc's call is unavailable (``method`` says which).
+- :class:`Ticker`: the period's deadlines on top of it; a wake-up later than a whole period skips
+  the deadlines already passed (counted: the driver's ``overruns``) instead of running a burst.
+- :func:`run_sampling`: the driver's sampling thread, tick by tick under the node's lock, the
+  plant's integration after the lock is released.
 - :func:`realtime_setup`: SCHED_FIFO priority, CPU affinity and ``mlockall`` for the calling
   thread, each refusal named in the returned text (diagnostics ``timing``) and logged.
 
@@ -17,7 +21,7 @@ import os
 import sys
 import time
 
-__all__ = ["AbsoluteSleeper", "realtime_setup"]
+__all__ = ["AbsoluteSleeper", "Ticker", "run_sampling", "realtime_setup"]
 
 
 class _Timespec(ctypes.Structure):
@@ -55,6 +59,66 @@ class AbsoluteSleeper:
         ts.tv_sec, ts.tv_nsec = divmod(deadline_ns, 1_000_000_000)
         while self._fn(self.CLOCK_MONOTONIC, self.TIMER_ABSTIME, ctypes.byref(ts), None) == self.EINTR:
             pass
+
+
+class Ticker:
+    """Deadlines every ``period_ns`` from :meth:`start`; :meth:`wait` sleeps to the next one.
+
+    After a wait, ``now_ns`` is the wake-up time and ``deadline_ns`` the deadline it answers (moved
+    on past the deadlines that a late wake-up missed); :meth:`advance` moves to the next one.
+    """
+
+    def __init__(self, period_ns: int, sleeper: AbsoluteSleeper | None = None):
+        self.period_ns = period_ns
+        self.sleeper = sleeper if sleeper is not None else AbsoluteSleeper()
+        self.deadline_ns = self.now_ns = 0
+
+    def start(self) -> None:
+        self.deadline_ns = time.monotonic_ns()
+
+    def wait(self) -> int:
+        """Sleep to the deadline; return how many whole periods the wake-up was late (deadlines skipped)."""
+        self.sleeper.sleep_until(self.deadline_ns)
+        self.now_ns = now = time.monotonic_ns()
+        skipped = (now - self.deadline_ns) // self.period_ns
+        if skipped > 0:
+            self.deadline_ns += skipped * self.period_ns
+            return skipped
+        return 0
+
+    def advance(self) -> None:
+        self.deadline_ns += self.period_ns
+
+
+def run_sampling(core, lock, ticker: Ticker, tick, stopping) -> None:
+    """The driver's sampling thread: until ``core.sampling`` ends, at each deadline of ``ticker``,
+    ``tick(now_ns, deadline_ns)`` under ``lock`` (commit, read, publish, answer), then the plant's
+    integration over the interval outside it: the executor thread's services and diagnostics need
+    not wait for it (0.1-0.3 ms), and it touches only the plant, which nothing else steps.
+
+    ``core``: the :class:`~lepex_ros.core.components.driver.DriverComponent`; ``stopping()``: True
+    after SIGINT/SIGTERM: the valve goes to 0 V from this thread (a rig's device belongs to it). An
+    exception ends sampling with the valve safe (:meth:`DriverComponent.thread_failed`).
+    """
+    ticker.start()
+    try:
+        while core.sampling:
+            core.overruns += ticker.wait()
+            with lock:
+                if not core.sampling or stopping():
+                    if stopping() and core.hw is not None:
+                        core.hw.force_valve(0.0)
+                    break
+                tick(ticker.now_ns, ticker.deadline_ns)
+                integrate = core.sampling
+                hw = core.hw
+            if integrate:
+                hw.integrate()
+                core.integrated()
+            ticker.advance()
+    except Exception as exc:  # noqa: BLE001 - report, go safe, stop
+        with lock:
+            core.thread_failed(f"sampling thread failed: {exc!r}")
 
 
 def realtime_setup(priority: int, cpu: int, lock_memory: bool, log) -> str:

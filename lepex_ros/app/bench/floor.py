@@ -114,7 +114,7 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
                     overruns[0] += lag // period_ns
                     deadline += (lag // period_ns) * period_ns
                 stamp = time.time_ns()
-                with handle:                           # the driver's _poll_commands
+                with handle:                           # as the driver's polled reader (ros.codecs.take_commands)
                     while True:
                         taken = handle.take_message(msg_type, True)
                         if taken is None:

@@ -41,13 +41,13 @@ from typing import Any, Callable, Mapping, Optional
 from ..checks import NON_FINITE, BadMessage, is_number
 from ..hardware import Hardware, sensor_fault
 from ..loop import Measurement, SimDriver
-from ..loopstats import LatencyWindow, PeriodStats, Thresholds
+from ..loopstats import ERROR as STATS_ERROR, LatencyWindow, PeriodStats, Thresholds, judge
 from ..params import Config, ParameterError
 from ..scenarios import SCENARIOS, get_scenario
 from ..watchdog import DEFAULT_HOLD_S, DEFAULT_RAMP_S, StallPolicy
 
 __all__ = ["DriverComponent", "DriverSettings", "check_settings", "open_hardware", "limit_violation",
-           "BACKENDS", "MODES", "DEFAULT_MAX_REJECTS", "SETTING_DEFAULTS"]
+           "BACKENDS", "MODES", "DEFAULT_MAX_REJECTS", "SETTING_DEFAULTS", "SETTING_DOCS"]
 
 BACKENDS = ("sim", "daq")
 MODES = ("lockstep", "realtime")
@@ -63,6 +63,26 @@ SETTING_DEFAULTS: dict[str, Any] = {
     "max_consecutive_rejects": DEFAULT_MAX_REJECTS,
     **{f"diag_{f.name}": float(f.default) for f in dataclasses.fields(Thresholds)},
 }
+# their descriptions (the node's parameter descriptors)
+SETTING_DOCS: dict[str, str] = {
+    "backend": f"hardware backend, one of {', '.join(BACKENDS)}",
+    "scenario": f"sim backend plant/sensors, one of {', '.join(SCENARIOS)}",
+    "mode": "'realtime': 1 kHz on the wall clock; 'lockstep': one sample per command, sim time on /clock",
+    "command_timeout_s": "command watchdog: no fresh command for this long (wall clock): the held voltage starts "
+                         "its ramp to the safe 0 V (core.watchdog.StallPolicy) [unit: s]",
+    "safe_ramp_s": "command watchdog: the ramp from the held voltage to 0 V after command_timeout_s; the valve "
+                   "is safe command_timeout_s + safe_ramp_s after the last fresh command; 0: a step [unit: s]",
+    "valve_limit_V": "command saturation +- (at most plant.valve_voltage_limit_V) [unit: V]",
+    "duration_s": "0: sample for ever; else stop after round(duration_s/T)+1 samples [unit: s]",
+    "lockstep_resend_s": "lockstep: re-publish an unanswered sample after this long; 0: never [unit: s]",
+    "force_limit_N": "|measured F_L| above this: latched safe stop [unit: N]",
+    "relief_pressure_Pa": "a measured chamber pressure above this: latched safe stop [unit: Pa]",
+    "max_consecutive_rejects": "more rejected valve commands in a row than this: the valve at 0 V until a valid one",
+    **{f"diag_{f.name}": f"diagnostics: {f.name.replace('_', ' ')} of a 1 s window above which the status is "
+                         f"{'WARN' if '_warn_' in f.name else 'ERROR'}" + (" [unit: s]" if f.name.endswith("_s") else "")
+       for f in dataclasses.fields(Thresholds)},
+}
+LOCKSTEP_STALL_NS = 500_000_000    # lockstep: no answer for this long and the status names the missing input
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,6 +279,14 @@ class DriverComponent:
         self.thread_fault = ""
         self.sensor_fault = ""
 
+    def describe(self, timing: str = "") -> str:
+        """The configure log line (``timing``: the sampling thread's method, realtime)."""
+        s = self.settings
+        return (f"configured: backend {s.backend} ({self.device}), scenario {s.scenario}, mode {s.mode}, "
+                f"T {self.period_ns * 1e-9:g} s, command timeout {s.command_timeout_s:g} s, valve limit "
+                f"+-{s.valve_limit_V:g} V, {'duration for ever' if not self.n_samples else f'{self.n_samples} samples'}"
+                + (f", timing: {timing}" if s.mode == "realtime" and timing else ""))
+
     def activate(self, now_ns: int) -> str:
         """Start sampling (monotonic ``now_ns``); the problem ('' if none) when it cannot."""
         if self.finished:
@@ -280,6 +308,12 @@ class DriverComponent:
         if self.hw is not None:
             self.hw.force_valve(0.0)
         self.u_committed = 0.0
+
+    def thread_failed(self, text: str) -> None:
+        """The sampling thread raised: latched in ``thread_fault``, logged, sampling stopped at 0 V."""
+        self.thread_fault = text
+        self._log("error", text + "; valve 0 V, sampling stopped")
+        self.make_safe()
 
     def close(self) -> None:
         """The backend released (a rig: safe state first)."""
@@ -440,6 +474,26 @@ class DriverComponent:
         self.u_committed = v
         return True
 
+    @property
+    def lockstep_stamp_ns(self) -> int:
+        """Lockstep: the stamp of the current sample (sim time k T)."""
+        return self.hw.k * self.period_ns
+
+    def lockstep_due(self, now_ns: int, peers_ready: Callable[[], bool]) -> Optional[int]:
+        """Lockstep, polled: the stamp of the sample to publish now, or None. The first of an activation
+        once ``peers_ready()`` (a sample nobody receives would leave the loop waiting for ever); an
+        unanswered one again after ``lockstep_resend_s`` (counted in ``resends``)."""
+        if not self.sampling:
+            return None
+        if self.awaiting_peers:
+            if peers_ready():
+                self.awaiting_peers = False
+                return self.lockstep_stamp_ns
+        elif self.resend_ns > 0 and now_ns - self.last_publish_ns > self.resend_ns:
+            self.resends += 1
+            return self.prev_stamp_ns
+        return None
+
     def stop_now(self) -> None:
         """SIGINT/SIGTERM, from a signal handler (no lock): a sim's valve at 0 V now; a device is never
         touched from a handler (the sampling thread's next tick, or the node's make_safe, writes it)."""
@@ -456,6 +510,22 @@ class DriverComponent:
         if self.settings is not None and self.settings.backend == "daq" and self.hw is not None:
             self.hw.force_valve(0.0)
         return was
+
+    def estop_request(self) -> tuple[bool, str]:
+        """``~/estop``: latch (logged the first time); (success, message) of the answer."""
+        was = self.latch_estop()
+        if not was:
+            self._log("warning", "E-STOP latched: valve 0 V until ~/reset_estop")
+        return True, "e-stop latched: valve 0 V" + (" (already latched)" if was else "")
+
+    def reset_request(self) -> tuple[bool, str]:
+        """``~/reset_estop``: :meth:`reset_estop`, a refusal logged as a warning, a clearing as info."""
+        ok, message = self.reset_estop()
+        if self.estop and not ok:
+            self._log("warning", message)
+        elif message.startswith("e-stop cleared"):
+            self._log("info", message)
+        return ok, message
 
     def latch_loop_fault(self, text: str) -> None:
         """A loop manager step raised: the e-stop latched with this reason."""
@@ -497,8 +567,12 @@ class DriverComponent:
         return out
 
     # ------------------------------------------------------------------ 1 Hz
-    def take_window(self) -> dict[str, Any]:
-        """The numbers of the diagnostics window, copied and reset (the caller holds the lock)."""
+    def take_window(self, now_ns: Optional[int] = None) -> dict[str, Any]:
+        """The numbers of the diagnostics window, copied and reset (the caller holds the lock);
+        ``stalled``: lockstep, no answer for LOCKSTEP_STALL_NS before monotonic ``now_ns``."""
+        s = self.settings
+        stalled = (now_ns is not None and s is not None and s.mode == "lockstep" and not self.awaiting_peers
+                   and now_ns - self.last_publish_ns > LOCKSTEP_STALL_NS)
         mean, std, mx = self.stats.summary()
         lw = self.latency
         w = {"period_mean_s": mean, "period_std_s": std, "period_max_s": mx, "misses": self.stats.window_misses,
@@ -507,11 +581,21 @@ class DriverComponent:
              "late": self.late_window, "trips": self.wd_unreported, "recovered": self.wd_recovered,
              "tripped": self.wd_tripped,
              "applied_V": self.hw.u_now_V if (self.hw is not None and self.sampling) else 0.0,
-             "stall_state": self.stall.state if hasattr(self, "stall") else "ok"}
+             "stall_state": self.stall.state if hasattr(self, "stall") else "ok", "stalled": stalled,
+             "have_hw": self.hw is not None}
         self.stats.reset_window()
         lw.reset()
         self.late_window = self.wd_unreported = self.wd_recovered = 0
         return w
+
+    def inputs_in_question(self, w: Mapping[str, Any]) -> bool:
+        """Window ``w`` calls for naming the missing input (a watchdog trip, a lockstep stall)."""
+        return bool(w["tripped"] or w["stalled"] or w["trips"]) and w["have_hw"]
+
+    @property
+    def input_stale_ns(self) -> int:
+        """An input this far behind the newest sample counts as missing."""
+        return max(self.timeout_ns, 2 * self.period_ns * max(self.delay, 1))
 
     def report_window(self, w: Mapping[str, Any], missing: str) -> str:
         """Log what window ``w`` saw (a watchdog trip naming ``missing``, the input found missing; new
@@ -572,6 +656,24 @@ class DriverComponent:
             "applied_voltage_V": f"{w['applied_V']:.6g}",
             "finished": str(self.finished).lower(),
         }
+
+    def status(self, state: str, w: Mapping[str, Any], values: Mapping[str, str], missing: str,
+               node_values: Mapping[str, str], tail: Mapping[str, str]) -> tuple[int, str, dict[str, str]]:
+        """The 1 Hz status: (level 0/1/2, message, values) for window ``w``, whose :meth:`values` were
+        copied under the lock; logs the window (:meth:`report_window`). ``missing``: the input the
+        node found missing ('' if not asked); ``node_values`` follow the policy's, ``tail`` follows
+        ``missing_input``. Realtime and sampling, an OK status is judged by the loop statistics."""
+        wd_missing = self.report_window(w, missing)
+        out = {"lifecycle_state": state, **values, **node_values, "missing_input": missing or wd_missing or "none",
+               **tail}
+        level, message = self.summary(state, wd_missing)
+        s = self.settings
+        if s is not None and s.mode == "realtime" and self.sampling and level == 0:
+            stats_level, stats_msg = judge(s.thresholds, w["samples"], w["late"], w["misses"], w["latency_p99_s"])
+            if stats_level:
+                level = 2 if stats_level == STATS_ERROR else 1
+                message = f"loop statistics: {stats_msg}"
+        return level, message, out
 
     def summary(self, state: str, missing: str) -> tuple[int, str]:
         """(level 0/1/2, message) of the status; ``state`` the lifecycle state, ``missing`` the input the
