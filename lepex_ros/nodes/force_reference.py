@@ -4,7 +4,8 @@ Off the per-sample path: this node does not answer measurements. It publishes, a
 ``preview_period_s`` (50 Hz), a ``trajectory_msgs/JointTrajectory`` covering the next
 ``preview_horizon_s`` (100 ms) of the reference on the sample grid; the controller samples the
 newest preview at each measurement's stamp (docs/ros_interfaces.md, the rule:
-:meth:`lepex_ros.interfaces.PreviewRing.sample`).
+:meth:`lepex_ros.interfaces.PreviewRing.sample`). Which profiles and grids are accepted and how a
+preview is shaped (rate limit, clip, continuity) is ROS-free, :mod:`lepex_ros.core.components.reference`.
 
 The preview
 -----------
@@ -141,10 +142,11 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from lepex_ros.core.params import PlantParams
-from lepex_ros.core.references import (ChirpReference, MultisineReference, Reference, SineReference, StepReference,
-                                       describe_reference_kinds, format_reference_spec, parse_reference_spec)
-from lepex_ros.interfaces import PREVIEW_MAX_POINTS, WALL_CLOCK_MIN_NS, PreviewRing, preview_index
+from lepex_ros.core.components.reference import (DERIVED_FORCE_LIMIT_FRACTION, check_preview_limits,  # noqa: F401
+                                                 continuity, derived_force_limit_N, force_limit_N, preview_points,
+                                                 profile_extremes, profile_violation, shape_preview)
+from lepex_ros.core.references import Reference, describe_reference_kinds, format_reference_spec, parse_reference_spec
+from lepex_ros.interfaces import PREVIEW_MAX_POINTS, WALL_CLOCK_MIN_NS, PreviewRing
 from lepex_ros.ros.conversions import BadMessage, new_preview_encoder, raw_stamp_ns
 from lepex_ros.ros.node_utils import (ERROR, MAX_REJECTS_SPEC, MEASUREMENT_TOPIC, OK, REFERENCE_TOPIC,
                                       STAMP_CHECK_SPECS, WARN, DiagnosticsPublisher, RejectStats,
@@ -153,7 +155,6 @@ from lepex_ros.ros.node_utils import (ERROR, MAX_REJECTS_SPEC, MEASUREMENT_TOPIC
 from lepex_ros.ros.params import declare_schema
 
 NODE_NAME = "force_reference"
-DERIVED_FORCE_LIMIT_FRACTION = 0.9   # force_limit_N 0: this fraction of A1 p_s
 SWITCH_LEAD_SAMPLES = 2              # a change takes effect this many samples after the newest stamp known
 FIRST_SAMPLE_WAIT_S = 0.5            # the first-sample thread re-checks its stop flag this often
 NOW_SOURCES = ("auto", "measurement", "wall_clock")   # the now_source parameter (module docstring)
@@ -201,38 +202,6 @@ def _now_source(value: str) -> str:
     if value not in NOW_SOURCES:
         raise ValueError(f"unknown now_source {value!r}; allowed: {', '.join(NOW_SOURCES)}")
     return value
-
-
-def derived_force_limit_N(plant: PlantParams) -> float:
-    return DERIVED_FORCE_LIMIT_FRACTION * plant.area_A_m2 * plant.supply_pressure_Pa
-
-
-def preview_points(horizon_s: float, period_s: float) -> int:
-    """Points of a preview: the first at its start, the last ``horizon_s`` later."""
-    return round(horizon_s / period_s) + 1
-
-
-def profile_extremes(ref: Reference) -> tuple[float, float]:
-    """``(peak |r| N, steepest |r'| N/s)`` of a profile (exact or an upper bound; see the module docstring)."""
-    if isinstance(ref, SineReference):
-        return abs(ref.offset_N) + ref.amplitude_N, ref.amplitude_N * 2.0 * math.pi * ref.frequency_hz
-    if isinstance(ref, ChirpReference):
-        return (abs(ref.offset_N) + ref.amplitude_N,
-                ref.amplitude_N * 2.0 * math.pi * max(ref.f0_hz, ref.f1_hz))
-    if isinstance(ref, MultisineReference):
-        return (abs(ref.offset_N) + sum(ref.amplitudes_N),
-                sum(a * 2.0 * math.pi * f for a, f in zip(ref.amplitudes_N, ref.frequencies_hz)))
-    if isinstance(ref, StepReference):
-        peak = max(abs(ref.offset_N), abs(ref.offset_N + ref.amplitude_N))
-        if ref.amplitude_N == 0.0:
-            return peak, 0.0
-        return peak, (1.875 * ref.amplitude_N / ref.rise_s if ref.rise_s > 0.0 else math.inf)
-    # periodic profiles with a cadence (gait): one stride; anything else: the first 10 s
-    cadence = getattr(ref, "cadence_hz", None)
-    horizon = 1.0 / cadence if cadence else 10.0
-    t = np.linspace(0.0, horizon, 20001)
-    r, dr, _ = ref.sample_array(t)
-    return float(np.max(np.abs(r))), float(np.max(np.abs(dr)))
 
 
 class _Stamp:
@@ -322,20 +291,8 @@ class ForceReferenceNode(Node):
         self.diagnostics = DiagnosticsPublisher(self, self._diagnostics)
 
     # ------------------------------------------------------------ limits and the profile
-    def _force_limit(self, value: float) -> float:
-        return value if value > 0.0 else derived_force_limit_N(self.params.config.plant)
-
-    def _violation(self, ref: Reference, force_limit_N: float, rate_limit_N_s: float) -> str:
-        peak, rate = profile_extremes(ref)
-        spec = format_reference_spec(ref)
-        limit = self._force_limit(force_limit_N)
-        if not peak <= limit:
-            return (f"profile {spec} reaches |r| = {peak:.6g} N, beyond force_limit_N = {limit:.6g} N"
-                    + (" (derived: 0.9 A1 p_s)" if force_limit_N <= 0.0 else ""))
-        if rate_limit_N_s > 0.0 and not rate <= rate_limit_N_s:
-            return (f"profile {spec} changes at up to |r'| = {rate:.6g} N/s, beyond rate_limit_N_s = "
-                    f"{rate_limit_N_s:.6g} N/s" + (" (an ideal step: give it a rise_s)" if math.isinf(rate) else ""))
-        return ""
+    def _violation(self, ref: Reference, force_limit: float, rate_limit_N_s: float) -> str:
+        return profile_violation(ref, force_limit, rate_limit_N_s, self.params.config.plant)
 
     def _parse_reference(self, spec: str) -> Reference:
         ref = parse_reference_spec(spec)
@@ -347,20 +304,8 @@ class ForceReferenceNode(Node):
         return ref
 
     def _check_limits(self, candidate) -> None:
-        horizon, period = candidate["preview_horizon_s"], candidate["preview_period_s"]
-        if not period < horizon:
-            raise ValueError(f"preview_period_s = {period:g} s must be below preview_horizon_s = {horizon:g} s "
-                             "(each preview must outlast the poll period)")
-        T = self.params.config.loop.sample_period_s
-        if preview_points(horizon, T) > PREVIEW_MAX_POINTS:
-            raise ValueError(f"preview_horizon_s = {horizon:g} s is {preview_points(horizon, T)} points of "
-                             f"loop.sample_period_s = {T:g} s, more than {PREVIEW_MAX_POINTS}")
-        ref = getattr(self, "reference", None)
-        if ref is None:          # start-up: the profile is declared (and checked) after the limits
-            return
-        problem = self._violation(ref, candidate["force_limit_N"], candidate["rate_limit_N_s"])
-        if problem:
-            raise ValueError(f"refused: the current {problem}")
+        check_preview_limits(candidate, self.params.config.loop.sample_period_s, getattr(self, "reference", None),
+                             self.params.config.plant)
 
     def _set_limits(self, changes) -> None:
         with self._lock:
@@ -382,7 +327,7 @@ class ForceReferenceNode(Node):
 
     def _apply_limits(self) -> None:
         cfg = self.params.config
-        self.force_limit_N = self._force_limit(self.limits["force_limit_N"])
+        self.force_limit_N = force_limit_N(self.limits["force_limit_N"], cfg.plant)
         self.rate_limit_N_s = self.limits["rate_limit_N_s"] or math.inf
         self.gate = stamp_gate(self.limits, cfg.loop.sample_period_s, keep=getattr(self, "gate", None))
         self._base_jump_ns = self.gate.max_jump_ns
@@ -616,58 +561,22 @@ class ForceReferenceNode(Node):
         self.change_previews += 1
 
     # ------------------------------------------------------------ the preview
-    def _continuity(self, start_ns: int) -> tuple[float | None, float]:
-        """``(r the controller would use one period before start_ns, seconds from that point to start_ns)``."""
-        T = self.period_ns
-        p = self._sent.find(start_ns - T)
-        if p is None:
-            p = self._sent.find(start_ns - 1)
-        if p is None:       # the first preview: from the measured force, if it has one
-            f = self._first_force
-            return (f if -self.force_limit_N <= f <= self.force_limit_N else None), T / 1e9
-        i = min(max(preview_index(start_ns - T, p.start_ns, T), 0), p.n - 1)
-        return float(p.r[i]), max(start_ns - (p.start_ns + i * T), 1) / 1e9
-
     def _publish(self, start_ns: int, change: bool) -> None:
         T = self.period_ns
         n = self._encoder.n
-        ref, t0 = self.reference, self.t0_ns
-        limit, rate = self.force_limit_N, self.rate_limit_N_s
-        r_out, dr_out, ddr_out = self._r, self._dr, self._ddr
-        last, dt = self._continuity(start_ns)
-        count_from = start_ns if change else self._counted_to_ns + 1
-        clipped = limited = 0
-        ns = start_ns
-        step_T = rate * (T / 1e9)
-        for i in range(n):
-            r, dr, ddr = ref.sample((ns - t0) / 1e9)
-            counted = ns >= count_from
-            if last is not None:
-                step = rate * dt if i == 0 else step_T
-                if r - last > step:
-                    r, dr, ddr = last + step, rate, 0.0
-                    limited += counted
-                elif last - r > step:
-                    r, dr, ddr = last - step, -rate, 0.0
-                    limited += counted
-            if not -rate <= dr <= rate:
-                dr, ddr = math.copysign(rate, dr), 0.0
-                limited += counted
-            if not -limit <= r <= limit:       # last: the force limit wins over the rate limit
-                r, dr, ddr = math.copysign(limit, r), 0.0, 0.0
-                clipped += counted
-            r_out[i], dr_out[i], ddr_out[i] = r, dr, ddr
-            last = r
-            ns += T
+        last, dt = continuity(self._sent, start_ns, T, self._first_force, self.force_limit_N)
+        clipped, limited = shape_preview(self.reference, self.t0_ns, start_ns, T, self.force_limit_N,
+                                         self.rate_limit_N_s, last, dt,
+                                         start_ns if change else self._counted_to_ns + 1, self._r, self._dr, self._ddr)
         self.clipped_force += clipped
         self.rate_limited += limited
-        data = self._encoder.encode(start_ns, r_out, dr_out, ddr_out)
+        data = self._encoder.encode(start_ns, self._r, self._dr, self._ddr)
         if self._outbox is not None:
             self._outbox.put(self._pub, data)
         else:
             self._pub.publish(data)
         self._fresh = True
-        self._sent.spare().set_points(start_ns, T, r_out, dr_out, ddr_out)
+        self._sent.spare().set_points(start_ns, T, self._r, self._dr, self._ddr)
         self._sent.commit()
         self._counted_to_ns = max(self._counted_to_ns, start_ns + (n - 1) * T)
         self.previews += 1

@@ -10,6 +10,9 @@ the component by hand.
 
 - :mod:`lepex_ros.core.components.observer`: ``ObserverComponent``, the ``rbf_observer`` node.
 - :mod:`lepex_ros.core.components.controller`: ``ControllerComponent``, the ``force_controller`` node.
+- :mod:`lepex_ros.core.components.driver`: ``DriverComponent``, the ``hydraulic_driver`` node.
+- :mod:`lepex_ros.core.components.reference`: the ``force_reference`` node's profile limits and
+  preview shaping (functions stepped with explicit stamps; "now" and the timer stay in the node).
 
 Import the component from its module; this package imports nothing, so one component's module
 never loads (or breaks) another's.

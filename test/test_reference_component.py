@@ -1,0 +1,66 @@
+"""core.components.reference: the force_reference node's profile limits and preview shaping, stepped
+with explicit stamps (no ROS): what is refused and why, the rate limit from the previous preview, the
+force clip winning over the rate limit, and what is counted. The node over topics: test_reference_preview.py."""
+import math
+
+import numpy as np
+import pytest
+
+from lepex_ros.core.components.reference import (check_preview_limits, continuity, derived_force_limit_N,
+                                                 force_limit_N, preview_points, profile_extremes,
+                                                 profile_violation, shape_preview)
+from lepex_ros.core.params import Config
+from lepex_ros.core.references import SineReference, StepReference, parse_reference_spec
+from lepex_ros.interfaces import PreviewRing
+
+T = 1_000_000
+T0 = 1_797_000_000_000_000_000
+PLANT = Config().plant
+
+
+def test_profiles_beyond_the_limits_are_refused_naming_the_limit():
+    sine = SineReference(amplitude_N=200.0, frequency_hz=1.5)
+    assert profile_extremes(sine) == pytest.approx((200.0, 200.0 * 3.0 * math.pi))
+    assert profile_violation(sine, 0.0, 2e5, PLANT) == ""
+    assert "beyond force_limit_N = 150 N" in profile_violation(sine, 150.0, 2e5, PLANT)
+    assert "(derived: 0.9 A1 p_s)" in profile_violation(SineReference(amplitude_N=1e9), 0.0, 0.0, PLANT)
+    assert force_limit_N(0.0, PLANT) == derived_force_limit_N(PLANT) and force_limit_N(5.0, PLANT) == 5.0
+    step = StepReference(amplitude_N=100.0, rise_s=0.0)
+    assert "an ideal step: give it a rise_s" in profile_violation(step, 0.0, 2e5, PLANT)
+    assert profile_violation(step, 0.0, 0.0, PLANT) == ""          # no rate limit: accepted
+
+
+def test_preview_limits_are_checked_against_the_grid_and_the_current_profile():
+    ok = {"preview_horizon_s": 0.1, "preview_period_s": 0.02, "force_limit_N": 0.0, "rate_limit_N_s": 2e5}
+    check_preview_limits(ok, 1e-3, parse_reference_spec("sine"), PLANT)
+    assert preview_points(0.1, 1e-3) == 101
+    with pytest.raises(ValueError, match="must be below preview_horizon_s"):
+        check_preview_limits({**ok, "preview_period_s": 0.1}, 1e-3, None, PLANT)
+    with pytest.raises(ValueError, match="more than"):
+        check_preview_limits({**ok, "preview_horizon_s": 100.0}, 1e-3, None, PLANT)
+    with pytest.raises(ValueError, match="refused: the current profile"):
+        check_preview_limits({**ok, "force_limit_N": 10.0}, 1e-3, parse_reference_spec("sine"), PLANT)
+
+
+def test_a_preview_is_rate_limited_from_the_last_one_sent_and_clipped_to_the_force_limit():
+    """A step of 100 N at t = 0 with a 20 kN/s limit: 20 N per sample from the measured force (0 N),
+    counted from the first point; the next preview, 5 samples on, continues from the first one's
+    point one period before its start; a 50 N force limit clips (and wins over the rate)."""
+    step = StepReference(offset_N=0.0, amplitude_N=100.0, time_s=0.0, rise_s=0.0)
+    n = 11
+    r, dr, ddr = np.zeros(n), np.zeros(n), np.zeros(n)
+    last, dt = continuity(PreviewRing(size=4), T0, T, 0.0, 1000.0)
+    assert (last, dt) == (0.0, 1e-3)                    # the first preview: from the measured force
+    clipped, limited = shape_preview(step, T0, T0, T, 1000.0, 2e4, last, dt, T0, r, dr, ddr)
+    np.testing.assert_allclose(r[:6], [20.0, 40.0, 60.0, 80.0, 100.0, 100.0])
+    assert dr[0] == 2e4 and ddr[0] == 0.0 and (clipped, limited) == (0, 4)    # the 5th point reaches 100 N
+    sent = PreviewRing(size=4)
+    sent.spare().set_points(T0, T, r, dr, ddr)
+    sent.commit()
+    start = T0 + 2 * T                                  # the next preview overlaps the first
+    last, dt = continuity(sent, start, T, math.nan, 1000.0)
+    assert last == 40.0 and dt == pytest.approx(1e-3)    # the first one's r one period before its start
+    clipped, limited = shape_preview(step, T0, start, T, 50.0, 2e4, last, dt, T0 + n * T, r, dr, ddr)
+    np.testing.assert_allclose(r[:3], [50.0, 50.0, 50.0])       # 60 N rate-limited, then clipped to 50 N
+    assert (clipped, limited) == (2, 2)                  # counted from T0 + 11 T on: its last 2 points, each both
+    assert continuity(PreviewRing(size=4), T0, T, 2000.0, 1000.0)[0] is None   # a force beyond the limit: free start
