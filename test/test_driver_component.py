@@ -252,16 +252,16 @@ def test_lockstep_polling_gates_the_first_sample_on_peers_and_resends_an_unanswe
 
 def test_status_judges_the_loop_statistics_and_places_the_node_values(cfg):
     """The 1 Hz status: an OK policy state with late commands above the ERROR ratio is ERROR naming the
-    statistics; the node's values follow the policy's, ``tail`` follows ``missing_input``."""
+    statistics; the node's values follow the policy's, ``missing_input`` ends them."""
     rig = Rig(cfg)
     for k in range(50):
         rig.tick(answer=1.0 if k % 2 else None)     # every other sample unanswered: half the commits late
     c = rig.core
     w = c.take_window(rig.now)
-    level, message, values = c.status("active", w, c.values(w), "", {"timing": "t"}, {"scheduling": "s"})
+    level, message, values = c.status("active", w, c.values(w), "", {"timing": "t"})
     assert level == 2 and message.startswith("loop statistics:") and "late" in message   # 50 % > the ERROR ratio
     keys = list(values)
-    assert keys[0] == "lifecycle_state" and keys[-2:] == ["missing_input", "scheduling"] and "timing" in keys
+    assert keys[0] == "lifecycle_state" and keys[-2:] == ["timing", "missing_input"]
     assert values["missing_input"] == "none"
 
 

@@ -191,7 +191,7 @@ def test_loop_nodes_under_a_global_ns_remap_publish_and_report_in_their_namespac
             try:
                 assert driver._pubs["measurement"].topic_name == "/left/lepex/measurement"
                 assert driver._pubs["truth"].topic_name == "/left/lepex/sim_truth"
-                assert driver._diag_pub.topic_name == "/diagnostics"     # the one global topic
+                assert driver.diagnostics.topic_name == "/diagnostics"     # the one global topic
                 assert driver._peers_view.reader_node.get_namespace() == "/left"
             finally:
                 driver.trigger_cleanup()               # its command node, publishers, device: released

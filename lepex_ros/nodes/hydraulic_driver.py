@@ -13,14 +13,12 @@ docs/ros_interfaces.md is the topic contract, docs/safety.md the safe-state tabl
 """
 from __future__ import annotations
 
-import dataclasses
 import sys
 import threading
 import time
 from typing import Optional
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -35,14 +33,13 @@ from lepex_ros.core.components.driver import (DEFAULT_MAX_REJECTS, SETTING_DEFAU
 from lepex_ros.core.params import ParameterError
 from lepex_ros.ros import codecs, conversions as conv
 from lepex_ros.ros import lifecycle, scheduling
-from lepex_ros.ros.gc_pauses import monitor as gc_monitor
-from lepex_ros.ros.node_utils import CLOCK_QOS, COMMAND_QOS, DIAGNOSTICS_QOS, LOOP_WRITER_QOS, component_log
+from lepex_ros.ros.node_utils import CLOCK_QOS, COMMAND_QOS, LOOP_WRITER_QOS, DiagnosticsPublisher, component_log
 from lepex_ros.ros.params import declare_schema
 from lepex_ros.ros.peers import Peers
 from lepex_ros.ros.spin import spin_with_driver
 from lepex_ros.rt.timing import AbsoluteSleeper, Ticker, run_sampling
 
-from ..interfaces import CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, MEASUREMENT_TOPIC, status_prefix
+from ..interfaces import CLOCK_TOPIC, COMMAND_TOPIC, MEASUREMENT_TOPIC
 from ..interfaces import COMMAND_NAMES, MEASUREMENT_NAMES, TRUTH_NAMES
 from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC
 
@@ -59,7 +56,6 @@ REALTIME_READER_WAIT_S = 10.0   # realtime: the first sample waits at most this 
 
 _SUCCESS, _FAILURE, _ERROR = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
                               TransitionCallbackReturn.ERROR)
-_LEVELS = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
 _DAQ = ("daq_config", "device", "emulator_socket")
 
 # the node's own parameters besides the component's settings (SETTING_DEFAULTS / SETTING_DOCS)
@@ -102,9 +98,9 @@ class HydraulicDriver(LifecycleNode):
         self._priority = "normal"
 
         self.scheduling = scheduling.declare_scheduling(self, NODE_NAME)
-        self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
-        self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics,
-                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # the status (ros.node_utils: the process's scheduling and GC pauses appended) on the steady clock
+        self.diagnostics = DiagnosticsPublisher(self, self._status, DIAGNOSTICS_PERIOD_S, f"{self.get_name()}: loop",
+                                                "none:none", Clock(clock_type=ClockType.STEADY_TIME))
         self.create_service(Trigger, "~/estop", self._on_estop)
         self.create_service(Trigger, "~/reset_estop", self._on_reset_estop)
 
@@ -217,9 +213,7 @@ class HydraulicDriver(LifecycleNode):
         self._teardown()
         return _SUCCESS
 
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._teardown()
-        return _SUCCESS
+    on_shutdown = on_cleanup
 
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.get_logger().error(f"lifecycle error (from {state.label}): valve 0 V, back to unconfigured")
@@ -355,10 +349,10 @@ class HydraulicDriver(LifecycleNode):
         return resp
 
     # ------------------------------------------------------------------ diagnostics
-    def publish_diagnostics(self) -> None:
+    def _status(self):
         # Under the lock only the numbers are copied (the sampling thread waits for it); reading the
         # input monitors, formatting and logging happen after it is released.
-        core = self.core
+        core, s = self.core, self.core.settings
         with self._lock:
             w = core.take_window(time.monotonic_ns())
             values = core.values(w)
@@ -366,22 +360,13 @@ class HydraulicDriver(LifecycleNode):
         missing = ""
         if core.inputs_in_question(w) and self._peers_view is not None:
             missing = self._peers_view.missing_inputs(core.prev_stamp_ns, core.input_stale_ns)
-        realtime = self._mode == "realtime"
-        level, message, values = core.status(self.lifecycle_state, w, values, missing, {
-            "timing": (f"{self._sleeper.method}, sampling thread {self._priority}" if realtime
+        self.diagnostics.set_hardware_id(f"{(s.backend if s else '') or 'none'}:{(s.scenario if s else '') or 'none'}")
+        return core.status(self.lifecycle_state, w, values, missing, {
+            "timing": (f"{self._sleeper.method}, sampling thread {self._priority}" if self._mode == "realtime"
                        else "lockstep (one sample per command)"),
             "measurement_readers_matched": str(self._pubs["measurement"].get_subscription_count()
                                                if "measurement" in self._pubs else 0),
-            "in_process_loop": str(self._local is not None).lower(), **local,
-        }, {"scheduling": self.scheduling_text, **(gc_monitor().values() if gc_monitor() is not None else {})})
-        ns = status_prefix(self.get_namespace())     # "left/" beside other stacks on the one /diagnostics
-        s = core.settings
-        status = DiagnosticStatus(level=_LEVELS[level], name=f"{ns}{self.get_name()}: loop", message=message,
-                                  hardware_id=f"{ns}{(s.backend if s else '') or 'none'}:{(s.scenario if s else '') or 'none'}",
-                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
-        arr = DiagnosticArray(status=[status])
-        arr.header.stamp = self.get_clock().now().to_msg()
-        self._diag_pub.publish(arr)
+            "in_process_loop": str(self._local is not None).lower(), **local})
 
 
 # ----------------------------------------------------------------------------- entry point

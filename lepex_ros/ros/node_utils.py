@@ -348,18 +348,27 @@ class DiagnosticsPublisher:
     mapping whose keys and values are published as strings (``str()``), in order. The status is
     named after the node (``name``) unless given; name and ``hardware_id`` start with the node's
     namespace outside the default one (``left/rbf_observer``, :func:`~lepex_ros.interfaces.status_prefix`).
+    ``clock``: the timer's (default the node's ROS clock; the driver's: steady).
     """
 
     def __init__(self, node: Node, update: Callable[[], tuple[int | bytes, str, Mapping[str, Any]]] | None = None,
-                 period_s: float = 1.0, name: str | None = None, hardware_id: str = "lepex"):
+                 period_s: float = 1.0, name: str | None = None, hardware_id: str = "lepex", clock=None):
         self._node = node
         self._update = update
         self._state: tuple[int | bytes, str, Mapping[str, Any]] = (STALE, "no status yet", {})
         self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
-        prefix = status_prefix(node.get_namespace())     # one /diagnostics for every stack: name the joint
+        self._prefix = prefix = status_prefix(node.get_namespace())     # one /diagnostics for every stack: name the joint
         self._status = DiagnosticStatus(name=prefix + (name or node.get_name()), hardware_id=prefix + hardware_id)
         self._msg = DiagnosticArray()
-        self._timer = node.create_timer(period_s, self.publish)
+        self._timer = node.create_timer(period_s, self.publish, clock=clock)
+
+    @property
+    def topic_name(self) -> str:
+        return self._pub.topic_name
+
+    def set_hardware_id(self, hardware_id: str) -> None:
+        """The status's ``hardware_id`` from the next publish on (namespace prefix added)."""
+        self._status.hardware_id = self._prefix + hardware_id
 
     def set(self, level: int | bytes, message: str, values: Mapping[str, Any]) -> None:
         """The status the next period publishes (push style, without ``update``)."""

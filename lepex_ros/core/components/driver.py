@@ -658,14 +658,13 @@ class DriverComponent:
         }
 
     def status(self, state: str, w: Mapping[str, Any], values: Mapping[str, str], missing: str,
-               node_values: Mapping[str, str], tail: Mapping[str, str]) -> tuple[int, str, dict[str, str]]:
+               node_values: Mapping[str, str]) -> tuple[int, str, dict[str, str]]:
         """The 1 Hz status: (level 0/1/2, message, values) for window ``w``, whose :meth:`values` were
         copied under the lock; logs the window (:meth:`report_window`). ``missing``: the input the
-        node found missing ('' if not asked); ``node_values`` follow the policy's, ``tail`` follows
-        ``missing_input``. Realtime and sampling, an OK status is judged by the loop statistics."""
+        node found missing ('' if not asked); ``node_values`` follow the policy's, ``missing_input``
+        ends them. Realtime and sampling, an OK status is judged by the loop statistics."""
         wd_missing = self.report_window(w, missing)
-        out = {"lifecycle_state": state, **values, **node_values, "missing_input": missing or wd_missing or "none",
-               **tail}
+        out = {"lifecycle_state": state, **values, **node_values, "missing_input": missing or wd_missing or "none"}
         level, message = self.summary(state, wd_missing)
         s = self.settings
         if s is not None and s.mode == "realtime" and self.sampling and level == 0:
