@@ -5,7 +5,7 @@ message types, QoS, executors and threading as the stack, without any of its com
 
 ``ping`` (driver-like, ``python -m lepex_ros.app.bench.floor ping``)
     A dedicated thread ticks every T on absolute ``clock_nanosleep`` deadlines (the driver's
-    :class:`~lepex_ros.rt.timing.AbsoluteSleeper`), stamps a measurement-shaped JointState with the wall clock
+    :class:`~lepex_ros.rt.timing.Ticker`), stamps a measurement-shaped JointState with the wall clock
     (``time.time_ns``), and publishes it as raw CDR (``ros.codecs``) with the driver's writer QoS,
     at the driver's scheduling (SCHED_FIFO 80 where permitted). Like the driver it takes the replies by
     polling, at each tick, a ``COMMAND_QOS`` subscription owned by a node no executor spins; their
@@ -60,10 +60,10 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
     from ...core.loop import Measurement
     from ...interfaces import COMMAND_NAMES, MEASUREMENT_NAMES
     from ...nodes.bag_recorder import SUBSCRIPTION_QOS
-    from ...rt.timing import AbsoluteSleeper
+    from ...rt.timing import AbsoluteSleeper, Ticker
     from ...ros import conversions as conv
     from ...ros.codecs import JointStateCodec, encode_measurement
-    from ...ros.node_utils import COMMAND_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor
+    from ...ros.node_utils import COMMAND_QOS, LOOP_QOS, LOOP_WRITER_QOS, make_executor, take_all
     from ...ros.scheduling import CHAIN_PRIORITY, apply_scheduling
 
     stop = threading.Event()
@@ -99,38 +99,28 @@ def run_ping(duration_s: float, out: Path, period_ns: int = PERIOD_NS) -> int:
     failure: list[str] = []
 
     def sampling() -> None:
-        sleeper = AbsoluteSleeper()
+        ticker = Ticker(period_ns)                     # the driver's deadlines, late wake-ups skipped as there
         codec, reply_codec = JointStateCodec(MEASUREMENT_NAMES, "measurement"), JointStateCodec(COMMAND_NAMES)
         meas = Measurement(force_N=500.0, pressure_A_Pa=2.0e6, pressure_B_Pa=1.0e6)
-        handle, msg_type = poll_sub.handle, poll_sub.msg_type
-        deadline = time.monotonic_ns()
+        ticker.start()
         k = 0
         try:
             while k < n and not stop.is_set():
-                sleeper.sleep_until(deadline)
-                tick = time.monotonic_ns()
-                lag = tick - deadline
-                if lag >= period_ns:                   # skip the deadlines already passed (as the driver)
-                    overruns[0] += lag // period_ns
-                    deadline += (lag // period_ns) * period_ns
+                overruns[0] += ticker.wait()
+                tick = ticker.now_ns
                 stamp = time.time_ns()
-                with handle:                           # as the driver's polled reader (ros.codecs.take_commands)
-                    while True:
-                        taken = handle.take_message(msg_type, True)
-                        if taken is None:
-                            break
-                        reply, info = taken
-                        j = count["poll"]
-                        if j < cap:
-                            poll_stamp[j] = conv.stamp_to_ns(reply_codec.decode(reply).header.stamp)
-                            poll_recv[j] = info.get("received_timestamp", 0) or stamp
-                            count["poll"] = j + 1
+                for reply, info in take_all(poll_sub):     # as the driver's polled reader (ros.codecs.take_commands)
+                    j = count["poll"]
+                    if j < cap:
+                        poll_stamp[j] = conv.stamp_to_ns(reply_codec.decode(reply).header.stamp)
+                        poll_recv[j] = info.get("received_timestamp", 0) or stamp
+                        count["poll"] = j + 1
                 meas.sample, meas.time_s = k, k * period_ns * 1e-9
                 pub.publish(encode_measurement(meas, stamp, codec))
                 stamps[k], ticks[k] = stamp, tick
                 k += 1
                 count["tick"] = k
-                deadline += period_ns
+                ticker.advance()
         except Exception as exc:  # noqa: BLE001 - reported in the result
             failure.append(repr(exc))
 
