@@ -293,15 +293,11 @@ class HydraulicDriver(LifecycleNode):
         # before the first sample: min_measurement_readers and every reader the graph lists on the other
         # topics (at most REALTIME_READER_WAIT_S: a rig must not wait for ever on a monitor); 0: at once
         self.core.awaiting_peers = True
-        short = self._peers_view.wait_for_readers(self._loop_publishers, max(0, int(self._param("min_measurement_readers"))),
-                                                  lambda: self.core.sampling and not self._stopping,
-                                                  REALTIME_READER_WAIT_S, LOCKSTEP_POLL_S)
-        if short:
-            self.get_logger().warning(f"realtime: readers not matched after {REALTIME_READER_WAIT_S:g} s "
-                                      f"({', '.join(short)}): sampling anyway")
+        self._peers_view.wait_for_readers(self._loop_publishers, max(0, int(self._param("min_measurement_readers"))),
+                                          lambda: self.core.sampling and not self._stopping,
+                                          REALTIME_READER_WAIT_S, LOCKSTEP_POLL_S, log=self.get_logger())
         with self._lock:
-            self.core.awaiting_peers = False
-            self.core.cmd_fresh_ns = time.monotonic_ns()       # the watchdog counts from the first sample
+            self.core.start_watchdog(time.monotonic_ns())
         run_sampling(self.core, self._lock, Ticker(self.core.period_ns, self._sleeper),
                      self._local.tick if self._local is not None else self._tick, lambda: self._stopping)
 
@@ -322,10 +318,8 @@ class HydraulicDriver(LifecycleNode):
                 self._publish_sample(core.lockstep_stamp_ns, time.monotonic_ns())
 
     def _peers(self) -> bool:
-        """Every reader matched (the recorder's of sim_truth too) and a command writer (DDS matches)."""
-        readers = max(1, int(self._param("min_measurement_readers")))
-        return (not self._peers_view.unmatched_readers(self._loop_publishers(), readers)
-                and self._cmd_sub.get_publisher_count() > 0)
+        return self._peers_view.ready(self._loop_publishers(), max(1, int(self._param("min_measurement_readers"))),
+                                      self._cmd_sub)
 
     def _lockstep_poll(self) -> None:
         """lockstep, every LOCKSTEP_POLL_S: the first sample once peers are there, or a re-send (core.lockstep_due)."""

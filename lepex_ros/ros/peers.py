@@ -85,14 +85,25 @@ class Peers:
                 short.append(f"{pub.topic_name} {pub.get_subscription_count()}/{want}")
         return short
 
+    def ready(self, publishers: Iterable[tuple[str, object]], readers: int, command_sub) -> bool:
+        """Lockstep's first sample may go: every reader matched (the recorder's of sim_truth too) and
+        ``command_sub`` has a writer (DDS matches)."""
+        return not self.unmatched_readers(publishers, readers) and command_sub.get_publisher_count() > 0
+
     def wait_for_readers(self, publishers: Callable[[], list], readers: int, keep_waiting: Callable[[], bool],
-                         give_up_s: float, poll_s: float) -> list[str]:
+                         give_up_s: float, poll_s: float, log=None) -> list[str]:
         """Block until every publisher is matched (:meth:`unmatched_readers`), ``keep_waiting()`` turns
-        False or ``give_up_s`` passed; return what is still short (empty when all matched)."""
+        False or ``give_up_s`` passed; return what is still short (empty when all matched), a warning to
+        ``log`` (a logger) if that is not empty."""
         give_up = time.monotonic() + give_up_s
+        short: list[str] = []
         while keep_waiting():
             short = self.unmatched_readers(publishers(), readers)
             if not short or time.monotonic() > give_up:
-                return short
+                break
             time.sleep(poll_s)
-        return []
+        else:
+            short = []
+        if short and log is not None:
+            log.warning(f"realtime: readers not matched after {give_up_s:g} s ({', '.join(short)}): sampling anyway")
+        return short

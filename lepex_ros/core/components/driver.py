@@ -302,6 +302,11 @@ class DriverComponent:
         self.hw.enable()
         return ""
 
+    def start_watchdog(self, now_ns: int) -> None:
+        """Realtime, the readers matched (or given up on): the first sample follows; the watchdog counts from now."""
+        self.awaiting_peers = False
+        self.cmd_fresh_ns = now_ns
+
     def make_safe(self) -> None:
         """Stop sampling and put 0 V on the valve (idempotent)."""
         self.sampling = False
