@@ -6,7 +6,9 @@ references, sensor seeds and controller settings must equal its own :func:`run_c
 The `paper` batch exercises every masked branch of the law: an NN freeze by the oscillation monitor,
 the robust fallback after a second trip, the quiet hold on a step, the exact feedforward, the NN off
 (controller and observer ablations) and noisy quantised sensors; the `robust` batch is a campaign's
-(two-chamber truth, noisy sensors, the box's factors). Short runs (1-1.5 s).
+(two-chamber truth, noisy sensors, the box's factors); the `robust_kinematic` batch is the same on the
+angle/position channels and the model-free kinematic filter (joint_sensing 'kinematic', orders 3 and 4).
+Short runs (1-1.5 s).
 """
 import dataclasses
 
@@ -16,7 +18,7 @@ import pytest
 from lepex_ros.core.batch_loop import BatchElement, BatchLoop, batch_key, run_batch_closed_loop, unsupported
 from lepex_ros.core.mismatch import Mismatch, apply
 from lepex_ros.core.references import make_reference, parse_reference_spec
-from lepex_ros.core.scenarios import get_scenario
+from lepex_ros.core.scenarios import SCENARIOS, get_scenario
 from lepex_ros.core.sim import run_closed_loop
 
 MISMATCH = "bulk_modulus_Pa=0.5,flow_gain_m3_per_s_A=1.5,flow_pressure_coeff_m3_per_s_Pa=0.4,valve_time_constant_s=1.5"
@@ -27,9 +29,15 @@ TIMING = {"wall_s", "real_time_factor", "compute_per_tick_median_s", "compute_pe
           "compute_fraction_of_budget", "batch_size"}
 
 
+# the uncertainty campaign's kinematic-sensed scenario (built here, not shipped in scenarios.py)
+ROBUST_KINEMATIC = dataclasses.replace(SCENARIOS["robust"], name="robust_kinematic", joint_sensing="kinematic",
+                                       kinematic_bandwidth_hz=20.0, kinematic_filter_order=4)
+
+
 def _element(cfg, scenario, model_scale=None, truth_set=None, reference=None, duration_s=1.5, **sets):
     c = cfg.replace(**{k.replace("__", "."): v for k, v in sets.items()}) if sets else cfg
-    a = apply(c, get_scenario(scenario), Mismatch.parse(model_scale, truth_set))
+    sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    a = apply(c, sc, Mismatch.parse(model_scale, truth_set))
     return BatchElement(a.cfg, a.scenario, reference, duration_s)
 
 
@@ -103,6 +111,30 @@ def test_each_robust_element_equals_its_scalar_run(cfg):
     _assert_each_equals_its_scalar_run(els)
 
 
+def test_each_kinematic_element_equals_its_scalar_run(cfg):
+    """`robust_kinematic` (KinematicSimDriver: angle/position channels, the model-free filter's x_c' and
+    x_c'') in a campaign's mix: box factors, truth changes (mass, Coulomb friction), references, seeds,
+    filter orders 3 and 4 and bandwidths in one batch; 1.1 s crosses a joint-noise block refill (1024)."""
+    rk3 = dataclasses.replace(ROBUST_KINEMATIC, kinematic_filter_order=3, kinematic_bandwidth_hz=40.0)
+    els = [
+        _element(cfg, ROBUST_KINEMATIC, duration_s=1.1, sensors__seed=7),
+        _element(cfg, ROBUST_KINEMATIC, "bulk_modulus_Pa=1.3,flow_gain_m3_per_s_A=0.8,leakage_m3_per_s_Pa=3.0",
+                 "mass_kg=90,coulomb_friction_N=250", parse_reference_spec("multisine"), 1.1, sensors__seed=123),
+        _element(cfg, rk3, "valve_time_constant_s=1.8,valve_gain_A_per_V=0.75", None,
+                 parse_reference_spec("gait"), 1.1, sensors__seed=999),
+        _element(cfg, rk3, "flow_pressure_coeff_m3_per_s_Pa=0.3", "coulomb_friction_N=40",
+                 make_reference("step", amplitude_N=80.0, time_s=0.2), 1.1, sensors__seed=42),
+        _element(cfg, ROBUST_KINEMATIC, "flow_gain_m3_per_s_A=1.2", "mass_kg=60", parse_reference_spec("gait"),
+                 1.1, sensors__seed=5, controller__nn_enabled=False),
+    ]
+    assert len({batch_key(el) for el in els}) == 1 and not any(unsupported(el) for el in els)
+    got = _assert_each_equals_its_scalar_run(els)
+    for i, el in enumerate(els):     # the measured angle and the filtered x_c' are what the trace records
+        rs = run_closed_loop(el.cfg, el.scenario, "adaptive", duration_s=el.duration_s, reference=el.reference)
+        for f in ("joint_angle_rad", "cylinder_velocity_m_s"):
+            np.testing.assert_array_equal(got[i].trace[f], rs.trace[f], err_msg=f"element {i} {f}")
+
+
 @pytest.mark.parametrize("scenario,integrator", [("paper", "rk4"), ("robust", "etd4")])
 def test_a_batch_of_one_equals_the_scalar_run(cfg, scenario, integrator):
     c = cfg.replace(**{"loop.plant_integrator": integrator, "loop.plant_substeps": 10 if integrator == "rk4" else 3})
@@ -114,7 +146,14 @@ def test_what_is_not_batched_is_named(cfg):
     assert unsupported(BatchElement(cfg, sc)) == ""
     assert "pid" in unsupported(BatchElement(cfg, sc, controller="pid"))
     assert "delay_samples" in unsupported(BatchElement(cfg.replace(**{"loop.delay_samples": 2}), sc))
-    assert "kinematic" in unsupported(BatchElement(cfg, get_scenario("wearer")))
+    assert "wearer" in unsupported(BatchElement(cfg, get_scenario("wearer")))    # its imposed motion
+    assert unsupported(BatchElement(cfg, ROBUST_KINEMATIC)) == ""
+    assert "joint_sensing" in unsupported(BatchElement(cfg, dataclasses.replace(sc, joint_sensing="vision")))
+    # truth-sensed and kinematic-sensed elements never share a batch
+    t, k = BatchElement(cfg, sc, duration_s=0.5), BatchElement(cfg, ROBUST_KINEMATIC, duration_s=0.5)
+    assert batch_key(t) != batch_key(k)
+    with pytest.raises(ValueError, match="joint sensing"):
+        BatchLoop([t, k])
     orifice = dataclasses.replace(sc, model_valve_flow="orifice")     # the wearer's valve map, on a truth-sensed plant
     assert "model_valve_flow" in unsupported(BatchElement(cfg, orifice))
     assert "residual learning" in unsupported(BatchElement(cfg.replace(**{"observer.residual_learning_rate": 1.0}), sc))
@@ -141,3 +180,18 @@ def test_sensor_noise_blocks_are_each_elements_scalar_draws(cfg):
         std = ps.sp.pressure_noise_std_Pa
         np.testing.assert_array_equal(second[i], ps._rng.standard_normal((PressureSensors.BLOCK, 2)) * std)
         assert bl._lsb[i] == ps.lsb_Pa and bool(bl._exact[i]) == ps.exact
+
+
+def test_joint_noise_blocks_are_each_elements_scalar_draws(cfg):
+    """JointChannels draws standard_normal(2) a sample; the batch's blocks (and refills) are those draws."""
+    from lepex_ros.core.closed_loop import joint_channels
+
+    els = [BatchElement(cfg.replace(**{"sensors.seed": s}), ROBUST_KINEMATIC, duration_s=0.01) for s in (3, 77)]
+    bl = BatchLoop(els)
+    blocks = np.concatenate((bl._j_noise, bl._draw_joint_noise()), axis=1)
+    for i, el in enumerate(els):
+        ch = joint_channels(el.cfg, el.scenario)
+        scalar = np.array([ch._rng.standard_normal(2) for _ in range(2 * bl.JOINT_BLOCK)])
+        np.testing.assert_array_equal(blocks[bl._j_grp[i]], scalar)
+        np.testing.assert_array_equal(bl._j_lsb[i], ch.lsb)
+        np.testing.assert_array_equal(bl._j_std[i], ch.noise)

@@ -6,6 +6,11 @@ sensor seed) and reference, and steps them in :class:`~.closed_loop.ClosedLoop`'
 
 1. sample the :class:`~.batch_plant.BatchPlant` at t_k through the pressure sensors (one seeded
    generator per element drawing the blocks its scalar :class:`~.sensors.PressureSensors` draws);
+   with ``joint_sensing`` 'kinematic' also through the angle and position channels and their
+   :class:`~.sensors.KinematicFilter` (:class:`~.closed_loop.KinematicSimDriver`: state (B, 2 channels)
+   per derivative, order 3 or 4 per element, the generators' draws the scalar's), whose x_c' and x_c''
+   the observer and the law use (:class:`~.closed_loop.MeasuredAccel`) in place of the plant's x_c'
+   and the joint model's x_c'';
 2. the RBF observer, eq. (8) + (11), advanced from t_k-1 to t_k (arrays (B,), weights (B, 2, 16));
 3. the references at t_k (each distinct reference sampled once per tick by its scalar ``sample``);
 4. the adaptive law (:class:`~.controllers.AdaptiveBackstepping`, ``delay_samples`` 1): residual
@@ -23,8 +28,9 @@ factorised over their grid, a few ulp: see :class:`_Rbf`): each element equals i
 and small groups keep the scalar code, and the tests hold the two to each other.
 Not batched (:func:`unsupported` names why; callers run those loops with the scalar path):
 controllers other than ``adaptive``, ``loop.delay_samples`` > 1, the observer's residual learning,
-``joint_sensing`` other than ``truth`` (the wearer), and a batch whose elements differ in plant kind,
-period, sub-steps, integrator, length or neuron counts.
+the ``wearer`` plant (imposed motion) and ``model_valve_flow`` 'orifice', and a batch whose elements
+differ in plant kind, period, sub-steps, integrator, length, neuron counts or ``joint_sensing``
+(truth-sensed and kinematic elements go to separate batches: :func:`batch_key`).
 
 Throughput against B: ``python -m lepex_ros.core.batch_loop`` (``lepex bench --offline`` too).
 """
@@ -83,6 +89,9 @@ class BatchElement:
     controller: str = "adaptive"
 
 
+JOINT_SENSING = ("truth", "kinematic")
+
+
 def _n_samples(el: BatchElement) -> int:
     duration = el.scenario.duration_s if el.duration_s is None else el.duration_s
     return int(round(duration / el.cfg.loop.sample_period_s)) + 1
@@ -95,12 +104,12 @@ def unsupported(el: BatchElement) -> str:
         return f"controller {el.controller!r} (only 'adaptive' is batched)"
     if cfg.loop.delay_samples != 1:
         return f"loop.delay_samples {cfg.loop.delay_samples} (only 1 is batched)"
-    if el.scenario.joint_sensing != "truth":
-        return f"joint_sensing {el.scenario.joint_sensing!r} (only 'truth' is batched)"
+    if el.scenario.joint_sensing not in JOINT_SENSING:
+        return f"joint_sensing {el.scenario.joint_sensing!r} (only {', '.join(JOINT_SENSING)} are batched)"
+    if el.scenario.plant not in ("eq1", "two_chamber"):
+        return f"plant {el.scenario.plant!r} (only eq1, two_chamber are batched: not the wearer's imposed motion)"
     if el.scenario.model_valve_flow != "linear":
         return f"model_valve_flow {el.scenario.model_valve_flow!r} (only 'linear' is batched)"
-    if el.scenario.plant not in ("eq1", "two_chamber"):
-        return f"plant {el.scenario.plant!r} (only eq1, two_chamber are batched)"
     op = cfg.observer
     if op.residual_learning_rate > 0.0 and op.nn_output_scale > 0.0 and op.disturbance_pole_rad_s > 0.0:
         return "observer residual learning (observer.residual_learning_rate > 0)"
@@ -108,10 +117,14 @@ def unsupported(el: BatchElement) -> str:
 
 
 def batch_key(el: BatchElement) -> tuple:
-    """Elements with equal keys (and :func:`unsupported` empty) can share one :class:`BatchLoop`."""
+    """Elements with equal keys (and :func:`unsupported` empty) can share one :class:`BatchLoop`.
+
+    ``joint_sensing`` is in the key: a batch is all truth-sensed or all kinematic (bandwidth and filter
+    order may differ per element)."""
     cfg = el.cfg
     return (el.scenario.plant, cfg.loop.sample_period_s, cfg.loop.plant_substeps, cfg.loop.plant_integrator,
-            _n_samples(el), cfg.observer.neurons, cfg.controller.neurons, cfg.controller.residual_regression_order)
+            _n_samples(el), cfg.observer.neurons, cfg.controller.neurons, cfg.controller.residual_regression_order,
+            el.scenario.joint_sensing)
 
 
 def _arr(values) -> np.ndarray:
@@ -222,7 +235,7 @@ class BatchLoop:
         keys = {batch_key(el) for el in els}
         if len(keys) > 1:
             raise ValueError(f"batch loop: elements differ in (plant, period, substeps, integrator, samples, "
-                             f"neurons, regression order): {sorted(keys)}")
+                             f"neurons, regression order, joint sensing): {sorted(keys)}")
         self.elements, self.B = els, len(els)
         cfg0 = els[0].cfg
         self.T = T = cfg0.loop.sample_period_s
@@ -248,6 +261,10 @@ class BatchLoop:
         self._noise_std = _arr([sp.pressure_noise_std_Pa for sp in sps])
         self._noise = self._draw_noise()                 # (B, BLOCK, 2): the first blocks
         self._ni = 0
+        # --- joint channels and kinematic filters (KinematicSimDriver), joint_sensing 'kinematic' --------
+        self.kinematic = els[0].scenario.joint_sensing == "kinematic"
+        if self.kinematic:
+            self._init_joint(els)
         # --- observer (Estimator + RbfObserver) ----------------------------------------------------
         ests = [Estimator(m, el.cfg, el.scenario.initial_force_N) for m, el in zip(models, els)]
         obs = [e.observer for e in ests]
@@ -348,6 +365,73 @@ class BatchLoop:
                 self._ref_objs.append(r)
             self._ref_idx[i] = j
         self.reset_state()
+
+    JOINT_BLOCK = 1024      # joint noise samples drawn per generator at a time (any size: the same stream)
+
+    def _init_joint(self, els) -> None:
+        """JointChannels' constants per element (closed_loop.joint_channels, the scalar constructor), its
+        filters' gains (B, 4) (order 3: kj = 0 and the jerk state stays 0, which adds exact zeros to the
+        order-3 sums) and its generators, one per distinct initial state (the scalar's are all seed 13)."""
+        from ..daq.calibration import default_daq_config_path, load_daq_config
+        from .closed_loop import joint_channels
+
+        daq = load_daq_config(default_daq_config_path())
+        chans = [joint_channels(el.cfg, el.scenario, daq) for el in els]
+        self._j_lsb = _arr([ch.lsb for ch in chans])                          # (B, 2): angle, position
+        self._j_quant = self._j_lsb > 0.0
+        self._j_lsb_safe = np.where(self._j_quant, self._j_lsb, 1.0)
+        self._j_std = _arr([ch.noise for ch in chans])
+        for ch in chans:
+            assert ch.phi.gain == ch.xc.gain and ch.phi.T == self.T
+        self._j_o4 = np.array([ch.phi.order == 4 for ch in chans])[:, None]
+        k = _arr([ch.phi.gain + (0.0,) * (4 - ch.phi.order) for ch in chans])
+        self._j_k = tuple(k[:, i:i + 1].copy() for i in range(4))             # each (B, 1)
+        groups: dict = {}
+        self._j_rngs, self._j_grp = [], np.zeros(self.B, dtype=int)
+        for i, ch in enumerate(chans):
+            key = repr(ch._rng.bit_generator.state)
+            if key not in groups:
+                groups[key] = len(self._j_rngs)
+                self._j_rngs.append(ch._rng)
+            self._j_grp[i] = groups[key]
+        self._j_noise = self._draw_joint_noise()
+        self._j_ni = 0
+
+    def _draw_joint_noise(self) -> np.ndarray:
+        """(G, JOINT_BLOCK, 2): each generator's next draws, as JointChannels' standard_normal(2) a sample."""
+        return np.stack([rng.standard_normal((self.JOINT_BLOCK, 2)) for rng in self._j_rngs])
+
+    def _joint_measure(self, phi_true, xc_true):
+        """JointChannels.measure + MeasuredAccel per element: (phi rad, x_c' m/s, x_c'' m/s^2, M m), the
+        angle as measured, x_c', x_c'' from the position's filter, M from the model at the measured angle."""
+        if self._j_ni == self.JOINT_BLOCK:
+            self._j_noise = self._draw_joint_noise()
+            self._j_ni = 0
+        z = self._j_noise[self._j_grp, self._j_ni]                              # (B, 2)
+        self._j_ni += 1
+        val = np.stack((phi_true, xc_true), axis=1) + self._j_std * z
+        y = np.where(self._j_quant, np.round(val / self._j_lsb_safe) * self._j_lsb_safe, val)
+        if self.k == 0:         # KinematicFilter's first update: x = y, the rest 0
+            self.j_x, z0 = y, np.zeros_like(y)
+            self.j_v, self.j_a, self.j_j = z0, z0.copy(), z0.copy()
+        else:                   # KinematicFilter.update (order 4's sums; order 3 adds exact zeros)
+            T = self.T
+            h2, h3 = 0.5 * T * T, T * T * T / 6.0
+            X, V, A, J = self.j_x, self.j_v, self.j_a, self.j_j
+            x = X + T * V + h2 * A + h3 * J
+            v = V + T * A + h2 * J
+            a = A + T * J
+            r = y - x
+            kx, kv, ka, kj = self._j_k
+            self.j_x, self.j_v, self.j_a = x + kx * r, v + kv * r, a + ka * r
+            self.j_j = np.where(self._j_o4, J + kj * r, 0.0)
+        phi = y[:, 0]
+        # MeasuredAccel: model.Geometry.kinematics' moment arm at the measured angle
+        a, b = self.g_a, self.g_b
+        g = self.g_g0 + phi
+        length = np.sqrt(a * a + b * b - 2.0 * a * b * np.cos(g))
+        arm = a * b * np.sin(g) / length
+        return phi, self.j_v[:, 1].copy(), self.j_a[:, 1].copy(), arm
 
     @staticmethod
     def _lin(lins):
@@ -720,10 +804,13 @@ class BatchLoop:
                 t = k * T
                 # 1. sample the plant at t_k
                 _, _, y = self._measure()
-                phi, dphi = pl.joint_angle_rad, pl.joint_velocity_rad_s
-                v = self._cyl_velocity(phi, dphi)
                 u_meas = self.u_now
-                acc, arm = self._accel(phi, dphi, y)
+                if self.kinematic:      # KinematicSimDriver's channels, MeasuredAccel
+                    phi, v, acc, arm = self._joint_measure(pl.joint_angle_rad, pl.cylinder_position_m)
+                else:
+                    phi, dphi = pl.joint_angle_rad, pl.joint_velocity_rad_s
+                    v = self._cyl_velocity(phi, dphi)
+                    acc, arm = self._accel(phi, dphi, y)
                 # 2. observer
                 self._observe(y, u_meas, v, acc)
                 # 3. references at t_k

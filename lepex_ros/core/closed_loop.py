@@ -26,9 +26,24 @@ from .references import Reference
 from .scenarios import Scenario
 from .sensors import JointChannels
 
-__all__ = ["ClosedLoop", "Tick", "KinematicSimDriver", "sim_driver"]
+__all__ = ["ClosedLoop", "Tick", "KinematicSimDriver", "joint_channels", "sim_driver"]
 
 JOINT_SENSING = ("truth", "kinematic")
+
+
+def joint_channels(cfg: Config, scenario: Scenario, daq=None) -> JointChannels:
+    """The angle and position channels of ``scenario``'s kinematic sensing: the rig's A/D quanta and
+    transducer noise (``daq``: a ``daq.calibration`` config, default config/rig_daq.yaml) and its
+    :class:`~.sensors.KinematicFilter` (bandwidth, order) at the loop's period. One constructor for
+    :class:`KinematicSimDriver` and the batch loop (core.batch_loop), so both get the same numbers."""
+    if daq is None:
+        from ..daq.calibration import default_daq_config_path, load_daq_config
+
+        daq = load_daq_config(default_daq_config_path())
+    cal = (daq.inputs["joint_angle"], daq.inputs["cylinder_position"])
+    lsb = tuple(abs(c.gain) * (c.range_max_V - c.range_min_V) / (2**c.bits - 1) for c in cal)
+    return JointChannels(cfg.loop.sample_period_s, scenario.kinematic_bandwidth_hz, lsb,
+                         tuple(c.noise_std for c in cal), order=scenario.kinematic_filter_order)
 
 
 class KinematicSimDriver(SimDriver):
@@ -40,14 +55,8 @@ class KinematicSimDriver(SimDriver):
     (docs/results.md, "The wearer": what that costs)."""
 
     def __init__(self, cfg: Config, scenario: Scenario):
-        from ..daq.calibration import default_daq_config_path, load_daq_config
-
         super().__init__(cfg, scenario)
-        daq = load_daq_config(default_daq_config_path())
-        cal = (daq.inputs["joint_angle"], daq.inputs["cylinder_position"])
-        lsb = tuple(abs(c.gain) * (c.range_max_V - c.range_min_V) / (2**c.bits - 1) for c in cal)
-        self.joint = JointChannels(self.T, scenario.kinematic_bandwidth_hz, lsb, tuple(c.noise_std for c in cal),
-                                   order=scenario.kinematic_filter_order)
+        self.joint = joint_channels(cfg, scenario)
         self._sampled = -1
 
     def sample(self) -> Measurement:
