@@ -376,7 +376,15 @@ class BatchLoop:
         from .closed_loop import joint_channels
 
         daq = load_daq_config(default_daq_config_path())
-        chans = [joint_channels(el.cfg, el.scenario, daq) for el in els]
+        # one JointChannels per distinct (period, bandwidth, order): its gains (two Ackermann designs) built
+        # once; the elements sharing it share its generator, as a group of equal initial states would
+        built: dict = {}
+        chans = []
+        for el in els:
+            key = (el.cfg.loop.sample_period_s, el.scenario.kinematic_bandwidth_hz, el.scenario.kinematic_filter_order)
+            if key not in built:
+                built[key] = joint_channels(el.cfg, el.scenario, daq)
+            chans.append(built[key])
         self._j_lsb = _arr([ch.lsb for ch in chans])                          # (B, 2): angle, position
         self._j_quant = self._j_lsb > 0.0
         self._j_lsb_safe = np.where(self._j_quant, self._j_lsb, 1.0)
@@ -902,15 +910,35 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, nargs="*", default=[1, 8, 32, 128, 512])
     ap.add_argument("--duration", type=float, default=0.2)
     ap.add_argument("--rbf", choices=BatchLoop.RBF, default="exact")
+    ap.add_argument("--joint-sensing", choices=JOINT_SENSING, default=None,
+                    help="the scenario with this joint_sensing (kinematic: the angle/position channels and "
+                         "the kinematic filter; default the scenario's own)")
+    ap.add_argument("--kinematic-bandwidth", type=float, default=None, help="kinematic_bandwidth_hz (Hz)")
+    ap.add_argument("--kinematic-order", type=int, choices=(3, 4), default=None, help="kinematic_filter_order")
+    ap.add_argument("--integrator", nargs="*", default=["rk4:10", "etd4:3"],
+                    help="integrator:substeps pairs to measure (default rk4:10 etd4:3)")
     a = ap.parse_args(argv)
     cfg = load_config(a.config)
     sc = get_scenario(a.scenario)
-    print(f"{'scenario':<10} {'integrator':<10} {'substeps':>8} " + " ".join(f"{'B=' + str(b):>9}" for b in a.batch)
+    changes = {k: v for k, v in (("joint_sensing", a.joint_sensing), ("kinematic_bandwidth_hz", a.kinematic_bandwidth),
+                                 ("kinematic_filter_order", a.kinematic_order)) if v is not None}
+    if changes:
+        import dataclasses
+
+        sc = dataclasses.replace(sc, name=sc.name + ("_kinematic" if changes.get("joint_sensing") == "kinematic"
+                                                      else "_mod"), **changes)
+    why = unsupported(BatchElement(cfg, sc))
+    if why:
+        ap.error(f"scenario {sc.name!r} is not batched: {why}")
+    w = max(10, len(sc.name))
+    print(f"{'scenario':<{w}} {'integrator':<10} {'substeps':>8} " + " ".join(f"{'B=' + str(b):>9}" for b in a.batch)
           + "   (plant-s per wall-s)")
-    for integ, n in (("rk4", 10), ("etd4", 3)):
+    for spec in a.integrator:
+        integ, _, n = spec.partition(":")
+        n = int(n) if n else cfg.loop.plant_substeps
         rates = [throughput_plant_s_per_s(cfg, sc, b, a.duration, integrator=integ, substeps=n, rbf=a.rbf)
                  for b in a.batch]
-        print(f"{a.scenario:<10} {integ:<10} {n:>8} " + " ".join(f"{r:>9.1f}" for r in rates), flush=True)
+        print(f"{sc.name:<{w}} {integ:<10} {n:>8} " + " ".join(f"{r:>9.1f}" for r in rates), flush=True)
     return 0
 
 
