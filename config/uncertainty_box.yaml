@@ -10,7 +10,10 @@
 #   FIELD=configured value x factor): a limb 0.5-3x as heavy as the model's 40 kg.
 # truth_set: values of the plant truth (as --truth-set): the piston's Coulomb friction 4-304 N, i.e.
 #   0-300 N more than the 4 N the model knows (unmodelled).
-scenario: robust          # two-chamber truth, 16-bit noisy pressure sensors (lepex sim --scenario robust)
+# robust_kinematic: robust's two-chamber truth, model errors and 16-bit noisy pressure sensors, with the joint
+# sensed as on the rig (angle/position channels, x_c' and x_c'' by the constant-jerk filter): the mass and
+# friction drawn below make the joint model's x_c'' (what `robust` uses) wrong (docs/results.md)
+scenario: robust_kinematic
 duration_s: 10.0          # per run (--duration overrides)
 threshold_N: 2.0          # success: max |error| <= this (--threshold overrides)
 model_scale:

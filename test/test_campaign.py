@@ -55,7 +55,7 @@ def test_shipped_box_is_at_least_as_wide_as_the_issue(shipped_box):
     f = dims["truth_set.coulomb_friction_N"]
     cfg_friction = load_config(shipped_box.parent / "paper_rig.yaml").plant.coulomb_friction_N
     assert f.hi - cfg_friction >= 300.0 and f.lo <= cfg_friction     # up to 300 N the model does not know
-    assert box.scenario == "robust" and len(box.references) >= 2 and box.noise_seeds is not None
+    assert box.scenario == "robust_kinematic" and len(box.references) >= 2 and box.noise_seeds is not None
     assert {d.dist for d in box.dims} == {"uniform", "log-uniform"}
 
 
@@ -176,7 +176,7 @@ def test_a_row_equals_lepex_sim_of_its_command(runs, rig):
     doc = runs["w1"]
     cfg = load_config(rig)
     row = doc["rows"][0]
-    mm = apply(cfg.replace(**{"sensors.seed": row["noise_seed"]}), get_scenario("robust"),
+    mm = apply(cfg.replace(**{"sensors.seed": row["noise_seed"]}), get_scenario(doc["scenario"]),
                Mismatch(row["model_scale"], row["truth_set"]))
     from lepex_ros.core.references import parse_reference_spec
 
@@ -186,7 +186,7 @@ def test_a_row_equals_lepex_sim_of_its_command(runs, rig):
     off = run_closed_loop(mm.cfg.replace(**{"controller.nn_enabled": False}), mm.scenario, "adaptive",
                           duration_s=0.5, reference=ref).metrics
     assert row["ablations"]["controller_nn_off"]["max_abs_error_N"] == off["max_abs_error_N"]
-    nominal = run_closed_loop(cfg.replace(**{"sensors.seed": row["noise_seed"]}), get_scenario("robust"), "adaptive",
+    nominal = run_closed_loop(cfg.replace(**{"sensors.seed": row["noise_seed"]}), get_scenario(doc["scenario"]), "adaptive",
                               duration_s=0.5, reference=ref).metrics
     assert nominal["max_abs_error_N"] != m["max_abs_error_N"]
 
@@ -210,3 +210,20 @@ def test_bad_arguments_exit_2(rig, shipped_box, tmp_path, capsys):
     assert "--samples" in capsys.readouterr().err
     assert main(base + ["--samples", "2", "--seed", "1", "--workers", "0"]) == 2
     assert "--workers" in capsys.readouterr().err
+
+
+def test_shipped_scenario_uses_the_measured_x_c_ddot(rig, shipped_box):
+    """Campaign sample 10 of seed 1 (the sine; truth friction 285 N, the model's 4 N; limb 0.93x): the joint
+    model's x_c'' (`robust`) is wrong by the friction the model does not know, 17.97 N; the box's scenario
+    takes x_c', x_c'' from the angle/position channels (`robust_kinematic`): 0.82 N (3 s, t >= 1 s)."""
+    from lepex_ros.app.campaign import RunTask, run_one
+
+    box = load_box(shipped_box)
+    assert box.scenario == "robust_kinematic"
+    sample = draw_samples(box, 32, 1)[9]
+    assert sample.factors["truth_set.coulomb_friction_N"] > 280.0
+    cfg = load_config(rig)
+    kin = run_one(RunTask(sample, "full", cfg, "robust_kinematic", 3.0, 0.01))
+    joint_model = run_one(RunTask(sample, "full", cfg, "robust", 3.0, 0.01))
+    assert kin["stable"] and kin["max_abs_error_N"] <= 1.0, kin
+    assert joint_model["max_abs_error_N"] > 10.0, joint_model

@@ -204,6 +204,10 @@ def test_the_wearer_scenario_is_refused_on_the_node_stack():
     s = check_settings({"scenario": "wearer", "mode": "lockstep"}, cfg)
     with pytest.raises(ValueError, match=r"'wearer'.*offline only: lepex sim\|sweep\|campaign"):
         open_hardware(cfg, s)
+    # the campaign's scenario senses the joint the same way (issue 13)
+    s = check_settings({"scenario": "robust_kinematic", "mode": "lockstep"}, cfg)
+    with pytest.raises(ValueError, match=r"'robust_kinematic'.*offline only"):
+        open_hardware(cfg, s)
 
 
 def test_the_window_report_logs_a_trip_naming_the_missing_input_and_new_rejects_once(cfg):

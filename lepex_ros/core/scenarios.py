@@ -13,6 +13,13 @@
   stride), where the ankle plantarflexes fastest; the observer and controller see the valve through
   the square-root orifice law at the measured chamber pressures (``model_valve_flow='orifice'``,
   core.loop.ValveFlowMap); 10 s.
+- ``robust_kinematic`` (issue 13, the campaign's scenario): ``robust`` with the joint sensed as on the
+  rig and as ``wearer`` senses it: the angle and position at the rig's A/D resolution and noise,
+  x_c', phi' and x_c'' from the model-free constant-jerk filter (20 Hz), whose x_c'' replaces the joint
+  model's in the observer and the controller. ``robust`` keeps the plant's own velocity and the joint
+  model's x_c'', which is exact there (its model errors are hydraulic); the uncertainty box also draws
+  the limb's mass and up to 300 N of Coulomb friction the model does not know, and there the joint
+  model's x_c'' is wrong (docs/results.md, "Uncertainty campaign: the measured x_c''").
 """
 from __future__ import annotations
 
@@ -79,6 +86,14 @@ SCENARIOS["wearer"] = dataclasses.replace(
     # spool crosses zero at a load away from the null was the largest part of the error (docs/results.md)
     model_valve_flow="orifice",
     description="robust's model errors and sensors; the ankle driven by a walking person (imposed gait)")
+
+
+# the rig's joint sensing on robust's plant, model errors and pressure sensors: the x_c'' the loop uses does
+# not come from a joint model that the box's mass and friction make wrong (config/uncertainty_box.yaml)
+SCENARIOS["robust_kinematic"] = dataclasses.replace(
+    SCENARIOS["robust"], name="robust_kinematic",
+    joint_sensing="kinematic", kinematic_bandwidth_hz=20.0, kinematic_filter_order=4,
+    description="robust with the joint sensed as on the rig: x_c', x_c'' from the angle/position channels")
 
 
 def get_scenario(name: str) -> Scenario:
