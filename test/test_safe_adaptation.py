@@ -153,11 +153,28 @@ def test_controller_freezes_decays_then_falls_back_and_the_component_reports_it(
         k += 1
         assert k < 300
     assert (ctrl._kf, ctrl._kx) == ctrl._k_fallback != k_nominal
+    # on the fallback the NN adapts again (controller.fallback_nn_relearn), the monitor watching it
+    level, message, values = comp.status()
+    assert level == WARN and message.startswith("controller on the robust fallback after oscillation")
+    assert values["adaptation_frozen"] is False and values["robust_fallback"] is True
+    for _ in range(int(3 * cf.controller.nn_freeze_decay_s / T) - 1):   # the monitor waits again
+        ctrl.compute(_oscillating_input(k))
+        k += 1
+        assert not ctrl.adaptation_frozen
+    while not ctrl.adaptation_frozen:                                      # still oscillating: frozen for good
+        ctrl.compute(_oscillating_input(k))
+        k += 1
+        assert k < 500
     level, message, values = comp.status()
     assert level == WARN and message.startswith("controller NN adaptation frozen: oscillation")
     assert values["adaptation_frozen"] is True and values["robust_fallback"] is True
     assert "oscillation at t = " in values["adaptation_freeze_reason"]
+    assert "relearning on the robust fallback" in values["adaptation_freeze_reason"]
     assert "robust fallback" in values["adaptation_freeze_reason"]
+    for _ in range(200):                                                   # latched: nothing more happens
+        ctrl.compute(_oscillating_input(k))
+        k += 1
+    assert ctrl.adaptation_frozen and ctrl.fallback and ctrl._rearm_s == math.inf
     comp.reset(keep_weights=False)
     _, _, values = comp.status()
     assert values["adaptation_frozen"] is False and values["robust_fallback"] is False
@@ -220,3 +237,20 @@ def test_campaign_sample_20_nn_no_worse_than_without(shipped_box):
     unclipped = _campaign_sample(shipped_box, 20, controller__nn_input_error_clip_N=0.0)
     assert on["max_abs_error_N"] <= 0.8 * off["max_abs_error_N"]
     assert unclipped["max_abs_error_N"] > 1.5 * off["max_abs_error_N"]
+
+
+def test_nn_relearning_on_the_fallback(shipped_box):
+    """Campaign sample 8 of the shipped box (seed 1; `gait`, model tau 1.62x / k_s 0.76x times robust's):
+    the nominal law oscillates at the start, the monitor freezes the NN, then falls back (~0.18 s). With
+    the NN frozen on the fallback 20.93 N (NN off 20.70 N); adapting again there (the monitor watching)
+    5.46 N (3 s, t >= 1 s; docs/results.md)."""
+    from lepex_ros.app.campaign import RunTask, draw_samples, load_box, run_one
+
+    box = load_box(shipped_box)
+    s = draw_samples(box, 32, 1)[7]
+    cfg = load_config("config/paper_rig.yaml")
+    on = run_one(RunTask(s, "full", cfg, box.scenario, 3.0, 0.01))
+    frozen = run_one(RunTask(s, "full", cfg.replace(**{"controller.fallback_nn_relearn": False}), box.scenario, 3.0, 0.01))
+    off = run_one(RunTask(s, "controller_nn_off", cfg, box.scenario, 3.0, 0.01))
+    assert on["stable"] and on["max_abs_error_N"] <= 0.4 * off["max_abs_error_N"], (on, off)
+    assert frozen["max_abs_error_N"] > 0.9 * off["max_abs_error_N"]

@@ -506,7 +506,7 @@ class AdaptiveBackstepping:
             u = u_nom + self.nn.output(inp.spool_hat_A, -self.cp.K1 * math.copysign(zc, zh1) + inp.ref_rate_N_s)
         else:
             u = u_nom + self.nn.output(inp.spool_hat_A, alpha0)
-        if not self.fallback and inp.time_s >= self._rearm_s and self.monitor(zh1, inp.time_s):
+        if inp.time_s >= self._rearm_s and self.monitor(zh1, inp.time_s):
             self._tripped(inp.time_s)
         if self.hold_level > 0.0:
             g = self.cp.adaptation_gain
@@ -522,16 +522,28 @@ class AdaptiveBackstepping:
         """The monitor found an oscillation. First trip (NN on): freeze the NN, which decays to 0,
         and watch again after 3 ``nn_freeze_decay_s`` (the NN-off law may be stable: the `paper`
         mismatch case is). A trip with the NN frozen or off, with ``controller.robust_fallback``:
-        switch to the fallback feedback poles and residual filter (latched)."""
+        switch to the fallback feedback poles and residual filter (latched); with
+        ``fallback_nn_relearn`` the NN then adapts again (from its decayed weights) on the fallback,
+        and a further trip freezes it for good."""
         reason = self.monitor.reason
-        if self.cp.nn_enabled and not self.nn.frozen_reason:
+        if self.fallback:
+            # a trip while the NN relearns on the fallback: freeze it for good (the fallback as designed)
+            self.nn.freeze(reason + " (NN relearning on the robust fallback)")
+        elif self.cp.nn_enabled and not self.nn.frozen_reason:
             self.nn.freeze(reason)
             self.monitor.reset(hard=True)
             self._rearm_s = time_s + 3.0 * self.cp.nn_freeze_decay_s
             return
-        if self.cp.robust_fallback:
+        elif self.cp.robust_fallback:
             self.fallback, self.fallback_reason = True, reason
             (self._kf, self._kx), self._a_res = self._k_fallback, self._a_res_fallback
+            if self.cp.nn_enabled and self.cp.fallback_nn_relearn:
+                # the NN (decayed to ~0 by now) adapts again on the slower design, the monitor watching
+                # it: the oscillation it was frozen for was the nominal design's (docs/results.md)
+                self.nn.frozen_reason = ""
+                self.monitor.reset(hard=True)
+                self._rearm_s = time_s + 3.0 * self.cp.nn_freeze_decay_s
+                return
         self.monitor.reset(hard=True)
         self._rearm_s = math.inf          # nothing more to fall back to
 

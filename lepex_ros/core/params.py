@@ -154,6 +154,7 @@ class ControllerParams:
     fallback_pole_fast_rad_s: float = P(500.0, "rad/s", 1.0, 1e5, "faster closed-loop error pole of the robust fallback", "safe adaptation (issue 13)")
     fallback_pole_slow_rad_s: float = P(286.0, "rad/s", 1.0, 1e5, "slower closed-loop error pole of the robust fallback (286: the valve's own 1/tau, no speed-up)", "safe adaptation (issue 13)")
     fallback_residual_filter_rad_s: float = P(500.0, "rad/s", 0.0, 1e6, "residual filter of the robust fallback (see residual_filter_rad_s)", "safe adaptation (issue 13)")
+    fallback_nn_relearn: bool = P(True, "", doc="on the robust fallback the frozen NN adapts again (eq. (20)), the oscillation monitor watching it: a further trip freezes it for good", paper="safe adaptation (issue 13)")
     nn_freeze_decay_s: float = P(0.05, "s", 0.0, 100.0, "after a freeze the NN weights decay to 0 with this time constant (0: keep the frozen output)", "safe adaptation (issue 13)")
     residual_regression_memory_s: float = P(2.0, "s", 0.0, 1000.0, "residual anticipation: RLS memory of the regression of the observer's residual on phi(r, r'); the law adds the fit's change between t_k and where its feedforward is evaluated (t_k+1, mid-interval) to the held residual; 0: off", "residual regression (issue 13)")
     residual_regression_order: int = P(2, "", 1, 2, "features of the residual regression: 1: [1, r, r'], 2: also r^2, r r', r'^2", "residual regression (issue 13)")

@@ -621,6 +621,9 @@ class ControllerComponent:
             return ERROR, f"{self._runout}; valve command 0 V until a covering preview arrives", values
         if frozen:
             return WARN, f"controller NN adaptation frozen: {freeze_reason}", values
+        if values["robust_fallback"]:       # NN relearning on the fallback (controller.fallback_nn_relearn)
+            return WARN, (f"controller on the robust fallback after {getattr(ctrl, 'fallback_reason', '')}; "
+                          "NN adapting again"), values
         if any(new):
             return WARN, (f"last period: {new[0]} rejected, {new[1]} repeated, {new[2]} incomplete sample(s), "
                           f"{new[3]} answered 0 V for a reference preview that ran out"), values
