@@ -322,6 +322,7 @@ class BatchLoop:
         self.nn_decay = _arr([nn._decay for nn in nns])
         self.nn_freeze_s = _arr([cp.nn_freeze_decay_s for cp in cps])
         self.robust_fallback = np.array([cp.robust_fallback for cp in cps])
+        self.fb_relearn = np.array([cp.fallback_nn_relearn for cp in cps])
         mons = [c.monitor for c in ctrls]
         self.mon_step = _arr([m.step_N for m in mons])
         self.mon_a = _arr([m._a for m in mons])
@@ -726,8 +727,9 @@ class BatchLoop:
         return np.where(np.isfinite(u), np.minimum(np.maximum(u, -self.c_ulim), self.c_ulim), 0.0)
 
     def _monitor(self, e, t: float) -> None:
-        """OscillationMonitor fed where not on the fallback and past the re-arm time; trips -> _tripped."""
-        fed = ~self.fallback & (t >= self.rearm) & (self.mon_step > 0.0)
+        """OscillationMonitor fed past the re-arm time (infinite once nothing more is left to do); a trip:
+        AdaptiveBackstepping._tripped."""
+        fed = (t >= self.rearm) & (self.mon_step > 0.0)
         if not fed.any():
             return
         step = self.mon_step
@@ -743,20 +745,25 @@ class BatchLoop:
         trip = was & (rate > self.mon_max)
         if not trip.any():
             return
+        # a trip while the NN relearns on the fallback: freeze it for good, nothing more to do
+        on_fb = trip & self.fallback
         # first trip with the NN on: freeze it (it decays to 0), watch again after 3 decay times
-        freeze = trip & self.nn_on & ~self.frozen
-        self.frozen = self.frozen | freeze
-        self.freeze_time_s = np.where(freeze, t, self.freeze_time_s)
-        self.rearm = np.where(freeze, t + 3.0 * self.nn_freeze_s, self.rearm)
-        # a trip with the NN frozen or off: the robust fallback (latched), nothing more to fall back to
-        fall = trip & ~freeze
+        freeze = trip & ~self.fallback & self.nn_on & ~self.frozen
+        self.freeze_time_s = np.where(freeze | (on_fb & ~self.frozen), t, self.freeze_time_s)
+        self.frozen = self.frozen | freeze | on_fb
+        # a trip with the NN frozen or off: the robust fallback (latched); with fallback_nn_relearn
+        # the NN adapts again on it, watched (controller.fallback_nn_relearn)
+        fall = trip & ~freeze & ~on_fb
         to_fb = fall & self.robust_fallback
+        relearn = to_fb & self.nn_on & self.fb_relearn
         self.fallback = self.fallback | to_fb
         self.fallback_time_s = np.where(to_fb, t, self.fallback_time_s)
         self.kf = np.where(to_fb, self.k_fb[0], self.kf)
         self.kx = np.where(to_fb, self.k_fb[1], self.kx)
         self.a_res = np.where(to_fb, self.a_fb, self.a_res)
-        self.rearm = np.where(fall, math.inf, self.rearm)
+        self.frozen = np.where(relearn, False, self.frozen)
+        self.rearm = np.where(freeze | relearn, t + 3.0 * self.nn_freeze_s,
+                              np.where(fall | on_fb, math.inf, self.rearm))
         self.mon_has = self.mon_has & ~trip
         self.mon_dz = np.where(trip, 0.0, self.mon_dz)
         self.mon_rate = np.where(trip, 0.0, self.mon_rate)
