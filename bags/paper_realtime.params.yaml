@@ -64,6 +64,7 @@
       nn_weight_radius_V: 0.1
       nn_dead_zone_N: 0.0
       nn_error_filter_rad_s: 0.0
+      nn_input_error_clip_N: 10.0
       oscillation_step_N: 2.0
       oscillation_min_hz: 40.0
       oscillation_window_s: 0.05
@@ -71,6 +72,7 @@
       fallback_pole_fast_rad_s: 500.0
       fallback_pole_slow_rad_s: 286.0
       fallback_residual_filter_rad_s: 500.0
+      fallback_nn_relearn: true
       nn_freeze_decay_s: 0.05
       residual_regression_memory_s: 2.0
       residual_regression_order: 2
@@ -94,8 +96,8 @@
     loop:
       sample_period_s: 0.001
       delay_samples: 1
-      plant_substeps: 10
-      plant_integrator: rk4
+      plant_substeps: 3
+      plant_integrator: etd4
       eval_start_s: 1.0
     sensors:
       pressure_noise_std_Pa: 0.0

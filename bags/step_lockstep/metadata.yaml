@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 5179669029
+    nanoseconds: 8143889904
   starting_time:
-    nanoseconds_since_epoch: 1798102917726755596
-  message_count: 8077
+    nanoseconds_since_epoch: 1798107947182514447
+  message_count: 8089
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 47
+    message_count: 50
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -153,7 +153,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 26
+    message_count: 35
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -161,9 +161,9 @@ rosbag2_bagfile_information:
   files:
   - path: step_lockstep_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1798102917726755596
+      nanoseconds_since_epoch: 1798107947182514447
     duration:
-      nanoseconds: 5179669029
-    message_count: 8077
+      nanoseconds: 8143889904
+    message_count: 8089
   custom_data: {}
   ros_distro: jazzy
