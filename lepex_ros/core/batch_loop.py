@@ -238,7 +238,7 @@ class BatchLoop:
                              f"neurons, regression order, joint sensing): {sorted(keys)}")
         self.elements, self.B = els, len(els)
         cfg0 = els[0].cfg
-        self.T = T = cfg0.loop.sample_period_s
+        self.T = cfg0.loop.sample_period_s
         self.substeps = cfg0.loop.plant_substeps
         self.n = _n_samples(els[0])
         models = [el.scenario.model_params(el.cfg.plant) for el in els]

@@ -641,7 +641,7 @@ def _limit(t: dict) -> str:
 def markdown_section(result: dict) -> str:
     """The generated part of docs/BENCHMARKS.md (without the markers)."""
     st, mc = result["stages"], result["machine"]
-    floor, core = st["floor"], st["core"]
+    core = st["core"]
     stacks = [(k, heading) for k, (_, heading) in STACK_KINDS.items() if k in st]
     in_proc = "stack_in_process" in st
     load = "/".join(f"{x:.2f}" for x in (mc["loadavg_start"][0], mc.get("loadavg_end", [math.nan])[0]))
