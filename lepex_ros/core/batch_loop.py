@@ -110,6 +110,8 @@ def unsupported(el: BatchElement) -> str:
         return f"plant {el.scenario.plant!r} (only eq1, two_chamber are batched: not the wearer's imposed motion)"
     if el.scenario.model_valve_flow != "linear":
         return f"model_valve_flow {el.scenario.model_valve_flow!r} (only 'linear' is batched)"
+    if cfg.controller.gain_adaptation:
+        return "loop-gain adaptation (controller.gain_adaptation)"
     op = cfg.observer
     if op.residual_learning_rate > 0.0 and op.nn_output_scale > 0.0 and op.disturbance_pole_rad_s > 0.0:
         return "observer residual learning (observer.residual_learning_rate > 0)"

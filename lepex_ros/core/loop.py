@@ -19,6 +19,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from .loop_gain import LoopGainMap
 from .controllers import ControlInput, make_controller
 from .model import Geometry, coefficients, holding_spool_A, joint_acceleration, orifice_flow_gains
 from .observer import RbfObserver
@@ -205,6 +206,7 @@ class Estimator:
     def __init__(self, model: PlantParams, cfg: Config, initial_force_N: float = 0.0, valve_flow: str = "linear"):
         self.observer = RbfObserver(model, cfg.observer, cfg.loop.sample_period_s)
         self.valve = ValveFlowMap(model, valve_flow)
+        self.loop_gain = LoopGainMap(model, cfg.controller, cfg.loop.sample_period_s)
         self.accel = _ModelAccel(model)
         self.x0_A = initial_spool_A(model, initial_force_N)
         self.start_at_rest = cfg.observer.start_at_rest
@@ -213,6 +215,7 @@ class Estimator:
 
     def reset(self) -> None:
         self._prev = None
+        self.loop_gain.reset()
 
     def update(self, m: Measurement) -> Estimate:
         acc, _ = self.accel(m)
@@ -220,6 +223,8 @@ class Estimator:
         u = m.valve_command_V
         if self.valve.active:       # the voltage eq. (1) sees (ValveFlowMap)
             u = self.valve.effective(u, self.valve.gains(m))
+        if self.loop_gain.active:   # and with the truth's gain (LoopGainMap)
+            u *= self.loop_gain.observe(m.sample, m.force_N, m.valve_command_V, m.cylinder_velocity_m_s)
         if self._prev is None:
             obs.reset(force_N=m.force_N, spool_A=self.x0_A)
             if self.start_at_rest:
@@ -244,11 +249,15 @@ class ForceLoop:
                                     cfg.loop.delay_samples)
         # the orifice map for the model-based laws; PID keeps eq. (1) (the baseline as tuned)
         self.valve = ValveFlowMap(model, valve_flow if kind != "pid" else "linear")
+        self.loop_gain = LoopGainMap(model, cfg.controller, cfg.loop.sample_period_s)
+        if kind == "pid":   # the baseline as tuned
+            self.loop_gain.estimator = None
         self.accel = _ModelAccel(model)
         self.inp = ControlInput()
 
     def reset(self) -> None:
         self.ctrl.reset()
+        self.loop_gain.reset()
 
     def compute(self, m: Measurement, e: Estimate, ref: tuple[float, float, float]) -> float:
         """Voltage for [t_k+1, t_k+2) from the sample at t_k."""
@@ -261,6 +270,14 @@ class ForceLoop:
         inp.nn_force_accel_N_s2 = e.residual_force_accel_N_s2
         inp.ref_N, inp.ref_rate_N_s, inp.ref_accel_N_s2 = ref
         inp.u_applied_V = m.valve_command_V
+        if self.loop_gain.active:
+            g = self.loop_gain.observe(m.sample, m.force_N, m.valve_command_V, m.cylinder_velocity_m_s)
+            if not self.valve.active:
+                inp.u_applied_V = g * m.valve_command_V
+                return self.loop_gain.command(self.ctrl.compute(inp))
+            gains = self.valve.gains(m)
+            inp.u_applied_V = g * self.valve.effective(m.valve_command_V, gains)
+            return self.valve.command(self.loop_gain.command(self.ctrl.compute(inp)), gains)
         if not self.valve.active:
             return self.ctrl.compute(inp)
         gains = self.valve.gains(m)

@@ -1,0 +1,129 @@
+"""Online estimate of the valve-to-force gain the model misses (issue 13, the campaign; not in the paper).
+
+Why: with the leakage pole n3 (3035 1/s) faster than the loop, the force follows the spool
+quasi-statically, F_L ~ (n1/n3) x_v - (n2/n3) x_c' + n4/n3 (eq. (1), F_L' small against n3 F_L), so
+the loop gain from the voltage to the force is G = k_s n1/n3 = k_s a K_q / (2 K_c + C_in + C_ec)
+(core.model.coefficients). The issue's box draws the model's K_q, k_s and K_c apart from the truth's:
+the truth's G is 0.13-8.2 times the model's (docs/results.md, "Loop-gain adaptation"). The law's
+gains and the observer's are designed for the model's G; measured on `paper` with only K_c wrong,
+a truth 2.6 times stronger than the model trips the oscillation monitor at the start and leaves the
+fallback at 4.7 N, while the same error with K_q scaled alike (G right) gives 0.076 N.
+
+What: :class:`LoopGainEstimator` regresses the measured force on the quasi-static relation of the
+model, y = F_L, phi = [G_m x_vu, -(n2/n3) x_c', F_s] with x_vu the spool the model's valve (k_s, tau,
+exact zero-order-hold step) makes of the *sent* voltages (so the estimate does not depend on its own
+output), by recursive least squares with forgetting (``memory_s``; the covariance forgets only while
+its trace is below the prior's, no wind-up on a hold). Its first coefficient is g = G_truth / G_model.
+:class:`LoopGainMap` applies it as a voltage map around the observer and the law, like
+core.loop.ValveFlowMap: both see the effective voltage g u of the applied u, and the law's voltage v
+is sent as v / g. So both keep their designed poles with the truth's gain. g is clipped to
+[``min``, ``max``], and smoothed (``smoothing_s``) so the map moves slower than the loop.
+
+The observer's and the controller's cores each hold an estimator fed by the same measurements, so
+they compute the same g (one node does not wait for the other's).
+"""
+from __future__ import annotations
+
+import math
+
+from .model import coefficients
+from .params import ControllerParams, PlantParams
+
+__all__ = ["LoopGainEstimator", "LoopGainMap"]
+
+
+class LoopGainEstimator:
+    """RLS estimate of g = G_truth / G_model (see the module doc). Plain floats: 3 parameters."""
+
+    def __init__(self, model: PlantParams, cp: ControllerParams, period_s: float):
+        c = coefficients(model)
+        self.G_N_per_A = c.n1 / c.n3                 # quasi-static force per A of spool
+        self.kv_N_s_per_m = c.n2 / c.n3              # quasi-static force per m/s of x_c'
+        self.force_scale_N = cp.spool_range_A * self.G_N_per_A   # normalises y and phi
+        self.a = math.exp(-period_s / c.tau)
+        self.b = (1.0 - self.a) * c.ks
+        self.lam = math.exp(-period_s / cp.gain_memory_s)
+        self.g_min, self.g_max = cp.gain_min, cp.gain_max
+        self.g0 = cp.gain_initial
+        self.beta = 1.0 - math.exp(-period_s / cp.gain_smoothing_s) if cp.gain_smoothing_s > 0.0 else 1.0
+        self.p0 = cp.gain_prior ** 2
+        self.reset()
+
+    def reset(self) -> None:
+        self.xvu_A = None
+        self.theta = [self.g0, 1.0, 0.0]
+        p0 = self.p0
+        self.P = [[p0, 0.0, 0.0], [0.0, p0, 0.0], [0.0, 0.0, p0]]
+        self.gain = self.g0
+        self.samples = 0
+
+    def update(self, force_N: float, u_sent_V: float, velocity_m_s: float) -> float:
+        """One sample: the force measured at t_k, the voltage sent over [t_k, t_k+1), x_c' at t_k; returns g."""
+        if self.xvu_A is None:
+            # the model's valve at rest on the voltage held at the start
+            self.xvu_A = u_sent_V * self.b / (1.0 - self.a)
+        s = 1.0 / self.force_scale_N
+        p1, p2, p3 = self.G_N_per_A * self.xvu_A * s, -self.kv_N_s_per_m * velocity_m_s * s, 1.0
+        y = force_N * s
+        P, th = self.P, self.theta
+        q1 = P[0][0] * p1 + P[0][1] * p2 + P[0][2] * p3
+        q2 = P[1][0] * p1 + P[1][1] * p2 + P[1][2] * p3
+        q3 = P[2][0] * p1 + P[2][1] * p2 + P[2][2] * p3
+        den = self.lam + p1 * q1 + p2 * q2 + p3 * q3
+        k1, k2, k3 = q1 / den, q2 / den, q3 / den
+        err = y - (th[0] * p1 + th[1] * p2 + th[2] * p3)
+        th[0] += k1 * err
+        th[1] += k2 * err
+        th[2] += k3 * err
+        q = (q1, q2, q3)
+        k = (k1, k2, k3)
+        for i in range(3):
+            Pi = P[i]
+            for j in range(3):
+                Pi[j] -= k[i] * q[j]
+        if P[0][0] + P[1][1] + P[2][2] < 3.0 * self.p0:
+            inv = 1.0 / self.lam
+            for Pi in P:
+                Pi[0] *= inv
+                Pi[1] *= inv
+                Pi[2] *= inv
+        self.xvu_A = self.a * self.xvu_A + self.b * u_sent_V
+        g = min(max(th[0], self.g_min), self.g_max) if math.isfinite(th[0]) else self.gain
+        self.gain += self.beta * (g - self.gain)
+        self.samples += 1
+        return self.gain
+
+
+class LoopGainMap:
+    """The voltage map of g: effective = g u for the observer and the law, sent = v / g (saturated)."""
+
+    def __init__(self, model: PlantParams, cp: ControllerParams, period_s: float):
+        self.estimator = LoopGainEstimator(model, cp, period_s) if cp.gain_adaptation else None
+        self.u_limit_V = model.valve_voltage_limit_V
+        self._k = None
+
+    @property
+    def active(self) -> bool:
+        return self.estimator is not None
+
+    @property
+    def gain(self) -> float:
+        return self.estimator.gain if self.estimator is not None else 1.0
+
+    def reset(self) -> None:
+        if self.estimator is not None:
+            self.estimator.reset()
+            self._k = None
+
+    def observe(self, sample: int, force_N: float, u_sent_V: float, velocity_m_s: float) -> float:
+        """Feed the measurement of ``sample`` once (a repeat of the same sample is not fed twice); g."""
+        if self.estimator is None:
+            return 1.0
+        if sample != self._k:
+            self._k = sample
+            self.estimator.update(force_N, u_sent_V, velocity_m_s)
+        return self.estimator.gain
+
+    def command(self, v_V: float) -> float:
+        u = v_V / self.gain
+        return min(max(u, -self.u_limit_V), self.u_limit_V) if math.isfinite(u) else 0.0
