@@ -89,3 +89,4 @@ fault_detection:
 emulator:
   scenario: robust                # the two-chamber plant of [1/6]
   seed: 11
+  start: valve_closed             # at rest at 0 V (316 N): the valve holds 0 V until the first write; held_force: the old start

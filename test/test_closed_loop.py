@@ -85,7 +85,9 @@ class _Ref:
 
 def test_order_is_the_docstrings_and_the_clock_brackets_each_stage(cfg):
     fake = _Log()
-    cl = ClosedLoop(cfg, get_scenario("paper"), "adaptive", driver=fake, clock=fake.clock)
+    # (no start blend: it would sample the profile at t = 0 once more before the first sample's call)
+    cl = ClosedLoop(cfg.replace(**{"loop.start_blend_s": 0.0}), get_scenario("paper"), "adaptive", driver=fake,
+                    clock=fake.clock)
     cl.estimator, cl.loop, cl.reference = fake, fake, _Ref(fake)
     ticks = [(t.command_V, t.stamps) for t in cl.run(3)]
     expected = []

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from typing import Callable, Iterator, NamedTuple
 
+from .components.reference import start_blend
 from .loop import Estimate, Estimator, ForceLoop, Measurement, SimDriver
 from .model import Geometry
 from .params import Config, ParameterError, PlantParams
@@ -111,7 +112,10 @@ class ClosedLoop:
     ``driver``: any backend with ``sample()`` / ``advance(u_V)`` (default :func:`sim_driver` of
     ``scenario``, e.g. a ``daq.driver.DaqDriver``). ``clock``: called around each of the three compute
     stages (``time.perf_counter_ns`` to time them; default none, the stamps are 0). The pieces are
-    public: ``driver``, ``estimator``, ``loop`` (the :class:`ForceLoop`), ``reference``.
+    public: ``driver``, ``estimator``, ``loop`` (the :class:`ForceLoop`), ``profile`` (the reference
+    profile) and ``reference``: what is delivered, set at the first sample to
+    :func:`~.components.reference.start_blend` of the profile from the measured force (the bumpless
+    start, ``loop.start_blend_s``; the profile itself when the start is on it, as the sim backend's).
     """
 
     def __init__(self, cfg: Config, scenario: Scenario, controller: str = "adaptive",
@@ -126,7 +130,9 @@ class ClosedLoop:
             self.loop.accel = MeasuredAccel(model, self.driver.joint)
         else:       # one joint-model evaluation per sample for both (the same measurement, the same model)
             self.loop.accel = self.estimator.accel
-        self.reference = reference or scenario.reference
+        self.reference = self.profile = reference or scenario.reference
+        self._loop_params = cfg.loop
+        self._started = False
         self._clock = clock or _no_clock
 
     def reset(self) -> None:
@@ -140,6 +146,10 @@ class ClosedLoop:
         t0 = clock()
         e = self.estimator.update(m)
         t1 = clock()
+        if not self._started:       # the bumpless start: from the first measured force into the profile
+            self._started = True
+            self.profile = self.reference       # (a caller may have set another before the first sample)
+            self.reference = start_blend(self.profile, m.force_N, self._loop_params)
         r = self.reference.sample(m.time_s)
         t2 = clock()
         u = self.loop.compute(m, e, r)

@@ -348,28 +348,33 @@ class TwoChamberPlant(_Plant):
         from scipy.optimize import brentq
 
         p = self.p
-        ps, half = p.supply_pressure_Pa, 0.5 * p.supply_pressure_Pa
         a1, a2 = p.area_A_m2, p.area_B_m2
-        kqa, kqb = self.kq[0] / math.sqrt(half), self.kq[1] / math.sqrt(half)
-        ca, cb = self.cleak
-
-        def pa_of(xv: float) -> float:      # chamber A: inflow kqa xv sqrt(drop) = leakage ca (pa - ps/2)
-            drop = (lambda pa: ps - pa) if xv >= 0.0 else (lambda pa: pa)
-            return brentq(lambda pa: kqa * xv * math.sqrt(max(drop(pa), 0.0)) - ca * (pa - half), 0.0, ps,
-                          xtol=1e-9)
-
-        def pb_of(xv: float) -> float:      # chamber B: the mirror image
-            drop = (lambda pb: pb) if xv >= 0.0 else (lambda pb: ps - pb)
-            return brentq(lambda pb: -kqb * xv * math.sqrt(max(drop(pb), 0.0)) - cb * (pb - half), 0.0, ps,
-                          xtol=1e-9)
-
         lim = abs(self.c.ks) * p.valve_voltage_limit_V
         try:
-            xv = brentq(lambda xv: a1 * pa_of(xv) - a2 * pb_of(xv) - force_N, -lim, lim, xtol=1e-15)
+            xv = brentq(lambda xv: (lambda pa, pb: a1 * pa - a2 * pb)(*self.chamber_rest_pressures(xv)) - force_N,
+                        -lim, lim, xtol=1e-15)
         except ValueError:
             raise ValueError(f"two-chamber plant: no rest state holds {force_N:g} N within the valve's range "
                              f"+-{p.valve_voltage_limit_V:g} V") from None
-        return pa_of(xv), pb_of(xv), xv
+        return (*self.chamber_rest_pressures(xv), xv)
+
+    def chamber_rest_pressures(self, spool_A: float) -> tuple[float, float]:
+        """(p_A Pa, p_B Pa) at rest (x_c' = 0) with the spool held at ``spool_A``: each chamber's orifice
+        flow balances its leakage toward p_s/2 (:meth:`rest_state` searches the opening holding a force
+        with it; 0: the closed valve, both chambers at p_s/2)."""
+        from scipy.optimize import brentq
+
+        p = self.p
+        ps, half = p.supply_pressure_Pa, 0.5 * p.supply_pressure_Pa
+        kqa, kqb = self.kq[0] / math.sqrt(half), self.kq[1] / math.sqrt(half)
+        ca, cb = self.cleak
+        xv = spool_A
+        # chamber A: inflow kqa xv sqrt(drop) = leakage ca (pa - ps/2); chamber B: the mirror image
+        drop_a = (lambda pa: ps - pa) if xv >= 0.0 else (lambda pa: pa)
+        drop_b = (lambda pb: pb) if xv >= 0.0 else (lambda pb: ps - pb)
+        pa = brentq(lambda pa: kqa * xv * math.sqrt(max(drop_a(pa), 0.0)) - ca * (pa - half), 0.0, ps, xtol=1e-9)
+        pb = brentq(lambda pb: -kqb * xv * math.sqrt(max(drop_b(pb), 0.0)) - cb * (pb - half), 0.0, ps, xtol=1e-9)
+        return pa, pb
 
     def pressures_for_force(self, force_N: float) -> tuple[float, float]:
         """Chamber pressures giving ``force_N``, split symmetrically about the null (as Eq1Plant reports)."""
@@ -450,6 +455,34 @@ def make_plant(kind: str, p: PlantParams, **initial) -> _Plant:
         return PLANTS[kind](p, **initial)
     except KeyError:
         raise ValueError(f"unknown plant {kind!r}; allowed: {', '.join(PLANTS)}") from None
+
+
+def closed_valve_rest(kind: str, p: PlantParams) -> dict:
+    """The initial state (``make_plant`` keywords ``force_N``, ``phi_rad``, ``spool_A``) of the plant at
+    rest with 0 V on the valve: what a rig pressurised with the valve closed settles to.
+
+    The spool is closed (x_v = k_s 0 V = 0); the chambers at their leakage equilibrium, which with a
+    closed spool is p_s/2 in both (two-chamber: :meth:`TwoChamberPlant.chamber_rest_pressures` at
+    x_v = 0; eq. (1): F_L' = 0 at x_v = 0, the null force n4 / n3); the load force is then
+    (A1 - A2) p_s / 2 (316 N on the paper rig); and the joint where that force balances gravity
+    (phi'' = 0 at phi' = 0, end stops included; 0.385 rad on the paper rig). With these keywords both
+    plants' constructors put the pressures at p_s/2 (the symmetric split of the null force)."""
+    c = coefficients(p)
+    if kind == "eq1":
+        force = c.null_force_N
+    else:
+        pa, pb = TwoChamberPlant(p, spool_A=0.0).chamber_rest_pressures(0.0)
+        force = p.area_A_m2 * pa - p.area_B_m2 * pb
+    from scipy.optimize import brentq
+
+    joint = joint_terms(p, Geometry.from_params(p))
+    accel = lambda phi: joint(phi, 0.0, force)[2]       # noqa: E731
+    lo, hi = -0.5 * math.pi, 0.5 * math.pi
+    if accel(lo) * accel(hi) > 0.0:
+        raise ValueError(f"{kind} plant: no joint angle in [-pi/2, pi/2] rad balances the closed valve's "
+                         f"{force:g} N against gravity")
+    phi = brentq(accel, lo, hi, xtol=1e-12)
+    return {"force_N": force, "phi_rad": phi, "spool_A": 0.0}
 
 
 class WornTwoChamberPlant(TwoChamberPlant):

@@ -97,6 +97,13 @@ class EmulatorSection:
 
     scenario: str = P("robust", "", choices=("paper", "robust"), doc="which plant the emulator runs (core.scenarios)")
     seed: int = P(11, "", 0, 2**31 - 1, doc="sensor noise seed")
+    start: str = P("valve_closed", "", choices=("valve_closed", "held_force"),
+                   doc="the plant's initial state. valve_closed: at rest with 0 V on the valve (spool closed, both "
+                       "chambers at p_s/2, (A1 - A2) p_s/2 = 316 N, the joint where that balances gravity), what a "
+                       "rig pressurised with the valve closed settles to; the one start consistent with the 0 V "
+                       "the emulator holds until the first write. held_force: at rest holding the scenario's "
+                       "initial force (the spool open against the leakage, the sim backend's start), which the "
+                       "0 V held before the first write leaves at once (before 2026-12-25 the only start)")
 
 
 @dataclass(frozen=True)

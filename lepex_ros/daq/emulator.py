@@ -17,6 +17,16 @@ Timing (``clock``):
           effect when it is made (as ``comedi_data_write`` does) and a late scan finds the plant
           further on. The scan number is the wall time since the first scan in periods.
 
+Start (``start``, rig_daq.yaml ``emulator.start``): ``valve_closed`` (default) puts the plant at
+rest with 0 V on the valve (:func:`~lepex_ros.core.plants.closed_valve_rest`: spool closed, both
+chambers at p_s/2, the load force (A1 - A2) p_s/2 = 316 N, the joint where that balances gravity).
+Why: the emulator holds 0 V until the first write, as the DaqDriver does (a real rig has no model
+rest voltage), so any other start is not a rest: ``held_force`` (the old start, kept as an option)
+is the plant at rest holding the scenario's initial force with the spool open (-1.47 mA at 0 N on
+``robust``), which the 0 V held over the first samples leaves at once (the measured force went -0.1,
+51.7, 111.7, 130.6 N over the first four samples). A real rig pressurised with the valve closed is
+at the ``valve_closed`` state when the loop starts.
+
 The valve gets the D/A voltage (through the output calibration) only while both enables are high,
 else 0 V (amplifier off / no supply: both leave the valve powerless; the emulator does not model
 the pump's pressure decay). Digital writes are recorded with their wall time (``events``).
@@ -48,12 +58,13 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..core.params import Config
-from ..core.plants import make_plant
+from ..core.plants import closed_valve_rest, make_plant
 from ..core.scenarios import get_scenario
 from .calibration import DIGITAL, INPUTS, DaqConfig
 from .device import AnalogDevice, DeviceChannels, DeviceError, SampleMissed
 
 CLOCKS = ("scan", "wall")
+STARTS = ("valve_closed", "held_force")     # the plant's initial state (daq.calibration EmulatorSection.start)
 FAULT_KINDS = ("stuck", "open", "spike", "drop")
 
 MAGIC = b"LPXE"
@@ -146,15 +157,25 @@ class RigEmulator:
     """The emulated rig (see the module docstring); all values in volts at the converters."""
 
     def __init__(self, cfg: Config, daq: DaqConfig, scenario: str | None = None, clock: str = "scan",
-                 seed: int | None = None, faults: Sequence[InjectedFault] = ()):
+                 seed: int | None = None, faults: Sequence[InjectedFault] = (), start: str | None = None):
+        """``start`` (None: ``daq.emulator.start``): ``valve_closed`` (the plant at rest at 0 V, the
+        default) or ``held_force`` (at rest holding the scenario's initial force, the spool open)."""
         if clock not in CLOCKS:
             raise ValueError(f"clock {clock!r}: allowed: {', '.join(CLOCKS)}")
         self.scenario = get_scenario(scenario or daq.emulator.scenario)
         self.cfg, self.daq, self.clock = cfg, daq, clock
         p = cfg.plant
         self.T, self.substeps = cfg.loop.sample_period_s, cfg.loop.plant_substeps
-        f0 = self.scenario.initial_force_N
-        self.plant = make_plant(self.scenario.plant, p, force_N=f0)     # at rest (the plant's own rest state)
+        self.start = start or daq.emulator.start
+        if self.start not in STARTS:
+            raise ValueError(f"emulator start {self.start!r}: allowed: {', '.join(STARTS)}")
+        if self.start == "valve_closed":
+            # the valve holds 0 V until the first write (valve_voltage: D/A 0 V, enables low), as the
+            # DaqDriver does: the only consistent start is the plant at rest at 0 V
+            initial = closed_valve_rest(self.scenario.plant, p)
+        else:       # held_force: the plant's own rest holding the scenario's initial force (spool open)
+            initial = {"force_N": self.scenario.initial_force_N}
+        self.plant = make_plant(self.scenario.plant, p, **initial)
         self.plant.integrator = cfg.loop.plant_integrator
         self.channels = daq.channels()
         self.cal_in = tuple(daq.inputs[n] for n in INPUTS)
@@ -530,7 +551,8 @@ def cmd_rig_emulator(args) -> int:
         # it stands in for the rig's hardware, which never waits for software: above the loop's chain
         from ..ros.scheduling import apply_scheduling
         print(f"lepex rig-emulator: scheduling {apply_scheduling(args.rt_priority)}", flush=True)
-    emu = RigEmulator(cfg, daq, scenario=args.scenario, clock=args.clock, seed=args.seed, faults=faults)
+    emu = RigEmulator(cfg, daq, scenario=args.scenario, clock=args.clock, seed=args.seed, faults=faults,
+                      start=args.start)
     path = args.socket or daq.socket_path()
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
@@ -538,7 +560,7 @@ def cmd_rig_emulator(args) -> int:
 
     def ready():
         print(f"lepex rig-emulator: serving {emu.scenario.name} ({emu.scenario.plant} plant), clock {emu.clock}, "
-              f"T {emu.T:g} s on {path}; faults: {', '.join(args.fault) or 'none'}", flush=True)
+              f"T {emu.T:g} s, start {emu.start} on {path}; faults: {', '.join(args.fault) or 'none'}", flush=True)
 
     try:
         serve(emu, path, stop, on_ready=ready)
@@ -565,6 +587,11 @@ def register(sub) -> None:
     p.add_argument("--fault", action="append", default=[], metavar="KIND:CHANNEL@SCAN[+N][=VALUE]",
                    help=f"inject a sensor fault ({', '.join(FAULT_KINDS)}; repeatable)")
     p.add_argument("--seed", type=int, default=None, help="noise seed (default: rig_daq.yaml emulator.seed)")
+    p.add_argument("--start", default=None, choices=STARTS,
+                   help="the plant's initial state (default: rig_daq.yaml emulator.start, valve_closed): "
+                        "valve_closed: at rest at 0 V, the force a closed valve settles to; held_force: at rest "
+                        "holding the scenario's initial force with the spool open (the sim backend's start, which "
+                        "the 0 V held before the first write leaves at once)")
     p.add_argument("--log", type=Path, default=None, help="write the per-scan record (npz) here at exit")
     p.add_argument("--rt-priority", type=int, default=0, metavar="PRIO",
                    help="SCHED_FIFO priority of the emulator (it stands in for hardware: lepex run gives it "

@@ -93,6 +93,14 @@ Parameters:
   plant change lowering the derived force limit. Unclipped points are published exactly as the
   profile gives them. Counters count each stamp once per profile (the points beyond the previous
   preview's end, or from the start of a preview published for a change).
+- The bumpless start (schema ``loop.start_blend_s``, ``loop.start_blend_min_N``;
+  :func:`~lepex_ros.core.components.reference.start_blend`): when the first measured force is off
+  the profile's start by more than ``start_blend_min_N`` (a rig pressurised with the valve closed
+  starts at (A1 - A2) p_s/2 = 316 N), the points of the first ``start_blend_s`` of the time base are
+  a blend from that force into the profile (quintic smoothstep: r' = r'' = 0 at the start, the
+  profile's own values from ``start_blend_s`` on), so the loop starts where the rig is. A profile
+  switched during the blend is blended into the same way. A start on the profile (the sim backend's,
+  at rest at r(0)) is published exactly as before.
 - ``now_source`` (string, default ``auto``): where "now" comes from once the time base is known.
   ``auto``: the wall clock when the first stamp is a wall-clock stamp (>= WALL_CLOCK_MIN_NS:
   realtime) of this machine's clock (at most SAME_CLOCK_TOLERANCE_S = 50 ms from it when polled;
@@ -144,7 +152,8 @@ from trajectory_msgs.msg import JointTrajectory
 
 from lepex_ros.core.components.reference import (DERIVED_FORCE_LIMIT_FRACTION, check_preview_limits,  # noqa: F401
                                                  continuity, derived_force_limit_N, force_limit_N, preview_points,
-                                                 profile_extremes, profile_violation, shape_preview)
+                                                 profile_extremes, profile_violation, shape_preview,
+                                                 start_blend)
 from lepex_ros.core.references import Reference, describe_reference_kinds, format_reference_spec, parse_reference_spec
 from lepex_ros.interfaces import PREVIEW_MAX_POINTS, WALL_CLOCK_MIN_NS, PreviewRing
 from lepex_ros.ros.conversions import BadMessage, new_preview_encoder, raw_stamp_ns
@@ -565,7 +574,10 @@ class ForceReferenceNode(Node):
         T = self.period_ns
         n = self._encoder.n
         last, dt = continuity(self._sent, start_ns, T, self._first_force, self.force_limit_N)
-        clipped, limited = shape_preview(self.reference, self.t0_ns, start_ns, T, self.force_limit_N,
+        # the bumpless start (loop.start_blend_s): over the first start_blend_s of the time base the
+        # delivered reference blends from the first measured force into the (current) profile
+        ref = start_blend(self.reference, self._first_force, self.params.config.loop)
+        clipped, limited = shape_preview(ref, self.t0_ns, start_ns, T, self.force_limit_N,
                                          self.rate_limit_N_s, last, dt,
                                          start_ns if change else self._counted_to_ns + 1, self._r, self._dr, self._ddr)
         self.clipped_force += clipped

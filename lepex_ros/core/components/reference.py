@@ -12,7 +12,10 @@ publisher; it calls these functions with explicit stamps:
 - :func:`continuity`: where the new preview starts from (the value the controller would use one
   period before its start, from the previews sent; the first one: the measured force);
 - :func:`shape_preview`: the profile sampled on the preview's grid, rate-limited from that start
-  and clipped to the force limit (the force limit wins), counting what was limited and clipped.
+  and clipped to the force limit (the force limit wins), counting what was limited and clipped;
+- :func:`start_blend` / :class:`StartBlend`: the bumpless start (``loop.start_blend_s``), the
+  reference delivered over the first ``start_blend_s`` a blend from the first measured force into
+  the profile; used by this node and by the offline loop (``core.closed_loop``) alike.
 """
 from __future__ import annotations
 
@@ -21,13 +24,14 @@ from typing import Mapping, Optional
 
 import numpy as np
 
-from ..params import PlantParams
+from ..params import LoopParams, PlantParams
 from ..references import (ChirpReference, MultisineReference, Reference, SineReference, StepReference,
                           format_reference_spec)
 from ...interfaces import PREVIEW_MAX_POINTS, PreviewRing, preview_index
 
 __all__ = ["DERIVED_FORCE_LIMIT_FRACTION", "derived_force_limit_N", "force_limit_N", "preview_points",
-           "profile_extremes", "profile_violation", "check_preview_limits", "continuity", "shape_preview"]
+           "profile_extremes", "profile_violation", "check_preview_limits", "continuity", "shape_preview",
+           "StartBlend", "start_blend"]
 
 DERIVED_FORCE_LIMIT_FRACTION = 0.9   # force_limit_N 0: this fraction of A1 p_s
 
@@ -149,3 +153,62 @@ def shape_preview(ref: Reference, t0_ns: int, start_ns: int, period_ns: int, lim
         last = r
         ns += T
     return clipped, limited
+
+
+class StartBlend:
+    """The delivered reference of a bumpless start: ``r(t) = F0 + s(x) (p(t) - F0)``, x = t / T_b,
+    s(x) = 10 x^3 - 15 x^4 + 6 x^5 (the quintic smoothstep: s(0) = 0, s(1) = 1, s' and s'' zero at
+    both ends), ``p`` the profile, ``F0`` the first measured force, ``T_b`` = ``blend_s``.
+
+    So r(0) = F0 with r'(0) = r''(0) = 0 (the loop starts where the rig is, at rest), and from t = T_b
+    on r, r', r'' are the profile's, exactly (the profile's own ``sample``: the same floats). While
+    blending r stays between F0 and p(t) (a convex combination), so within any force limit both are
+    within. Has the :class:`~lepex_ros.core.references.Reference` sampling interface (``sample``,
+    ``sample_array``); it is not a profile kind (no spec string: ``profile`` is the one to report)."""
+
+    __slots__ = ("profile", "start_force_N", "blend_s")
+
+    def __init__(self, profile: Reference, start_force_N: float, blend_s: float):
+        if not (blend_s > 0.0 and math.isfinite(start_force_N)):
+            raise ValueError(f"start blend: blend_s {blend_s!r} must be > 0 and the start force "
+                             f"{start_force_N!r} finite")
+        self.profile, self.start_force_N, self.blend_s = profile, float(start_force_N), float(blend_s)
+
+    def sample(self, t_s: float) -> tuple[float, float, float]:
+        r, dr, ddr = self.profile.sample(t_s)
+        Tb = self.blend_s
+        if t_s >= Tb:
+            return r, dr, ddr
+        x = max(t_s, 0.0) / Tb
+        x2 = x * x
+        s = x2 * x * (10.0 + x * (-15.0 + 6.0 * x))
+        ds = 30.0 * x2 * (1.0 - x) * (1.0 - x) / Tb
+        dds = 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / (Tb * Tb)
+        d = r - self.start_force_N
+        return (self.start_force_N + s * d, ds * d + s * dr, dds * d + 2.0 * ds * dr + s * ddr)
+
+    def sample_array(self, t_s):
+        t = np.asarray(t_s, dtype=float)
+        r, dr, ddr = (np.array(a, dtype=float) for a in self.profile.sample_array(t))
+        Tb = self.blend_s
+        x = np.clip(t, 0.0, Tb) / Tb
+        s = x**3 * (10.0 + x * (-15.0 + 6.0 * x))
+        ds = 30.0 * x**2 * (1.0 - x) ** 2 / Tb
+        dds = 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / (Tb * Tb)
+        d = r - self.start_force_N
+        on = t < Tb
+        return (np.where(on, self.start_force_N + s * d, r), np.where(on, ds * d + s * dr, dr),
+                np.where(on, dds * d + 2.0 * ds * dr + s * ddr, ddr))
+
+
+def start_blend(profile: Reference, start_force_N: float, loop: LoopParams):
+    """The reference to deliver from a start at the measured ``start_force_N`` (the first sample):
+    a :class:`StartBlend` into ``profile`` over ``loop.start_blend_s``, or ``profile`` itself when
+    the blend is off (0 s), the force is unknown (not finite) or within ``loop.start_blend_min_N``
+    of the profile's start (a start at rest on the profile, the sim backend's: nothing to blend)."""
+    blend_s = loop.start_blend_s
+    if not (blend_s > 0.0 and math.isfinite(start_force_N)):
+        return profile
+    if abs(start_force_N - profile.sample(0.0)[0]) <= loop.start_blend_min_N:
+        return profile
+    return StartBlend(profile, start_force_N, blend_s)
