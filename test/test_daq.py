@@ -41,8 +41,8 @@ def raw():
     return yaml_load(DAQ_YAML.read_text())       # reads 2.625e6 as a number (YAML 1.2), as the loader does
 
 
-def closed_loop(cfg, daq, scenario, duration_s=3.0, faults=(), clock="scan"):
-    emu = RigEmulator(cfg, daq, scenario=scenario, clock=clock, faults=[parse_fault(f) for f in faults])
+def closed_loop(cfg, daq, scenario, duration_s=3.0, faults=(), clock="scan", start=None):
+    emu = RigEmulator(cfg, daq, scenario=scenario, clock=clock, faults=[parse_fault(f) for f in faults], start=start)
     drv = DaqDriver(cfg, daq, LocalEmulatedDevice(emu))
     res = run_closed_loop(cfg, get_scenario(scenario), "adaptive", duration_s=duration_s, driver=drv)
     return emu, drv, res
@@ -130,6 +130,70 @@ def test_emulator_tracking_within_1_5x_of_the_sim_backend(cfg, daq):
         assert drv.fault is None, f"{scenario}: {drv.fault}"
         assert tm["emulator_true_max_abs_error_N"] <= 1.5 * sim, (scenario, tm["emulator_true_max_abs_error_N"], sim)
         assert tm["emulator_true_max_abs_error_N"] < 1.0       # and the paper's accuracy class (0.774 N)
+
+
+@pytest.mark.parametrize("scenario", ["robust", "paper"])
+def test_the_emulator_starts_at_rest_at_0V(cfg, daq, scenario):
+    """The emulator holds 0 V on the valve until the first write (D/A 0 V, enables low), so its plant
+    starts at the rest state at 0 V: spool closed, both chambers at p_s/2 (the leakage equilibrium of
+    a closed valve), (A1 - A2) p_s/2 on the cylinder and the joint where that balances gravity; the
+    state derivative with the valve closed is ~0. The old start (held_force) is no rest at 0 V."""
+    p = cfg.plant
+    emu = RigEmulator(cfg, daq, scenario=scenario)
+    assert emu.start == daq.emulator.start == "valve_closed"
+    assert emu.valve_voltage() == 0.0
+    pl = emu.plant
+    o = pl.out
+    assert o.spool_A == 0.0
+    assert o.force_N == pytest.approx((p.area_A_m2 - p.area_B_m2) * p.supply_pressure_Pa / 2, rel=1e-12)  # 316.25 N
+    if scenario == "robust":
+        assert o.pressure_A_Pa == pytest.approx(p.supply_pressure_Pa / 2, rel=1e-12)
+        assert o.pressure_B_Pa == pytest.approx(p.supply_pressure_Pa / 2, rel=1e-12)
+    scale = [1.0, 1.0, 1.0, 1.0] if scenario == "paper" else [1.0, 1.0, p.supply_pressure_Pa, p.supply_pressure_Pa, 1e-3]
+    dx = pl._rhs(pl.x, 0.0)
+    assert all(abs(d) / s < 1e-9 for d, s in zip(dx, scale)), dx       # phi', phi'', F' or p', x_v' at 0 V
+    assert 0.3 < o.joint_angle_rad < p.joint_angle_limit_rad
+    # the scans: at rest, 100 scans at 0 V keep the true force within 1e-6 N of the start
+    for _ in range(100):
+        emu.scan()
+        emu.step_ahead()
+    log = emu.log.arrays()
+    assert np.abs(log["true_force_N"] - log["true_force_N"][0]).max() < 1e-6
+    assert np.all(log["valve_applied_V"] == 0.0)
+    # the old start, kept as an option: at rest holding 0 N with the spool open, no rest at 0 V
+    old = RigEmulator(cfg, daq, scenario=scenario, start="held_force")
+    assert old.plant.out.force_N == pytest.approx(0.0, abs=1e-6)
+    dx_old = old.plant._rhs(old.plant.x, 0.0)
+    assert abs(dx_old[-1]) / scale[-1] > 0.1       # the spool closes at once: x_v' = -x_v / tau
+    with pytest.raises(ValueError, match="allowed: valve_closed, held_force"):
+        RigEmulator(cfg, daq, scenario=scenario, start="open")
+
+
+def test_the_offline_daq_loop_starts_bumpless(cfg, daq):
+    """core.sim.run_closed_loop stepping a DaqDriver on the emulator (robust): the rig starts at 316 N
+    (the closed valve) and the delivered reference blends from the first measured force into the
+    profile over loop.start_blend_s (0.2 s), so the whole-run error against it (max_abs_error_all_N:
+    measured force - the reference the loop was given, t >= 0) is within 5 N (1.10 N measured). Before
+    (the emulator at rest holding 0 N with the spool open, no blend) it was 124.9 N at t = 3 ms; the
+    closed-valve start without the blend is 316 N at t = 0."""
+    T_b = cfg.loop.start_blend_s
+    emu, drv, res = closed_loop(cfg, daq, "robust", duration_s=1.0)
+    tr, m = res.trace, res.metrics
+    assert drv.fault is None
+    assert tr["ref_N"][0] == tr["force_meas_N"][0]                    # starts from the measured force
+    assert tr["force_meas_N"][0] == pytest.approx(316.25, abs=2.0)
+    assert m["eval_start_s"] == 0.0 and m["max_abs_error_all_N"] <= 5.0, m["max_abs_error_all_N"]
+    tm = truth_metrics(emu.log.arrays(), tr["t_s"], tr["ref_N"], 0.0, 10.0)
+    assert tm["emulator_true_max_abs_error_all_N"] <= 5.0
+    profile = get_scenario("robust").reference
+    after = tr["t_s"] >= T_b
+    assert np.array_equal(tr["ref_N"][after], [profile.sample(t)[0] for t in tr["t_s"][after]])   # the profile's floats
+    # without the change: both halves fail
+    c0 = cfg.replace(**{"loop.start_blend_s": 0.0})
+    _, _, old = closed_loop(c0, daq, "robust", duration_s=0.1, start="held_force")
+    assert old.metrics["max_abs_error_all_N"] > 100.0                  # 124.9 N at t = 3 ms
+    _, _, closed = closed_loop(c0, daq, "robust", duration_s=0.1)
+    assert closed.metrics["max_abs_error_all_N"] > 300.0               # 316 N at t = 0
 
 
 def test_plain_difference_velocity_would_fail(cfg, daq):

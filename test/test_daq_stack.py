@@ -43,12 +43,19 @@ def test_lockstep_tracking_within_1_5x_of_the_sim_backend(repo_root, tmp_path):
     assert m["emulator_true_max_abs_error_N"] <= 1.5 * sim["max_abs_error_N"], (m["emulator_true_max_abs_error_N"],
                                                                                  sim["max_abs_error_N"])
     assert m["error_source"] == "measurement", "a rig publishes no truth"
+    # the bumpless start (the emulator at rest at 0 V, 316 N; the previews blend from the first measured
+    # force into the profile over loop.start_blend_s): the whole run, t >= 0, against the reference
+    # the controller was given (the recorded previews); 124.9 N before, 1.10 N measured after
+    assert m["max_abs_error_all_N"] <= 5.0, m["max_abs_error_all_N"]
+    assert m["emulator_true_max_abs_error_all_N"] <= 5.0, m["emulator_true_max_abs_error_all_N"]
     d = m["driver_diagnostics"]
     assert d["backend"] == "daq" and d["device"].startswith("emulated:") and d["sensor_fault"] == "none"
     assert m["emulator_scans"] == 3001 and m["late_command_ratio"] == 0.0
     assert all(c == 0 for c in m["exit_codes"].values()), m["exit_codes"]
     run = load_run(m["bag"])
     assert not run.has_truth and len(run) == 3001
+    assert run.fields["ref_N"][0] == run.fields["force_meas_N"][0]       # the first preview starts there
+    assert abs(run.fields["force_meas_N"][0] - 316.25) < 2.0
 
 
 @pytest.mark.parametrize("spec, kind, channel, budget", [

@@ -8,7 +8,7 @@ import pytest
 
 from lepex_ros.core.components.reference import (check_preview_limits, continuity, derived_force_limit_N,
                                                  force_limit_N, preview_points, profile_extremes,
-                                                 profile_violation, shape_preview)
+                                                 profile_violation, shape_preview, StartBlend, start_blend)
 from lepex_ros.core.params import Config
 from lepex_ros.core.references import SineReference, StepReference, parse_reference_spec
 from lepex_ros.interfaces import PreviewRing
@@ -64,3 +64,59 @@ def test_a_preview_is_rate_limited_from_the_last_one_sent_and_clipped_to_the_for
     np.testing.assert_allclose(r[:3], [50.0, 50.0, 50.0])       # 60 N rate-limited, then clipped to 50 N
     assert (clipped, limited) == (2, 2)                  # counted from T0 + 11 T on: its last 2 points, each both
     assert continuity(PreviewRing(size=4), T0, T, 2000.0, 1000.0)[0] is None   # a force beyond the limit: free start
+
+
+# ----------------------------------------------------------------------------- the bumpless start
+def test_start_blend_starts_at_rest_at_the_measured_force_and_is_the_profile_after_the_blend():
+    """loop.start_blend_s: r = F0 + s(t/T_b) (p - F0), quintic s: r(0) = F0, r'(0) = r''(0) = 0, and from
+    T_b on the profile's own floats; r', r'' the derivatives of r (finite differences)."""
+    sine = SineReference(amplitude_N=200.0, frequency_hz=1.5)
+    blend = StartBlend(sine, 316.25, 0.2)
+    assert blend.sample(0.0) == (316.25, 0.0, 0.0)
+    for t in (0.2, 0.2 + 1e-3, 0.7, 3.0):
+        assert blend.sample(t) == sine.sample(t)                  # exactly, not approximately
+    h = 1e-6
+    for t in (0.013, 0.05, 0.1, 0.1999):
+        r, dr, ddr = blend.sample(t)
+        rp, drp, _ = blend.sample(t + h)
+        rm, drm, _ = blend.sample(t - h)
+        assert dr == pytest.approx((rp - rm) / (2 * h), rel=1e-6, abs=1e-6)
+        assert ddr == pytest.approx((drp - drm) / (2 * h), rel=1e-5, abs=1e-3)
+        assert min(316.25, sine.sample(t)[0]) <= r <= max(316.25, sine.sample(t)[0])   # between F0 and p
+    # continuous at T_b up to r'' (the blend's s', s'' vanish there)
+    below = blend.sample(0.2 - 1e-9)
+    assert np.allclose(below, sine.sample(0.2), rtol=0, atol=1e-3)
+    t = np.linspace(-0.01, 0.5, 511)
+    arr = blend.sample_array(t)
+    one = np.array([blend.sample(float(x)) for x in t]).T
+    assert np.allclose(np.array(arr), one, rtol=1e-12, atol=1e-9)
+
+
+def test_start_blend_only_when_the_start_is_off_the_profile():
+    """A start within loop.start_blend_min_N of r(0) (the sim backend's, at rest at the profile's start,
+    with sensor noise) gets the profile itself, so sim runs stay bit-for-bit; so does a blend of 0 s or
+    an unknown (NaN) first force."""
+    sine = SineReference(amplitude_N=200.0, frequency_hz=1.5)
+    loop = Config().loop
+    assert loop.start_blend_s == 0.2 and loop.start_blend_min_N == 1.0
+    assert start_blend(sine, 0.14, loop) is sine
+    assert start_blend(sine, -1.0, loop) is sine
+    assert start_blend(sine, math.nan, loop) is sine
+    b = start_blend(sine, 316.25, loop)
+    assert isinstance(b, StartBlend) and b.profile is sine and b.blend_s == 0.2 and b.start_force_N == 316.25
+    off = Config().replace(**{"loop.start_blend_s": 0.0}).loop
+    assert start_blend(sine, 316.25, off) is sine
+
+
+def test_the_node_shapes_its_first_preview_from_the_measured_force():
+    """What force_reference publishes (shape_preview of start_blend): the first preview of a start at
+    316 N begins at 316 N, not at the profile's 0 N, and the rate limiter has nothing to do."""
+    sine = SineReference(amplitude_N=200.0, frequency_hz=1.5)
+    n = 101
+    r, dr, ddr = np.zeros(n), np.zeros(n), np.zeros(n)
+    ref = start_blend(sine, 316.25, Config().loop)
+    last, dt = continuity(PreviewRing(size=4), T0, T, 316.25, 1608.75)
+    clipped, limited = shape_preview(ref, T0, T0, T, 1608.75, 2e5, last, dt, T0, r, dr, ddr)
+    assert (clipped, limited) == (0, 0)
+    assert r[0] == 316.25 and dr[0] == 0.0
+    assert np.array_equal(r, [ref.sample(i * T / 1e9)[0] for i in range(n)])
