@@ -460,9 +460,11 @@ def test_reference_node_points_spacing_horizon_and_refresh(harness):
 
 def test_first_preview_follows_the_first_measurement_without_the_poll_timer(harness):
     """A 5 s poll period: the first preview still comes at once (the first-sample thread), and with
-    the measured force as the rate limiter's start (10 N per sample at 1e4 N/s)."""
+    the measured force as the rate limiter's start (10 N per sample at 1e4 N/s). The bumpless start's
+    blend is off here (it would start the preview at the measured force: the next test)."""
     h = harness
-    _reference_node(h, preview_period_s=5.0, preview_horizon_s=6.0, rate_limit_N_s=1e4)
+    _reference_node(h, preview_period_s=5.0, preview_horizon_s=6.0, rate_limit_N_s=1e4,
+                    **{"loop.start_blend_s": 0.0})
     h.spin(0.2)
     start = 1_765_000_000_000_000_000 if time.time_ns() > 1_765_000_000_000_000_000 else time.time_ns()
     t = time.monotonic()
@@ -474,6 +476,24 @@ def test_first_preview_follows_the_first_measurement_without_the_poll_timer(harn
     assert list(p.r[:3]) == pytest.approx([140.0, 130.0, 120.0], abs=1e-9) and p.dr[0] == -1e4
     k = int(np.argmax(p.dr[:200] != -1e4))                    # the first point off the ramp
     assert 5 < k < 20 and p.r[k + 5] == SINE.sample((k + 5) * T_NS / 1e9)[0]
+
+
+def test_first_preview_blends_from_the_measured_force_into_the_profile(harness):
+    """The bumpless start (loop.start_blend_s 0.2 s, the default): a first measurement at 316.25 N (a rig
+    pressurised with the valve closed) starts the first preview there, at rest (r' = 0), blending into
+    the profile, whose own values the points from 0.2 s on are; no point rate-limited or clipped."""
+    from lepex_ros.core.components.reference import StartBlend
+
+    h = harness
+    node = _reference_node(h, preview_horizon_s=0.5)
+    h.measurement(0, force_N=316.25)
+    p = _new(h, 0)
+    assert p.start_ns == 0 and p.n == 501
+    assert (p.r[0], p.dr[0], p.ddr[0]) == (316.25, 0.0, 0.0)
+    blend = StartBlend(SINE, 316.25, 0.2)
+    assert np.array_equal(p.r[:p.n], [blend.sample(i * T_NS / 1e9)[0] for i in range(p.n)])
+    assert np.array_equal(p.r[200:p.n], [SINE.sample(i * T_NS / 1e9)[0] for i in range(200, p.n)])
+    assert node.rate_limited == 0 and node.clipped_force == 0
 
 
 def test_switch_two_samples_ahead_rate_limited_from_the_previous_preview(harness):

@@ -98,8 +98,9 @@ Parameters:
   the profile's start by more than ``start_blend_min_N`` (a rig pressurised with the valve closed
   starts at (A1 - A2) p_s/2 = 316 N), the points of the first ``start_blend_s`` of the time base are
   a blend from that force into the profile (quintic smoothstep: r' = r'' = 0 at the start, the
-  profile's own values from ``start_blend_s`` on), so the loop starts where the rig is. A profile
-  switched during the blend is blended into the same way. A start on the profile (the sim backend's,
+  profile's own values from ``start_blend_s`` on), so the loop starts where the rig is. Decided
+  once per time base, against the profile at the first preview; a profile switched during the blend
+  is blended into from the same force (after it, the blend is the profile exactly). A start on the profile (the sim backend's,
   at rest at r(0)) is published exactly as before.
 - ``now_source`` (string, default ``auto``): where "now" comes from once the time base is known.
   ``auto``: the wall clock when the first stamp is a wall-clock stamp (>= WALL_CLOCK_MIN_NS:
@@ -153,7 +154,7 @@ from trajectory_msgs.msg import JointTrajectory
 from lepex_ros.core.components.reference import (DERIVED_FORCE_LIMIT_FRACTION, check_preview_limits,  # noqa: F401
                                                  continuity, derived_force_limit_N, force_limit_N, preview_points,
                                                  profile_extremes, profile_violation, shape_preview,
-                                                 start_blend)
+                                                 StartBlend, start_blend)
 from lepex_ros.core.references import Reference, describe_reference_kinds, format_reference_spec, parse_reference_spec
 from lepex_ros.interfaces import PREVIEW_MAX_POINTS, WALL_CLOCK_MIN_NS, PreviewRing
 from lepex_ros.ros.conversions import BadMessage, new_preview_encoder, raw_stamp_ns
@@ -269,6 +270,8 @@ class ForceReferenceNode(Node):
         self.newest_stamp_ns: int | None = None    # the newest measurement stamp used
         self.first_stamp_age_ns: int | None = None  # wall clock - newest stamp at the poll that gave t0
         self._first_force: float = math.nan
+        self._blend: StartBlend | None = None       # the bumpless start of this time base, if any
+        self._blend_t0: int | None = None           # the time base it was decided for
         self._accepted_mono = 0         # monotonic ns of the last accepted poll
         self._counted_to_ns = -1        # limit counters: stamps up to here are counted
         self._ahead_min_ns: int | None = None   # least coverage left seen at a poll (diagnostics window)
@@ -575,8 +578,14 @@ class ForceReferenceNode(Node):
         n = self._encoder.n
         last, dt = continuity(self._sent, start_ns, T, self._first_force, self.force_limit_N)
         # the bumpless start (loop.start_blend_s): over the first start_blend_s of the time base the
-        # delivered reference blends from the first measured force into the (current) profile
-        ref = start_blend(self.reference, self._first_force, self.params.config.loop)
+        # delivered reference blends from the first measured force into the (current) profile; whether
+        # to blend is decided once per time base, against the profile at its start (a switch to a
+        # profile starting elsewhere is no start off the profile: the rate limit handles it)
+        if self._blend_t0 != self.t0_ns:
+            self._blend_t0 = self.t0_ns
+            b = start_blend(self.reference, self._first_force, self.params.config.loop)
+            self._blend = b if isinstance(b, StartBlend) else None
+        ref = self.reference if self._blend is None else self._blend.over(self.reference)
         clipped, limited = shape_preview(ref, self.t0_ns, start_ns, T, self.force_limit_N,
                                          self.rate_limit_N_s, last, dt,
                                          start_ns if change else self._counted_to_ns + 1, self._r, self._dr, self._ddr)
@@ -624,6 +633,7 @@ class ForceReferenceNode(Node):
     def restart_stepped(self) -> None:
         """A new activation of the manager's driver: the next stamp is the new time base."""
         self.t0_ns = self.newest_ns = self.newest_stamp_ns = None
+        self._blend = self._blend_t0 = None         # the new first sample decides the start blend afresh
         self._sent = PreviewRing(size=4)
         self._counted_to_ns = -1
         self._fresh = False

@@ -174,6 +174,10 @@ class StartBlend:
                              f"{start_force_N!r} finite")
         self.profile, self.start_force_N, self.blend_s = profile, float(start_force_N), float(blend_s)
 
+    def over(self, profile: Reference) -> "StartBlend":
+        """The same blend (start force, time) into another ``profile`` (a switch during the blend)."""
+        return self if profile is self.profile else StartBlend(profile, self.start_force_N, self.blend_s)
+
     def sample(self, t_s: float) -> tuple[float, float, float]:
         r, dr, ddr = self.profile.sample(t_s)
         Tb = self.blend_s
