@@ -192,7 +192,7 @@ class LoopParams:
     plant_integrator: str = P("etd4", "", choices=("rk4", "etd4"), doc="truth plant integrator: 'rk4' classical RK4 on every state; 'etd4' ETDRK4 with the stiff linear rates (valve spool, chamber/leakage pole) integrated exactly (core/plants.py)", paper="exponential integrator (Cox & Matthews 2002)")
     eval_start_s: float = P(1.0, "s", 0.0, 1e6, "metrics window start")
     start_blend_s: float = P(0.2, "s", 0.0, 10.0, "bumpless start: the delivered force reference starts at the first measured force F0 and blends into the profile over this time, r = F0 + s(t/T_b) (r_profile(t) - F0) with the quintic smoothstep s (r', r'' continuous); the profile exactly from then on. Applied where the loop's first measurement is off the profile's start by more than start_blend_min_N (a rig pressurised with the valve closed: 316 N); 0: off. The tracking metrics are against this delivered reference", "bumpless start (docs/rig.md)")
-    start_blend_min_N: float = P(1.0, "N", 0.0, 1e6, "bumpless start: no blend when |F0 - r_profile(0)| is at most this (sensor noise at a start at rest on the profile, e.g. the sim backend's: its runs stay as they were)", "bumpless start (docs/rig.md)")
+    start_blend_min_N: float = P(1.0, "N", 0.0, 1e6, "bumpless start: no blend when abs(F0 - r_profile(0)) is at most this (sensor noise at a start at rest on the profile, e.g. the sim backend's: its runs stay as they were)", "bumpless start (docs/rig.md)")
 
 
 @dataclass(frozen=True)
