@@ -4,8 +4,12 @@
 #       --json campaign.json --markdown campaign.md
 #
 # model_scale: factors on the observer's and controller's model (as --model-scale), COMPOSED with the
-#   scenario's own model_scale: on `robust` (beta 0.8, Kq 1.15, tau 1.2, Kc and leakage 0.5) the model/truth
-#   ratios are beta 0.4-1.2, Kq 0.81-1.73, Kc 0.125-2, tau 0.84-2.4, k_s 0.7-1.3.
+#   scenario's own model_scale (robust's: beta 0.8, Kq 1.15, tau 1.2, Kc and leakage 0.5). The ranges are
+#   the union of the issue's model/truth ratios (beta 0.5-1.5, Kq 0.7-1.5, Kc and leakage 0.25-4, tau
+#   0.7-2, k_s 0.7-1.3) divided by those factors and of the box shipped before 2026-12-24 13:00 (the
+#   factors alone: beta 0.5-1.5, Kq 0.7-1.5, ...), whose composed ratios missed beta above 1.2, Kq below
+#   0.81 and tau below 0.84. Model/truth ratios drawn now: beta 0.4-1.5, Kq 0.7-1.73, Kc and leakage
+#   0.125-4, tau 0.7-2.4, k_s 0.7-1.3 (test_campaign checks the composed ranges).
 # truth_scale: factors on the plant truth, the model keeps the configured value (as --truth-set
 #   FIELD=configured value x factor): a limb 0.5-3x as heavy as the model's 40 kg.
 # truth_set: values of the plant truth (as --truth-set): the piston's Coulomb friction 4-304 N, i.e.
@@ -17,11 +21,11 @@ scenario: robust_kinematic
 duration_s: 10.0          # per run (--duration overrides)
 threshold_N: 2.0          # success: max |error| <= this (--threshold overrides)
 model_scale:
-  bulk_modulus_Pa:                 {range: [0.5, 1.5], dist: uniform}
-  flow_gain_m3_per_s_A:            {range: [0.7, 1.5], dist: uniform}        # Kq
-  flow_pressure_coeff_m3_per_s_Pa: {range: [0.25, 4.0], dist: log-uniform}  # Kc
-  leakage_m3_per_s_Pa:             {range: [0.25, 4.0], dist: log-uniform}  # Cin + Cec
-  valve_time_constant_s:           {range: [0.7, 2.0], dist: log-uniform}   # tau
+  bulk_modulus_Pa:                 {range: [0.5, 1.875], dist: uniform}
+  flow_gain_m3_per_s_A:            {range: [0.6087, 1.5], dist: uniform}        # Kq
+  flow_pressure_coeff_m3_per_s_Pa: {range: [0.25, 8.0], dist: log-uniform}  # Kc
+  leakage_m3_per_s_Pa:             {range: [0.25, 8.0], dist: log-uniform}  # Cin + Cec
+  valve_time_constant_s:           {range: [0.5833, 2.0], dist: log-uniform}   # tau
   valve_gain_A_per_V:              {range: [0.7, 1.3], dist: uniform}        # k_s
 truth_scale:
   mass_kg:                         {range: [0.5, 3.0], dist: log-uniform}

@@ -50,7 +50,12 @@ def test_shipped_box_is_at_least_as_wide_as_the_issue(shipped_box):
             "model_scale.flow_pressure_coeff_m3_per_s_Pa": (0.25, 4.0), "model_scale.leakage_m3_per_s_Pa": (0.25, 4.0),
             "model_scale.valve_time_constant_s": (0.7, 2.0), "model_scale.valve_gain_A_per_V": (0.7, 1.3),
             "truth_scale.mass_kg": (0.5, 3.0)}
+    own = get_scenario(box.scenario).model_scale     # the factors compose with the scenario's own errors
     for key, (lo, hi) in need.items():
+        section, name = key.split(".", 1)
+        f = own.get(name, 1.0) if section == "model_scale" else 1.0
+        # the model/truth ratios the samples get, and the factors on their own (the box before 2026-12-24)
+        assert dims[key].lo * f <= lo * (1 + 1e-3) and dims[key].hi * f >= hi * (1 - 1e-3), (key, "composed")
         assert dims[key].lo <= lo and dims[key].hi >= hi, key
     f = dims["truth_set.coulomb_friction_N"]
     cfg_friction = load_config(shipped_box.parent / "paper_rig.yaml").plant.coulomb_friction_N

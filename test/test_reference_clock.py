@@ -122,7 +122,8 @@ class LockWatchingLogger:
 def test_realtime_closes_the_measurement_reader_and_takes_now_from_the_wall_clock(harness):
     h = harness
     recv: list[int] = []
-    node = _reference_node(h, rate_limit_N_s=1e4)
+    # the bumpless start's blend off: this test checks the rate limiter's start (the blend: test_reference_preview)
+    node = _reference_node(h, rate_limit_N_s=1e4, **{"loop.start_blend_s": 0.0})
     node._logger = log = LockWatchingLogger(node)
     assert node.now_mode == "auto" and reader_there(h)
     _, message, values = node._diagnostics()
