@@ -47,6 +47,9 @@ class LoopGainEstimator:
         self.g0 = cp.gain_initial
         self.beta = 1.0 - math.exp(-period_s / cp.gain_smoothing_s) if cp.gain_smoothing_s > 0.0 else 1.0
         self.p0 = cp.gain_prior ** 2
+        # the same low-pass on y and phi: the static relation holds between the filtered signals, and
+        # what the model's valve gets wrong (tau) and a transient's oscillation stay out of the fit
+        self.af = 1.0 - math.exp(-2.0 * math.pi * cp.gain_filter_hz * period_s) if cp.gain_filter_hz > 0.0 else 1.0
         self.reset()
 
     def reset(self) -> None:
@@ -56,6 +59,7 @@ class LoopGainEstimator:
         self.P = [[p0, 0.0, 0.0], [0.0, p0, 0.0], [0.0, 0.0, p0]]
         self.gain = self.g0
         self.samples = 0
+        self.yf = self.p1f = self.p2f = None
 
     def update(self, force_N: float, u_sent_V: float, velocity_m_s: float) -> float:
         """One sample: the force measured at t_k, the voltage sent over [t_k, t_k+1), x_c' at t_k; returns g."""
@@ -65,6 +69,14 @@ class LoopGainEstimator:
         s = 1.0 / self.force_scale_N
         p1, p2, p3 = self.G_N_per_A * self.xvu_A * s, -self.kv_N_s_per_m * velocity_m_s * s, 1.0
         y = force_N * s
+        if self.yf is None:
+            self.yf, self.p1f, self.p2f = y, p1, p2
+        else:
+            af = self.af
+            self.yf += af * (y - self.yf)
+            self.p1f += af * (p1 - self.p1f)
+            self.p2f += af * (p2 - self.p2f)
+        y, p1, p2 = self.yf, self.p1f, self.p2f
         P, th = self.P, self.theta
         q1 = P[0][0] * p1 + P[0][1] * p2 + P[0][2] * p3
         q2 = P[1][0] * p1 + P[1][1] * p2 + P[1][2] * p3

@@ -160,12 +160,13 @@ class ControllerParams:
     residual_regression_order: int = P(2, "", 1, 2, "features of the residual regression: 1: [1, r, r'], 2: also r^2, r r', r'^2", "residual regression (issue 13)")
     residual_regression_prior_ratio: float = P(10.0, "", 0.0, 1e6, "initial RLS covariance P0 = ratio^2 I: prior std of a (normalised) coefficient over the residual's noise std; sets how fast the fit moves before memory_s of data", "residual regression (issue 13)", lo_open=True)
     residual_regression_gate_N: float = P(1.0, "N", 0.0, 1e6, "the regression learns only while the measured abs(force error) <= this (a transient is not the state-dependent residual)", "residual regression (issue 13)", lo_open=True)
-    gain_adaptation: bool = P(False, "", doc="loop-gain adaptation: estimate g = the truth's valve-to-force gain k_s n1/n3 over the model's online (RLS on the quasi-static eq. (1), core/loop_gain.py) and run the observer and the law on the effective voltage g u (sent: v / g)", paper="loop-gain adaptation (issue 13, the campaign)")
+    gain_adaptation: bool = P(True, "", doc="loop-gain adaptation: estimate g = the truth's valve-to-force gain k_s n1/n3 over the model's online (RLS on the quasi-static eq. (1), core/loop_gain.py) and run the observer and the law on the effective voltage g u (sent: v / g); with gain_min 1 it only ever lowers the voltage (a truth stronger than the model)", paper="loop-gain adaptation (issue 13, the campaign)")
     gain_memory_s: float = P(1.0, "s", 1e-3, 1e4, "forgetting time of the loop-gain RLS", "loop-gain adaptation (issue 13)", lo_open=True)
     gain_initial: float = P(1.0, "", 1e-3, 1e3, "g before anything is learnt (1: the model's gain)", "loop-gain adaptation (issue 13)", lo_open=True)
-    gain_min: float = P(0.05, "", 1e-3, 1e3, "lower clip of g", "loop-gain adaptation (issue 13)", lo_open=True)
+    gain_min: float = P(1.0, "", 1e-3, 1e3, "lower clip of g (1: never raise the loop gain above the design; measured: 0.05 turns the weak-truth samples of the campaign from 0.51 to 0.03 success, docs/results.md)", "loop-gain adaptation (issue 13)", lo_open=True)
     gain_max: float = P(20.0, "", 1e-3, 1e3, "upper clip of g", "loop-gain adaptation (issue 13)", lo_open=True)
     gain_smoothing_s: float = P(0.02, "s", 0.0, 10.0, "first-order smoothing of the applied g (0: the RLS value each sample)", "loop-gain adaptation (issue 13)")
+    gain_filter_hz: float = P(10.0, "Hz", 0.0, 500.0, "first-order low-pass on the force and the regressors of the loop-gain RLS alike (0: off)", "loop-gain adaptation (issue 13)")
     gain_prior: float = P(10.0, "", 1e-6, 1e6, "initial RLS covariance sqrt (normalised units): how fast g moves before memory_s of data", "loop-gain adaptation (issue 13)", lo_open=True)
     hold_detect_s: float = P(0.05, "s", 0.0, 10.0, "quiet hold: the law switches to the hold settings below once the reference (and the joint) has been still this long; 0: off", "quiet hold (issue 13 item 6)")
     hold_band_N: float = P(0.5, "N", 0.0, 1e5, "quiet hold: the reference counts as still while abs(r') hold_detect_s + abs(r'') hold_detect_s^2 / 2 <= this", "quiet hold (issue 13 item 6)", lo_open=True)
@@ -360,6 +361,9 @@ def check_constraints(cfg: Config) -> list[tuple[str, Any, str]]:
     if c.hold_pole_slow_rad_s > c.hold_pole_fast_rad_s:
         bad.append(("controller.hold_pole_slow_rad_s", c.hold_pole_slow_rad_s,
                     f"<= controller.hold_pole_fast_rad_s = {c.hold_pole_fast_rad_s:g} rad/s"))
+    if not c.gain_min <= c.gain_initial <= c.gain_max:
+        bad.append(("controller.gain_initial", c.gain_initial,
+                    f"within [controller.gain_min, controller.gain_max] = [{c.gain_min:g}, {c.gain_max:g}]"))
     n3 = p.bulk_modulus_Pa * (2 * p.flow_pressure_coeff_m3_per_s_Pa + p.leakage_m3_per_s_Pa) / p.initial_volume_m3
     if cfg.loop.plant_integrator == "rk4" and n3 * cfg.loop.sample_period_s / cfg.loop.plant_substeps >= 2.5:  # RK4's real-axis limit is 2.785
         need = math.ceil(n3 * cfg.loop.sample_period_s / 2.5 + 1e-9)
