@@ -86,7 +86,102 @@ def test_nominal_paper_unchanged_by_the_adaptation(cfg):
     assert on <= 1.1 * base
 
 
-def test_batch_loop_refuses_it(cfg):
-    el = BatchElement(_on(cfg), get_scenario("paper"), None, 1.0)
-    assert "gain_adaptation" in unsupported(el)
-    assert unsupported(BatchElement(cfg, get_scenario("paper"), None, 1.0)) == ""
+def _batch_elements(cfg):
+    """Mixed on/off elements of one batch: `paper` with the model's K_c 2.6x (on, off, gain_min 1, the
+    setting to ship), K_q 2x (a truth weaker than the model) with no smoothing, and K_c 2.6x with a
+    short memory and a wide prior."""
+    from test_batch_loop import _element
+
+    kc = "flow_pressure_coeff_m3_per_s_Pa=2.6"
+    on = {"controller__gain_adaptation": True}
+    return [
+        _element(cfg, "paper", kc, **on),
+        _element(cfg, "paper", kc),
+        _element(cfg, "paper", kc, **on, controller__gain_min=1.0),
+        _element(cfg, "paper", "flow_gain_m3_per_s_A=2.0", **on, controller__gain_smoothing_s=0.0),
+        _element(cfg, "paper", kc, **on, controller__gain_memory_s=0.3, controller__gain_prior=1e3),
+    ]
+
+
+def test_batch_loop_gain_is_each_elements_scalar_estimator_bit_for_bit(cfg):
+    """BatchLoop's loop-gain RLS and its voltage map, fed per element the same (force, voltage, x_c')
+    as a scalar LoopGainEstimator / LoopGainMap: every state equal, exactly (no tolerance), including
+    the covariance's forgetting test both ways, the clip, and a non-finite estimate keeping g."""
+    from lepex_ros.core.batch_loop import BatchLoop
+
+    els = _batch_elements(cfg)
+    bl = BatchLoop(els)
+    B = bl.B
+    assert bl.lg_on.tolist() == [True, False, True, True, True]
+    models = [el.scenario.model_params(el.cfg.plant) for el in els]
+    ests = [LoopGainEstimator(m, el.cfg.controller, T) for m, el in zip(models, els)]
+    maps = [LoopGainMap(m, el.cfg.controller, T) for m, el in zip(models, els)]
+    rng = np.random.default_rng(11)
+    shrunk = grown = 0
+    for k in range(2500):
+        t = k * T
+        u = np.array([0.8 * math.sin(2 * math.pi * (1.0 + 0.3 * i) * t) + 0.2 * math.sin(40.0 * t) for i in range(B)])
+        v = 0.01 * np.cos(2 * math.pi * 1.1 * t + np.arange(B))
+        force = 300.0 * np.arange(1, B + 1) * u + 42.0 + rng.normal(0.0, 0.5, B)
+        if k == 2000:
+            force[4] = math.nan          # element 4: theta goes NaN, g is kept (the finite rule)
+        before = [sum(e.P[i][i] for i in range(3)) for e in ests]
+        bl._loop_gain_update(force, u, v)
+        for i, e in enumerate(ests):
+            e.update(float(force[i]), float(u[i]), float(v[i]))
+            after = e.P[0][0] + e.P[1][1] + e.P[2][2]
+            shrunk += after < before[i]
+            grown += after > before[i]
+            assert bl.lg_gain[i] == (e.gain if bl.lg_on[i] else e.g0) and bl.lg_xvu[i] == e.xvu_A, (k, i)
+            # exact (assert_array_equal: no tolerance; NaN equals NaN)
+            np.testing.assert_array_equal([th[i] for th in bl.lg_th], e.theta, err_msg=f"sample {k} element {i}")
+            np.testing.assert_array_equal([[bl.lg_P[r][c][i] for c in range(3)] for r in range(3)], e.P,
+                                          err_msg=f"sample {k} element {i}")
+        # the map: v / g saturated, the same floats (elements off: v as it is)
+        vv = np.array([(-1) ** k * 3.0 * (k % 7), 1e6, -1e6, math.inf, math.nan][: B])
+        for i, mp in enumerate(maps):
+            if mp.active:
+                mp.estimator.gain = e_gain = ests[i].gain
+                assert e_gain == bl.lg_gain[i]
+        got = bl._loop_gain_command(vv)
+        for i, mp in enumerate(maps):
+            want = mp.command(float(vv[i])) if mp.active else vv[i]
+            np.testing.assert_array_equal(got[i], want, err_msg=f"sample {k} element {i}")
+    assert shrunk > 0 and grown > 0                     # the forgetting both ways
+    assert math.isnan(ests[4].theta[0]) and math.isfinite(ests[4].gain)
+    assert bl.lg_gain[2] >= 1.0                         # gain_min 1
+
+
+def test_batch_loop_with_gain_adaptation_equals_the_scalar_loop(cfg):
+    """Mixed on/off elements in one batch each equal their own scalar ClosedLoop (test_batch_loop's
+    comparison: traces <= 1e-9, metrics equal), and the batch adapts as the scalar does."""
+    from lepex_ros.core.batch_loop import BatchLoop, batch_key
+    from test_batch_loop import _assert_each_equals_its_scalar_run
+
+    els = _batch_elements(cfg)
+    assert not any(unsupported(el) for el in els) and len({batch_key(el) for el in els}) == 1
+    got = _assert_each_equals_its_scalar_run(els)
+    err = [r.metrics["max_abs_error_N"] for r in got]
+    assert err[1] > 3.0 and err[0] < 0.3 and err[2] < 0.3          # off: the fallback's 4.7 N; on: ~0.1 N
+    bl = BatchLoop(els)
+    bl.run(record=False)
+    assert bl.lg_gain[0] > 1.5 and bl.lg_gain[2] > 1.5 and bl.lg_gain[3] < 0.8
+    assert bl.lg_gain[1] == 1.0                                     # off: g stays gain_initial (unused)
+
+
+def test_batch_loop_with_gain_adaptation_robust_kinematic(cfg):
+    """The campaign's `robust_kinematic` (angle/position channels, the kinematic filter's x_c') with the
+    box's factors, gain adaptation on with gain_min 1 (the setting to ship) and off, in one batch."""
+    from test_batch_loop import ROBUST_KINEMATIC, _assert_each_equals_its_scalar_run, _element
+
+    on = {"controller__gain_adaptation": True, "controller__gain_min": 1.0}
+    els = [
+        _element(cfg, ROBUST_KINEMATIC, "flow_pressure_coeff_m3_per_s_Pa=2.6", None, None, 1.1, sensors__seed=7, **on),
+        _element(cfg, ROBUST_KINEMATIC, "flow_pressure_coeff_m3_per_s_Pa=2.6", None, None, 1.1, sensors__seed=7),
+        _element(cfg, ROBUST_KINEMATIC, "bulk_modulus_Pa=1.3,flow_gain_m3_per_s_A=0.8,leakage_m3_per_s_Pa=3.0",
+                 "mass_kg=90,coulomb_friction_N=250", None, 1.1, sensors__seed=123, **on),
+        _element(cfg, ROBUST_KINEMATIC, "valve_time_constant_s=1.8,valve_gain_A_per_V=0.75", None, None, 1.1,
+                 sensors__seed=999, controller__gain_adaptation=True),
+    ]
+    assert not any(unsupported(el) for el in els)
+    _assert_each_equals_its_scalar_run(els)

@@ -11,12 +11,18 @@ sensor seed) and reference, and steps them in :class:`~.closed_loop.ClosedLoop`'
    per derivative, order 3 or 4 per element, the generators' draws the scalar's), whose x_c' and x_c''
    the observer and the law use (:class:`~.closed_loop.MeasuredAccel`) in place of the plant's x_c'
    and the joint model's x_c'';
+   with ``controller.gain_adaptation`` (core.loop_gain, a mask per element) the loop-gain RLS fed the
+   measurement at t_k before the observer propagates (:class:`~.loop.Estimator`'s order): theta (3 x
+   (B,)), P (9 x (B,)), the model's valve, g, each written out elementwise as the scalar
+   :class:`~.loop_gain.LoopGainEstimator` (no reduction: bit for bit), one state per element for the
+   observer's and the law's maps (they are fed the same measurement); the observer and the law see g u;
 2. the RBF observer, eq. (8) + (11), advanced from t_k-1 to t_k (arrays (B,), weights (B, 2, 16));
 3. the references at t_k (each distinct reference sampled once per tick by its scalar ``sample``);
 4. the adaptive law (:class:`~.controllers.AdaptiveBackstepping`, ``delay_samples`` 1): residual
    regression RLS with (B, n, n) covariances, residual filter, delay-compensated prediction, flat or
    exact feedforward, state feedback, NN term eq. (18) with update (20) (dead zone, projection),
-   oscillation monitor (freeze, decay, robust fallback) and quiet hold, every branch a mask;
+   oscillation monitor (freeze, decay, robust fallback) and quiet hold, every branch a mask; with the
+   loop-gain adaptation its voltage sent as v / g, saturated (:class:`~.loop_gain.LoopGainMap`);
 5. integrate [t_k, t_k+1) with the committed voltages, then commit the new ones (ZOH, one sample).
 
 Every constant is taken from the scalar objects built for each element (the same constructors, so
@@ -47,6 +53,7 @@ import numpy as np
 from .batch_plant import BatchPlant
 from .controllers import AdaptiveBackstepping
 from .loop import Estimator, ForceLoop
+from .loop_gain import LoopGainEstimator
 from .model import Geometry
 from .params import Config
 from .references import Reference
@@ -110,8 +117,6 @@ def unsupported(el: BatchElement) -> str:
         return f"plant {el.scenario.plant!r} (only eq1, two_chamber are batched: not the wearer's imposed motion)"
     if el.scenario.model_valve_flow != "linear":
         return f"model_valve_flow {el.scenario.model_valve_flow!r} (only 'linear' is batched)"
-    if cfg.controller.gain_adaptation:
-        return "loop-gain adaptation (controller.gain_adaptation)"
     op = cfg.observer
     if op.residual_learning_rate > 0.0 and op.nn_output_scale > 0.0 and op.disturbance_pole_rad_s > 0.0:
         return "observer residual learning (observer.residual_learning_rate > 0)"
@@ -287,7 +292,8 @@ class BatchLoop:
         self.o_basis = _Rbf([o.basis for o in obs], factorise)
         self.o_W0 = np.array([o.W for o in obs])                             # (B, 2, N): seeded W0
         # --- controller (ForceLoop + AdaptiveBackstepping) -----------------------------------------
-        ctrls: list[AdaptiveBackstepping] = [ForceLoop("adaptive", m, el.cfg).ctrl for m, el in zip(models, els)]
+        fls = [ForceLoop("adaptive", m, el.cfg) for m, el in zip(models, els)]
+        ctrls: list[AdaptiveBackstepping] = [fl.ctrl for fl in fls]
         cc = [c.c for c in ctrls]
         self.c_n1, self.c_n2, self.c_n3, self.c_n4 = (_arr([getattr(c, k) for c in cc]) for k in ("n1", "n2", "n3", "n4"))
         self.c_ks, self.c_tau = _arr([c.ks for c in cc]), _arr([c.tau for c in cc])
@@ -340,6 +346,23 @@ class BatchLoop:
         self.reg_lam = _arr([r.lam if r else 1.0 for r in regs])
         self.reg_p0 = _arr([r._p0 if r else 1.0 for r in regs])
         self.reg_trace_max = _arr([r._trace_max if r else 1.0 for r in regs])
+        # --- loop-gain adaptation (loop_gain.LoopGainMap around the observer and the law) ------------
+        # The estimator's and the controller's maps are fed the same measurement and compute the same g:
+        # one state per element. Constants from the scalar estimator of each element (built for the
+        # elements with the adaptation off too: their arrays are computed and never used).
+        self.lg_on = np.array([fl.loop_gain.active for fl in fls])
+        assert self.lg_on.tolist() == [e.loop_gain.active for e in ests]
+        lges = [LoopGainEstimator(m, el.cfg.controller, self.T) for m, el in zip(models, els)]
+        self.lg_G = _arr([e.G_N_per_A for e in lges])
+        self.lg_kv = _arr([e.kv_N_s_per_m for e in lges])
+        self.lg_scale = _arr([e.force_scale_N for e in lges])
+        self.lg_a, self.lg_b = _arr([e.a for e in lges]), _arr([e.b for e in lges])
+        self.lg_lam = _arr([e.lam for e in lges])
+        self.lg_gmin, self.lg_gmax = _arr([e.g_min for e in lges]), _arr([e.g_max for e in lges])
+        self.lg_g0 = _arr([e.g0 for e in lges])
+        self.lg_beta = _arr([e.beta for e in lges])
+        self.lg_p0 = _arr([e.p0 for e in lges])
+        self.lg_ulim = _arr([fl.loop_gain.u_limit_V for fl in fls])
         # --- the joint model's x_c'' (loop._ModelAccel) per element ----------------------------------
         tg = [Geometry.from_params(p) for p in truths]        # the truth's, for x_c' = M phi'
         self.t_a, self.t_b, self.t_g0 = _arr([g.a_m for g in tg]), _arr([g.b_m for g in tg]), _arr([g.gamma0_rad for g in tg])
@@ -494,6 +517,12 @@ class BatchLoop:
         self.reg_P = np.eye(nf)[None, :, :] * self.reg_p0[:, None, None]
         self.reg_box = np.tile(np.array([math.inf, -math.inf, math.inf, -math.inf]), (B, 1))
         self.max_hold_level = z.copy()
+        # loop-gain RLS (LoopGainEstimator.reset): theta, P (nine arrays, row-major), the model's valve
+        self.lg_xvu = None
+        self.lg_th = [self.lg_g0.copy(), np.ones(B), z.copy()]
+        self.lg_P = [[self.lg_p0.copy() if i == j else z.copy() for j in range(3)] for i in range(3)]
+        self.lg_gain = self.lg_g0.copy()
+        self.lg_samples = 0
 
     # ------------------------------------------------------------------ pieces
     def _measure(self):
@@ -578,6 +607,51 @@ class BatchLoop:
             self.o_W = W
             self.o_innov, self.o_rate = innov, (nf + self.o_d, nx)
         self._prev = (u_meas, v, acc)
+
+    def _loop_gain_update(self, force, u_sent, vel) -> None:
+        """LoopGainEstimator.update over the batch, its float operations in its order (elementwise only:
+        no reduction, so each element is its scalar estimator bit for bit). The RLS runs for every
+        element; those with the adaptation off (:attr:`lg_on` False) keep g and never use it."""
+        a, b, lam = self.lg_a, self.lg_b, self.lg_lam
+        if self.lg_xvu is None:
+            self.lg_xvu = u_sent * b / (1.0 - a)
+        s = 1.0 / self.lg_scale
+        p1, p2, p3 = self.lg_G * self.lg_xvu * s, -self.lg_kv * vel * s, 1.0
+        y = force * s
+        P, th = self.lg_P, self.lg_th
+        q1 = P[0][0] * p1 + P[0][1] * p2 + P[0][2] * p3
+        q2 = P[1][0] * p1 + P[1][1] * p2 + P[1][2] * p3
+        q3 = P[2][0] * p1 + P[2][1] * p2 + P[2][2] * p3
+        den = lam + p1 * q1 + p2 * q2 + p3 * q3
+        k1, k2, k3 = q1 / den, q2 / den, q3 / den
+        err = y - (th[0] * p1 + th[1] * p2 + th[2] * p3)
+        th[0] = th[0] + k1 * err
+        th[1] = th[1] + k2 * err
+        th[2] = th[2] + k3 * err
+        q = (q1, q2, q3)
+        k = (k1, k2, k3)
+        for i in range(3):
+            Pi = P[i]
+            for j in range(3):
+                Pi[j] = Pi[j] - k[i] * q[j]
+        shrink = P[0][0] + P[1][1] + P[2][2] < 3.0 * self.lg_p0
+        if shrink.any():
+            inv = 1.0 / lam
+            for Pi in P:
+                for j in range(3):
+                    Pi[j] = np.where(shrink, Pi[j] * inv, Pi[j])
+        self.lg_xvu = a * self.lg_xvu + b * u_sent
+        th0 = th[0]
+        g = np.where(np.isfinite(th0), np.minimum(np.maximum(th0, self.lg_gmin), self.lg_gmax), self.lg_gain)
+        # (the elements off keep their initial g: the state is computed for all, never used for them)
+        self.lg_gain = np.where(self.lg_on, self.lg_gain + self.lg_beta * (g - self.lg_gain), self.lg_gain)
+        self.lg_samples += 1
+
+    def _loop_gain_command(self, v):
+        """LoopGainMap.command where the adaptation is on: v / g, saturated (non-finite: 0 V)."""
+        u = v / self.lg_gain
+        sent = np.where(np.isfinite(u), np.minimum(np.maximum(u, -self.lg_ulim), self.lg_ulim), 0.0)
+        return np.where(self.lg_on, sent, v)
 
     def _reg_features(self, x, v):
         cols = [np.ones_like(x), x, v]
@@ -813,6 +887,7 @@ class BatchLoop:
         trace = {f: np.empty((n, B)) for f in names}
         refs = [np.array([ref.sample(k * T) for k in range(n)], dtype=float) for ref in self._ref_objs]
         table = np.stack(refs)                                    # (G, n, 3)
+        gain_on = bool(self.lg_on.any())
         clock = time.perf_counter
         wall0 = clock()
         with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
@@ -828,14 +903,23 @@ class BatchLoop:
                     phi, dphi = pl.joint_angle_rad, pl.joint_velocity_rad_s
                     v = self._cyl_velocity(phi, dphi)
                     acc, arm = self._accel(phi, dphi, y)
+                # the loop gain from the measurement at t_k (Estimator.update: before the observer
+                # propagates), applied as the effective voltage g u to the observer and the law
+                if gain_on:
+                    self._loop_gain_update(y, u_meas, v)
+                    u_eff = np.where(self.lg_on, u_meas * self.lg_gain, u_meas)
+                else:
+                    u_eff = u_meas
                 # 2. observer
-                self._observe(y, u_meas, v, acc)
+                self._observe(y, u_eff, v, acc)
                 # 3. references at t_k
                 rr = table[self._ref_idx, k]
                 r, dr, ddr = rr[:, 0], rr[:, 1], rr[:, 2]
                 # 4. controller
                 u_cmd = self._control(t, y, v, acc, arm, self.o_f, self.o_x, self.o_rate[0], self.o_rate[1],
-                                      self.o_dr, r, dr, ddr, u_meas)
+                                      self.o_dr, r, dr, ddr, u_eff)
+                if gain_on:     # sent: v / g (ForceLoop.compute: loop_gain.command)
+                    u_cmd = self._loop_gain_command(u_cmd)
                 if record:
                     row = {"ref_N": r, "force_N": pl.force_N, "force_meas_N": y, "force_hat_N": self.o_f,
                            "spool_A": pl.spool_A, "spool_hat_A": self.o_x, "u_V": u_meas, "u_cmd_V": u_cmd,
