@@ -7,7 +7,8 @@ The `paper` batch exercises every masked branch of the law: an NN freeze by the 
 the robust fallback after a second trip, the quiet hold on a step, the exact feedforward, the NN off
 (controller and observer ablations) and noisy quantised sensors; the `robust` batch is a campaign's
 (two-chamber truth, noisy sensors, the box's factors); the `robust_kinematic` batch is the same on the
-angle/position channels and the model-free kinematic filter (joint_sensing 'kinematic', orders 3 and 4).
+angle/position channels and the model-free kinematic filter (joint_sensing 'kinematic', orders 3 and 4);
+elements starting off their profile get ClosedLoop's bumpless start (loop.start_blend_s).
 Short runs (1-1.5 s).
 """
 import dataclasses
@@ -195,3 +196,23 @@ def test_joint_noise_blocks_are_each_elements_scalar_draws(cfg):
         np.testing.assert_array_equal(blocks[bl._j_grp[i]], scalar)
         np.testing.assert_array_equal(bl._j_lsb[i], ch.lsb)
         np.testing.assert_array_equal(bl._j_std[i], ch.noise)
+
+
+def test_bumpless_start_blends_each_element_as_the_scalar_loop(cfg):
+    """ClosedLoop's bumpless start (loop.start_blend_s): an element whose first measured force is off its
+    profile's start gets the blend from that force (its own reference row), one on the start and one
+    with the blend off get the profile; on the `robust_kinematic` campaign mix too (gait references)."""
+    off_start = make_reference("multisine", offset_N=40.0)        # the loop starts at rest at 0 N
+    els = [
+        _element(cfg, "paper", reference=off_start, duration_s=0.5),
+        _element(cfg, "paper", "valve_gain_A_per_V=1.2", reference=off_start, duration_s=0.5,
+                 loop__start_blend_s=0.05),
+        _element(cfg, "paper", reference=off_start, duration_s=0.5, loop__start_blend_s=0.0),
+        _element(cfg, "paper", duration_s=0.5),
+    ]
+    got = _assert_each_equals_its_scalar_run(els)
+    r0 = [g.trace["ref_N"][0] for g in got]
+    assert r0[0] == got[0].trace["force_meas_N"][0] and r0[1] == got[1].trace["force_meas_N"][0]   # blended
+    assert r0[2] == pytest.approx(40.0) and r0[3] == pytest.approx(0.0)                            # the profile
+    k = int(round(0.2 / els[0].cfg.loop.sample_period_s))
+    assert got[0].trace["ref_N"][k] == got[2].trace["ref_N"][k]   # the profile's own floats after the blend

@@ -17,7 +17,9 @@ sensor seed) and reference, and steps them in :class:`~.closed_loop.ClosedLoop`'
    :class:`~.loop_gain.LoopGainEstimator` (no reduction: bit for bit), one state per element for the
    observer's and the law's maps (they are fed the same measurement); the observer and the law see g u;
 2. the RBF observer, eq. (8) + (11), advanced from t_k-1 to t_k (arrays (B,), weights (B, 2, 16));
-3. the references at t_k (each distinct reference sampled once per tick by its scalar ``sample``);
+3. the references at t_k (each distinct reference sampled once per tick by its scalar ``sample``), with
+   :class:`~.closed_loop.ClosedLoop`'s bumpless start (``loop.start_blend_s``): an element whose first
+   measured force is off its profile's start gets the blend from it (its own row, the blend's ``sample``);
 4. the adaptive law (:class:`~.controllers.AdaptiveBackstepping`, ``delay_samples`` 1): residual
    regression RLS with (B, n, n) covariances, residual filter, delay-compensated prediction, flat or
    exact feedforward, state feedback, NN term eq. (18) with update (20) (dead zone, projection),
@@ -887,6 +889,7 @@ class BatchLoop:
         trace = {f: np.empty((n, B)) for f in names}
         refs = [np.array([ref.sample(k * T) for k in range(n)], dtype=float) for ref in self._ref_objs]
         table = np.stack(refs)                                    # (G, n, 3)
+        ref_idx = self._ref_idx
         gain_on = bool(self.lg_on.any())
         clock = time.perf_counter
         wall0 = clock()
@@ -912,8 +915,10 @@ class BatchLoop:
                     u_eff = u_meas
                 # 2. observer
                 self._observe(y, u_eff, v, acc)
+                if k == 0:      # the bumpless start (ClosedLoop.answer): from the first measured force
+                    table, ref_idx = self._start_blend(table, y)
                 # 3. references at t_k
-                rr = table[self._ref_idx, k]
+                rr = table[ref_idx, k]
                 r, dr, ddr = rr[:, 0], rr[:, 1], rr[:, 2]
                 # 4. controller
                 u_cmd = self._control(t, y, v, acc, arm, self.o_f, self.o_x, self.o_rate[0], self.o_rate[1],
@@ -938,6 +943,31 @@ class BatchLoop:
             if "compute_s" in fields:
                 trace["compute_s"] = np.broadcast_to(wall / (n * B), (n, B))
         return trace, wall
+
+    def _start_blend(self, table, y):
+        """ClosedLoop's bumpless start per element: :func:`~.components.reference.start_blend` of its profile
+        from its first measured force ``y``; an element it blends gets its own row of the reference table,
+        the blend's own ``sample`` (the same floats) over the blend and the profile's row from then on
+        (StartBlend.sample returns the profile's values from blend_s on). (table, index per element)."""
+        from .components.reference import start_blend
+
+        n, T = self.n, self.T
+        rows, idx = [], self._ref_idx.copy()
+        for i, (el, f0) in enumerate(zip(self.elements, y.tolist())):
+            profile = self._ref_objs[self._ref_idx[i]]
+            b = start_blend(profile, f0, el.cfg.loop)
+            if b is profile:
+                continue
+            row = table[self._ref_idx[i]].copy()
+            k = 0
+            while k < n and k * T < b.blend_s:
+                row[k] = b.sample(k * T)
+                k += 1
+            idx[i] = len(table) + len(rows)
+            rows.append(row)
+        if not rows:
+            return table, idx
+        return np.concatenate((table, np.stack(rows))), idx
 
     def _cyl_velocity(self, phi, dphi):
         """x_c' = M(phi) phi' of the truth plant (plants._Plant._fill_kinematics' expressions)."""
