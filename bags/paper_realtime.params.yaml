@@ -78,6 +78,14 @@
       residual_regression_order: 2
       residual_regression_prior_ratio: 10.0
       residual_regression_gate_N: 1.0
+      gain_adaptation: true
+      gain_memory_s: 1.0
+      gain_initial: 1.0
+      gain_min: 1.0
+      gain_max: 20.0
+      gain_smoothing_s: 0.02
+      gain_filter_hz: 10.0
+      gain_prior: 10.0
       hold_detect_s: 0.05
       hold_band_N: 0.5
       hold_velocity_m_s: 0.005
@@ -99,6 +107,8 @@
       plant_substeps: 3
       plant_integrator: etd4
       eval_start_s: 1.0
+      start_blend_s: 0.2
+      start_blend_min_N: 1.0
     sensors:
       pressure_noise_std_Pa: 0.0
       pressure_range_Pa: 21000000.0

@@ -6,6 +6,7 @@ mismatch cases of the issue on short closed-loop runs (3 s each, ~0.6 s wall).
 """
 import functools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -215,8 +216,13 @@ def test_valve_mismatch_stable_with_the_fallback():
     assert nofb["max_abs_error_N"] > 100.0
 
 
+# the box the samples below were found in (the shipped box was widened on 2026-12-24; its draws differ)
+FORMER_BOX = Path(__file__).parent / "data" / "uncertainty_box_2026-12-24.yaml"
+
+
 def _campaign_sample(shipped_box, index: int, **over) -> dict:
-    """Sample ``index`` of the 32-sample campaign of the shipped box (seed 1), 3 s, as `lepex campaign` runs it."""
+    """Sample ``index`` of the 32-sample campaign of the former shipped box (seed 1), 3 s, as `lepex campaign` runs it."""
+    shipped_box = FORMER_BOX
     from lepex_ros.app.campaign import load_box, draw_samples
 
     s = draw_samples(load_box(shipped_box), 32, 1)[index - 1]
@@ -240,13 +246,13 @@ def test_campaign_sample_20_nn_no_worse_than_without(shipped_box):
 
 
 def test_nn_relearning_on_the_fallback(shipped_box):
-    """Campaign sample 8 of the shipped box (seed 1; `gait`, model tau 1.62x / k_s 0.76x times robust's):
+    """Campaign sample 8 of the former shipped box (seed 1; `gait`, model tau 1.62x / k_s 0.76x times robust's):
     the nominal law oscillates at the start, the monitor freezes the NN, then falls back (~0.18 s). With
     the NN frozen on the fallback 20.93 N (NN off 20.70 N); adapting again there (the monitor watching)
     5.46 N (3 s, t >= 1 s; docs/results.md)."""
     from lepex_ros.app.campaign import RunTask, draw_samples, load_box, run_one
 
-    box = load_box(shipped_box)
+    box = load_box(FORMER_BOX)
     s = draw_samples(box, 32, 1)[7]
     cfg = load_config("config/paper_rig.yaml")
     on = run_one(RunTask(s, "full", cfg, box.scenario, 3.0, 0.01))

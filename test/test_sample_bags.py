@@ -43,7 +43,9 @@ def test_fault_bag_holds_the_safe_state_after_the_estop(repo_root):
     recorded = json.loads((repo_root / "bags" / "fault_estop.metrics.json").read_text())
     run = load(repo_root / "bags" / "fault_estop")
     first = int(recorded["fault"]["valve_0V_from_sample"])
-    assert first == 1001   # e-stop called when /clock reached 1.0 s
+    # e-stop called when /clock reached 1.0 s; served between two lockstep samples, so it lands a few
+    # samples later, which differs from one making to the next (bags/make_sample_bags.py, bags/README.md)
+    assert 1001 <= first <= 1005, first
     assert (run.u_applied_V[first:] == 0.0).all()
     assert (run.u_applied_V[:first] != 0.0).all()
 
