@@ -19,8 +19,8 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from .loop_gain import LoopGainMap
 from .controllers import ControlInput, make_controller
+from .loop_gain import LoopGainMap
 from .model import Geometry, coefficients, holding_spool_A, joint_acceleration, orifice_flow_gains
 from .observer import RbfObserver
 from .params import Config, PlantParams
@@ -249,9 +249,7 @@ class ForceLoop:
                                     cfg.loop.delay_samples)
         # the orifice map for the model-based laws; PID keeps eq. (1) (the baseline as tuned)
         self.valve = ValveFlowMap(model, valve_flow if kind != "pid" else "linear")
-        self.loop_gain = LoopGainMap(model, cfg.controller, cfg.loop.sample_period_s)
-        if kind == "pid":   # the baseline as tuned
-            self.loop_gain.estimator = None
+        self.loop_gain = LoopGainMap(model, cfg.controller, cfg.loop.sample_period_s, enabled=kind != "pid")
         self.accel = _ModelAccel(model)
         self.inp = ControlInput()
 
@@ -269,17 +267,15 @@ class ForceLoop:
         inp.nn_force_rate_N_s, inp.nn_spool_rate_A_s = e.residual_force_N_s, e.residual_spool_A_s
         inp.nn_force_accel_N_s2 = e.residual_force_accel_N_s2
         inp.ref_N, inp.ref_rate_N_s, inp.ref_accel_N_s2 = ref
-        inp.u_applied_V = m.valve_command_V
+        # the voltage eq. (1) sees for the one applied (ValveFlowMap, then LoopGainMap), and back
+        u = m.valve_command_V
+        gains = self.valve.gains(m) if self.valve.active else None
+        if gains is not None:
+            u = self.valve.effective(u, gains)
         if self.loop_gain.active:
-            g = self.loop_gain.observe(m.sample, m.force_N, m.valve_command_V, m.cylinder_velocity_m_s)
-            if not self.valve.active:
-                inp.u_applied_V = g * m.valve_command_V
-                return self.loop_gain.command(self.ctrl.compute(inp))
-            gains = self.valve.gains(m)
-            inp.u_applied_V = g * self.valve.effective(m.valve_command_V, gains)
-            return self.valve.command(self.loop_gain.command(self.ctrl.compute(inp)), gains)
-        if not self.valve.active:
-            return self.ctrl.compute(inp)
-        gains = self.valve.gains(m)
-        inp.u_applied_V = self.valve.effective(m.valve_command_V, gains)
-        return self.valve.command(self.ctrl.compute(inp), gains)
+            u *= self.loop_gain.observe(m.sample, m.force_N, m.valve_command_V, m.cylinder_velocity_m_s)
+        inp.u_applied_V = u
+        v = self.ctrl.compute(inp)
+        if self.loop_gain.active:
+            v = self.loop_gain.command(v)
+        return v if gains is None else self.valve.command(v, gains)

@@ -109,8 +109,9 @@ class LoopGainEstimator:
 class LoopGainMap:
     """The voltage map of g: effective = g u for the observer and the law, sent = v / g (saturated)."""
 
-    def __init__(self, model: PlantParams, cp: ControllerParams, period_s: float):
-        self.estimator = LoopGainEstimator(model, cp, period_s) if cp.gain_adaptation else None
+    def __init__(self, model: PlantParams, cp: ControllerParams, period_s: float, enabled: bool = True):
+        """``enabled`` False: the identity whatever ``cp.gain_adaptation`` (the PID baseline as tuned)."""
+        self.estimator = LoopGainEstimator(model, cp, period_s) if cp.gain_adaptation and enabled else None
         self.u_limit_V = model.valve_voltage_limit_V
         self._k = None
 
