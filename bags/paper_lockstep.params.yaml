@@ -34,7 +34,7 @@
       pole_slow_rad_s: 4000.0
       disturbance_pole_rad_s: 4000.0
       disturbance_order: 1
-      nn_output_scale: 0.001
+      nn_output_scale: 0.0
       force_range_N: 400.0
       residual_learning_rate: 0.0
       residual_dead_zone_N_s: 100.0
@@ -75,7 +75,7 @@
       fallback_nn_relearn: true
       nn_freeze_decay_s: 0.05
       residual_regression_memory_s: 2.0
-      residual_regression_order: 2
+      residual_regression_order: 1
       residual_regression_prior_ratio: 10.0
       residual_regression_gate_N: 1.0
       gain_adaptation: true
@@ -86,11 +86,19 @@
       gain_smoothing_s: 0.02
       gain_filter_hz: 10.0
       gain_prior: 10.0
+      design_tau_factor: 0.52
+      gain_regressors: tied
+      leakage_schedule: true
+      leakage_gain_floor: 0.5
+      leakage_max_factor: 16.0
+      leakage_grid_ratio: 1.25
+      leakage_hysteresis: 0.3
+      leakage_start_s: 0.05
       hold_detect_s: 0.05
       hold_band_N: 0.5
       hold_velocity_m_s: 0.005
-      hold_pole_fast_rad_s: 2000.0
-      hold_pole_slow_rad_s: 200.0
+      hold_pole_fast_rad_s: 3000.0
+      hold_pole_slow_rad_s: 300.0
       hold_residual_filter_rad_s: 30.0
       hold_adaptation_gain: 20.0
       hold_blend_s: 0.02
@@ -109,6 +117,7 @@
       eval_start_s: 1.0
       start_blend_s: 0.2
       start_blend_min_N: 1.0
+      start_blend_min_rate_N_s: 100.0
     sensors:
       pressure_noise_std_Pa: 0.0
       pressure_range_Pa: 21000000.0

@@ -35,6 +35,13 @@ ROBUST_KINEMATIC = dataclasses.replace(SCENARIOS["robust"], name="robust_kinemat
                                        kinematic_bandwidth_hz=20.0, kinematic_filter_order=4)
 
 
+# the law as it was before the leakage rescheduling and the design valve time constant (2026-12-24): the
+# mismatch and valve cases then trip the monitor and fall back, which exercises those masked branches
+# (the regression order is batch-wide, so it stays the default here)
+BEFORE = {"controller__design_tau_factor": 1.0, "controller__gain_regressors": "separate",
+          "controller__leakage_schedule": False}
+
+
 def _element(cfg, scenario, model_scale=None, truth_set=None, reference=None, duration_s=1.5, **sets):
     c = cfg.replace(**{k.replace("__", "."): v for k, v in sets.items()}) if sets else cfg
     sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
@@ -69,14 +76,14 @@ def paper_batch(cfg):
     step = make_reference("step", amplitude_N=120.0, time_s=0.3)
     return [
         _element(cfg, "paper"),                                          # nominal
-        _element(cfg, "paper", MISMATCH),                                # the monitor freezes the NN
-        _element(cfg, "paper", VALVE),                                   # freeze, then the robust fallback
+        _element(cfg, "paper", MISMATCH, **BEFORE),                      # the monitor freezes the NN
+        _element(cfg, "paper", VALVE, **BEFORE),                         # freeze, then the robust fallback
         _element(cfg, "paper", reference=step),                          # quiet hold on the step
-        _element(cfg, "paper", VALVE, reference=step),                   # fallback: no hold
+        _element(cfg, "paper", VALVE, reference=step, **BEFORE),         # fallback: no hold
         _element(cfg, "paper", reference=parse_reference_spec("multisine"),
                  sensors__pressure_noise_std_Pa=300.0, sensors__adc_bits=16, sensors__seed=5),
         _element(cfg, "paper", MISMATCH, controller__nn_enabled=False),  # ablation controller_nn_off
-        _element(cfg, "paper", observer__nn_output_scale=0.0),           # ablation observer_nn_off
+        _element(cfg, "paper", observer__nn_output_scale=1e-3),          # the observer NN on (off by default)
         _element(cfg, "paper", "valve_gain_A_per_V=1.2", "coulomb_friction_N=200", step,
                  controller__feedforward="exact"),
     ]
@@ -86,7 +93,9 @@ def test_paper_batch_exercises_every_masked_branch(paper_batch):
     bl = BatchLoop(paper_batch)
     bl.run(record=False)
     froze, fell = np.isfinite(bl.freeze_time_s), np.isfinite(bl.fallback_time_s)
-    assert froze.tolist() == [False, True, True, False, True, False, False, False, False]
+    # element 8 ('exact' feedforward, k_s 1.2x, 200 N friction, a held step) freezes its NN since the design
+    # valve time constant (0.52x): 2.17 N over t >= 1 s
+    assert froze.tolist() == [False, True, True, False, True, False, False, False, True]
     assert fell.tolist() == [False, False, True, False, True, False, False, False, False]
     assert bl.hold_level.tolist() == [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]   # the step is held
     assert bool(bl.fallback[4]) and bl.hold_level[4] == 0.0                          # never on the fallback
@@ -157,7 +166,8 @@ def test_what_is_not_batched_is_named(cfg):
         BatchLoop([t, k])
     orifice = dataclasses.replace(sc, model_valve_flow="orifice")     # the wearer's valve map, on a truth-sensed plant
     assert "model_valve_flow" in unsupported(BatchElement(cfg, orifice))
-    assert "residual learning" in unsupported(BatchElement(cfg.replace(**{"observer.residual_learning_rate": 1.0}), sc))
+    assert "residual learning" in unsupported(BatchElement(cfg.replace(**{"observer.residual_learning_rate": 1.0,
+                                                                         "observer.nn_output_scale": 1e-3}), sc))
     a, b = BatchElement(cfg, sc, duration_s=0.5), BatchElement(cfg, get_scenario("paper"), duration_s=0.5)
     assert batch_key(a) != batch_key(b)
     with pytest.raises(ValueError, match="differ"):

@@ -25,7 +25,7 @@ TIMING_KEYS = ("wall_s", "workers", "engine", "scheduler", "batch", "chunks", "r
 def _campaign(rig, box, out: Path, workers: int, *extra) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     argv = ["campaign", "--config", str(rig), "--box", str(box), "--samples", "3", "--seed", "11",
-            "--duration", "0.5", "--threshold", "60", "--workers", str(workers), "--no-progress",
+            "--duration", "0.5", "--threshold", "2", "--workers", str(workers), "--no-progress",
             "--json", str(out / "c.json"), "--markdown", str(out / "c.md"), *extra]
     assert main(argv) == 0
     return json.loads((out / "c.json").read_text())
@@ -134,7 +134,7 @@ def test_keys_and_rows(runs):
     doc = runs["w1"]
     for key in ISSUE_KEYS:
         assert key in doc, key
-    assert doc["samples"] == 3 and doc["seed"] == 11 and doc["threshold_N"] == 60.0
+    assert doc["samples"] == 3 and doc["seed"] == 11 and doc["threshold_N"] == 2.0
     assert set(doc["max_abs_error_N"]) == {"p50", "p95", "max"} == set(doc["rms_error_N"])
     assert set(doc["worst"]) >= {"factors", "max_abs_error_N", "command"}
     assert set(doc["ablations"]) == set(ABLATIONS)
@@ -167,7 +167,8 @@ def test_success_ratio_and_figures_from_rows(runs):
         worst = int(np.argmax(errs))
         assert fig["worst"]["sample"] == doc["rows"][worst]["sample"]
         assert fig["worst"]["factors"] == doc["rows"][worst]["factors"]
-    # the threshold (60 N on 0.5 s runs with the start-up transient) splits these 3 samples: both outcomes occur
+    # the threshold (2 N on 0.5 s runs; measured 2.95, 0.46, 3.43 N since the rate start) splits these 3
+    # samples: both outcomes occur
     assert 0.0 < doc["success_ratio"] < 1.0, [r["max_abs_error_N"] for r in doc["rows"]]
 
 
@@ -219,8 +220,9 @@ def test_bad_arguments_exit_2(rig, shipped_box, tmp_path, capsys):
 
 def test_shipped_scenario_uses_the_measured_x_c_ddot(rig, shipped_box):
     """Campaign sample 10 of seed 1 (the sine; truth friction 285 N, the model's 4 N; limb 0.93x): the joint
-    model's x_c'' (`robust`) is wrong by the friction the model does not know, 17.97 N; the box's scenario
-    takes x_c', x_c'' from the angle/position channels (`robust_kinematic`): 0.82 N (3 s, t >= 1 s)."""
+    model's x_c'' (`robust`) is wrong by the friction the model does not know, 17.97 N (7.10 N since the
+    leakage rescheduling and the design valve time constant); the box's scenario takes x_c', x_c'' from the
+    angle/position channels (`robust_kinematic`): 0.82 N (0.59 N) (3 s, t >= 1 s)."""
     from lepex_ros.app.campaign import RunTask, run_one
 
     box = load_box(shipped_box)
@@ -231,4 +233,4 @@ def test_shipped_scenario_uses_the_measured_x_c_ddot(rig, shipped_box):
     kin = run_one(RunTask(sample, "full", cfg, "robust_kinematic", 3.0, 0.01))
     joint_model = run_one(RunTask(sample, "full", cfg, "robust", 3.0, 0.01))
     assert kin["stable"] and kin["max_abs_error_N"] <= 1.0, kin
-    assert joint_model["max_abs_error_N"] > 10.0, joint_model
+    assert joint_model["max_abs_error_N"] > 5.0, joint_model

@@ -40,6 +40,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from ros_test_utils import free_domain
+from lepex_ros.core.components.reference import start_blend
 from lepex_ros.core.controllers import AdaptiveBackstepping, ControlInput, PidFeedforward
 from lepex_ros.core.loop import Estimator, ForceLoop, SimDriver
 from lepex_ros.core.observer import RbfObserver
@@ -64,6 +65,8 @@ def _loop(scenario: str, kind: str, n: int, check: bool):
     us, faults = [], set()
     for k in range(n):
         m = driver.sample()
+        if k == 0:      # the bumpless start, as ClosedLoop delivers the reference
+            ref = start_blend(sc.reference, m.force_N, CFG.loop)
         e = est.update(m)
         if check:
             faults.add(est.observer.divergence(*OBSERVER_BOUNDS))
@@ -282,7 +285,8 @@ def driver(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("divergence")
     params = {"/**": {"ros__parameters": {
         **dump_config(CFG), "scenario": "paper", "controller_kind": "adaptive", "reference": "sine",
-        "divergence": {"max_innovation_N": 20.0}}}}   # the observer's; the controller keeps its weight bound
+        "divergence": {"max_innovation_N": 60.0}}}}   # the observer's (the restart from a 0 V hold steps the valve: the
+    # design valve time constant, 0.52x, leaves more than 20 N of innovation there); the controller keeps its weight bound
     params_file = tmp / "params.yaml"
     params_file.write_text(yaml.safe_dump(params))
     saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
@@ -313,7 +317,7 @@ def test_observer_divergence_flags_estimates_controller_holds_zero_until_reset(d
     for _ in range(30):
         _, u = d.step()
         assert u != 0.0 and math.isfinite(u)
-    stamp, u = d.step(force_offset_N=100.0)       # plausible (< 5362 N) but 100 N off: innovation > 20 N
+    stamp, u = d.step(force_offset_N=200.0)       # plausible (< 5362 N) but 200 N off: innovation > 60 N
     assert u == 0.0, "the controller commanded from a diverged observer"
     assert d.spin_until(lambda: stamp in d.estimates, 1.0)
     assert all(math.isnan(x) for x in d.estimates[stamp]), "the fault sample's estimate is not flagged"
@@ -332,7 +336,7 @@ def test_observer_divergence_flags_estimates_controller_holds_zero_until_reset(d
 
     reply = d.call(d.reset_clients["rbf_observer"], Trigger.Request())
     assert reply.success and "fault cleared: innovation" in reply.message and "seeded initial weights" in reply.message
-    for _ in range(20):                            # re-initialised from the measurement: no innovation beyond 20 N
+    for _ in range(20):                            # re-initialised from the measurement: no innovation beyond 60 N
         s, u = d.step()
         assert u != 0.0 and math.isfinite(u)
     assert d.spin_until(lambda: s in d.estimates, 1.0) and all(math.isfinite(x) for x in d.estimates[s])

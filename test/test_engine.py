@@ -1,6 +1,6 @@
 """Where offline runs execute (issue 15, item 2): local vs dask, workers, batch size, chunks, --resume.
 
-The campaigns are 3 samples x 3 variants of 0.3 s runs (a fraction of a second each); the dask runs
+The campaigns are 3 samples x 4 variants of 0.3 s runs (a fraction of a second each); the dask runs
 start a LocalCluster of 2 worker processes inside the command. ``--batch B`` > 1 runs a task's runs in
 the vectorised batch loop (core/batch_loop.py, issue 15 item 1), equal to the scalar runs to float
 rounding: its figures are compared to 1e-9 (relative and absolute), everything else exactly.
@@ -92,8 +92,8 @@ def test_numbers_do_not_depend_on_engine_workers_or_batch(runs):
 
 
 def test_batch_runs_share_the_vectorised_loop_and_equal_the_scalar_runs(rig, box, tmp_path, runs, monkeypatch):
-    """In this process (--workers 1), --batch 9: the 9 runs (3 samples x 3 variants, one scenario and
-    length) go through one BatchLoop of 9; the figures equal B = 1's to 1e-9."""
+    """In this process (--workers 1), --batch 12: the 12 runs (3 samples x 4 variants, one scenario and
+    length) go through one BatchLoop of 12; the figures equal B = 1's to 1e-9."""
     import lepex_ros.core.batch_loop as bl
 
     sizes = []
@@ -104,18 +104,18 @@ def test_batch_runs_share_the_vectorised_loop_and_equal_the_scalar_runs(rig, box
         return real(elements)
 
     monkeypatch.setattr(bl, "run_batch_closed_loop", spy)
-    doc = _campaign(rig, box, tmp_path / "b9", "--workers", "1", "--batch", "9")
-    assert sizes == [9]
+    doc = _campaign(rig, box, tmp_path / "b12", "--workers", "1", "--batch", "12")
+    assert sizes == [12]
     assert_close(_numbers(runs["local_w1_b1"]), _numbers(doc))
 
 
 def test_parts_are_written_per_batch_and_hold_every_run(runs):
     d = Path(runs["local_w2_b3"]["chunks"])
     parts = sorted(d.glob("part-*.json"))
-    assert len(parts) == 3                                   # 9 runs in batches of 3
-    assert len(sorted(d.glob("part-*.csv"))) == 3 and not list(d.glob("*.tmp"))
+    assert len(parts) == 4                                   # 12 runs in batches of 3
+    assert len(sorted(d.glob("part-*.csv"))) == 4 and not list(d.glob("*.tmp"))
     tasks = sorted(i for p in parts for i, _ in json.loads(p.read_text())["results"])
-    assert tasks == list(range(9))
+    assert tasks == list(range(12))
     header = (d / "part-00000.csv").read_text().splitlines()[0].split(",")
     assert header[:3] == ["task", "sample", "variant"] and "max_abs_error_N" in header
 
@@ -125,7 +125,7 @@ def test_resume_reads_finished_parts_and_runs_only_the_rest(rig, box, tmp_path, 
     full = _campaign(rig, box, out, "--workers", "1", "--batch", "2")
     d = Path(full["chunks"])
     parts = sorted(d.glob("part-*.json"))
-    assert len(parts) == 5                                   # 9 runs in batches of 2
+    assert len(parts) == 6                                   # 12 runs in batches of 2
     for p in parts[3:]:                                      # as if stopped after three batches
         p.unlink()
         p.with_suffix(".csv").unlink()
@@ -140,7 +140,7 @@ def test_resume_reads_finished_parts_and_runs_only_the_rest(rig, box, tmp_path, 
     assert resumed["resumed_runs"] == 6
     assert resumed["rows"][0]["rms_error_N"] == 12345.0      # read back, not recomputed
     assert [r for r in resumed["rows"][1:]] == [r for r in full["rows"][1:]]
-    assert len(sorted(d.glob("part-*.json"))) == 5           # the 3 missing runs: 2 new parts
+    assert len(sorted(d.glob("part-*.json"))) == 6           # the 6 missing runs: 3 new parts
 
 
 def test_existing_parts_need_resume_and_the_same_campaign(rig, box, tmp_path, capsys):

@@ -250,7 +250,10 @@ class Rig:
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("input_faults")
-    params = {"/**": {"ros__parameters": {**dump_config(CFG), "scenario": "paper", "controller_kind": "adaptive",
+    # the reference as the profile from the first sample (the start blend off): these tests publish the
+    # profile's own values (its limits, its switches) from the first samples on
+    cfg = CFG.replace(**{"loop.start_blend_s": 0.0})
+    params = {"/**": {"ros__parameters": {**dump_config(cfg), "scenario": "paper", "controller_kind": "adaptive",
                                           "reference": "sine", "max_consecutive_rejects": 3}}}
     params_file = tmp / "params.yaml"
     params_file.write_text(yaml.safe_dump(params))

@@ -261,7 +261,9 @@ def test_max_consecutive_rejects_zero_restarts_after_one_reject():
 
 # ---------------------------------------------------------------- divergence
 def test_divergence_latches_the_fault_flag_until_reset():
-    core = component(**{"divergence.max_innovation_N": 1e-6})
+    # the observer NN on (off by default): its small bias makes the second sample's innovation nonzero
+    core = ObserverComponent()
+    core.configure(CFG.replace(**{"observer.nn_output_scale": 1e-3}), PAPER, {**SAFETY, "divergence.max_innovation_N": 1e-6})
     assert isinstance(core.step(0, SAMPLES[0]), Estimate)        # the first sample: innovation 0
     assert core.step(T_NS, SAMPLES[1]) is FAULT_FLAG
     fault = core.fault

@@ -19,7 +19,9 @@ from lepex_ros.core.references import make_reference
 from lepex_ros.core.scenarios import get_scenario
 from lepex_ros.core.sim import run_closed_loop
 
-LEARN = {"observer.residual_learning_rate": 100.0, "observer.residual_dead_zone_N_s": 100.0}
+# residual learning lives in the observer NN's force row: the NN on (off by default since 2026-12-24)
+LEARN = {"observer.residual_learning_rate": 100.0, "observer.residual_dead_zone_N_s": 100.0,
+         "observer.nn_output_scale": 1e-3}
 
 
 @pytest.fixture(autouse=True)
@@ -91,7 +93,7 @@ def test_transfer_is_bumpless_and_the_dead_zone_moves_no_weight():
 
 def test_nn_output_scale_zero_switches_the_learning_off_too():
     """The campaign's observer_nn_off ablation (nn_output_scale = 0) must switch this row off as well."""
-    cfg = _cfg(**LEARN, **{"observer.nn_output_scale": 0.0})
+    cfg = _cfg(**{**LEARN, "observer.nn_output_scale": 0.0})
     obs = RbfObserver(cfg.plant, cfg.observer, cfg.loop.sample_period_s)
     assert not obs.learn
 
@@ -164,11 +166,13 @@ def test_noise_aware_gain_makes_the_hold_quieter_without_the_quiet_hold():
     robust sensors' 0.1664 N with a residual walk of 1e4 N/s/sqrt(s) 0.058 N; PID 0.0348 N. The
     quieter gain costs tracking on robust (10 s max |error| 0.753 -> 2.03 N): not the default. With
     the quiet hold on (the default since 2026-12-19) the Kalman gain adds nothing: 0.0250 vs 0.0245 N
-    (docs/results.md, "Quiet hold and residual anticipation")."""
-    assert _hold_rms("adaptive", **QUIET, **HOLD_OFF) < 0.6 * _hold_rms("adaptive", **HOLD_OFF)
+    (docs/results.md, "Quiet hold and residual anticipation"). Since the design valve time constant
+    (0.52x, 2026-12-24): default gain 0.0989 N, Kalman gain 0.0769 N (quiet hold off)."""
+    assert _hold_rms("adaptive", **QUIET, **HOLD_OFF) < 0.85 * _hold_rms("adaptive", **HOLD_OFF)
 
 
 def test_default_adaptive_holds_a_step_no_noisier_than_pid():
     """Issue 13 item 6. A strict xfail until the quiet hold of the law (not the observer's gain):
-    0.108 N vs PID 0.0348 N before, 0.0245 N since (3 s, this test)."""
+    0.108 N vs PID 0.0348 N before, 0.0245 N since (3 s, this test); 0.0311 N since the design valve
+    time constant (0.52x) with the hold poles 3000 / 300 rad/s (2000 / 200: 0.0388 N)."""
     assert _hold_rms("adaptive") <= _hold_rms("pid")

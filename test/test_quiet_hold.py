@@ -150,11 +150,13 @@ def test_step_held_is_no_noisier_than_pid():
 
 # --------------------------------------------------------------------------------- residual anticipation
 
-def test_regression_learns_a_function_of_the_reference(cfg):
-    reg = _ResidualRegression(cfg.controller, 3000.0, T)
+@pytest.mark.parametrize("order", [1, 2])
+def test_regression_learns_a_function_of_the_reference(cfg, order):
+    """Order 2 (features up to r^2, r r', r'^2) a quadratic residual, order 1 (the default) a linear one."""
+    reg = _ResidualRegression(cfg.replace(**{"controller.residual_regression_order": order}).controller, 3000.0, T)
     t = np.arange(0.0, 4.0, T)
     r, dr = 200.0 * np.sin(3 * np.pi * t), 600.0 * np.pi * np.cos(3 * np.pi * t)
-    truth = 6e5 + 800.0 * r - 20.0 * dr + 0.5 * r * r
+    truth = 6e5 + 800.0 * r - 20.0 * dr + (0.5 * r * r if order == 2 else 0.0)
     rng = np.random.default_rng(0)
     for k in range(t.size):
         reg.update(r[k], dr[k], truth[k] + rng.normal(0.0, 1e3))
@@ -209,7 +211,9 @@ def _robust(**over) -> float:
 
 
 def test_anticipation_earns_its_place_on_robust():
-    """Measured (10 s, max over t >= 1 s): 0.408 N with, 0.7528 N without (residual_regression_memory_s 0)."""
+    """Measured (10 s, max over t >= 1 s): 0.408 N with, 0.7528 N without (residual_regression_memory_s 0);
+    since the leakage rescheduling, the order-1 regression and the design valve time constant
+    (2026-12-24): 0.587 N with, 0.690 N without (the robust target 0.6 N met only with it)."""
     on, off = _robust(), _robust(controller__residual_regression_memory_s=0.0)
     assert on <= 0.6 < off
     assert math.isfinite(on)

@@ -92,16 +92,23 @@ def test_start_blend_starts_at_rest_at_the_measured_force_and_is_the_profile_aft
     assert np.allclose(np.array(arr), one, rtol=1e-12, atol=1e-9)
 
 
-def test_start_blend_only_when_the_start_is_off_the_profile():
+def test_start_blend_only_when_the_start_is_off_the_profile_or_moving():
     """A start within loop.start_blend_min_N of r(0) (the sim backend's, at rest at the profile's start,
-    with sensor noise) gets the profile itself, so sim runs stay bit-for-bit; so does a blend of 0 s or
-    an unknown (NaN) first force."""
+    with sensor noise) on a profile that starts at rest gets the profile itself; so does a blend of 0 s
+    or an unknown (NaN) first force. A profile that starts faster than loop.start_blend_min_rate_N_s
+    (the sine: 1885 N/s) is blended even from its own start force (a rig at rest cannot follow it)."""
     sine = SineReference(amplitude_N=200.0, frequency_hz=1.5)
+    at_rest = SineReference(amplitude_N=200.0, frequency_hz=1.5, phase_rad=math.pi / 2)   # r(0) 200 N, r'(0) 0
     loop = Config().loop
-    assert loop.start_blend_s == 0.2 and loop.start_blend_min_N == 1.0
-    assert start_blend(sine, 0.14, loop) is sine
-    assert start_blend(sine, -1.0, loop) is sine
+    assert loop.start_blend_s == 0.2 and loop.start_blend_min_N == 1.0 and loop.start_blend_min_rate_N_s == 100.0
+    assert start_blend(at_rest, 200.14, loop) is at_rest
+    assert start_blend(at_rest, 199.0, loop) is at_rest
     assert start_blend(sine, math.nan, loop) is sine
+    moving = start_blend(sine, 0.14, loop)
+    assert isinstance(moving, StartBlend) and moving.start_force_N == 0.14
+    assert moving.sample(0.0) == (0.14, 0.0, 0.0)
+    rate_off = Config().replace(**{"loop.start_blend_min_rate_N_s": 1e9}).loop
+    assert start_blend(sine, 0.14, rate_off) is sine and start_blend(sine, -1.0, rate_off) is sine
     b = start_blend(sine, 316.25, loop)
     assert isinstance(b, StartBlend) and b.profile is sine and b.blend_s == 0.2 and b.start_force_N == 316.25
     off = Config().replace(**{"loop.start_blend_s": 0.0}).loop

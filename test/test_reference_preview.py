@@ -424,7 +424,7 @@ def _new(h, n_before, timeout_s=TIMEOUT_S):
 # ---------------------------------------------------------------- force_reference
 def test_reference_node_points_spacing_horizon_and_refresh(harness):
     h = harness
-    node = _reference_node(h)
+    node = _reference_node(h, **{"loop.start_blend_s": 0.0})    # the profile as it is (no bumpless start)
     h.spin(0.1)
     assert h.previews == []                                    # nothing before the first measurement
     h.measurement(0)
@@ -498,7 +498,7 @@ def test_first_preview_blends_from_the_measured_force_into_the_profile(harness):
 
 def test_switch_two_samples_ahead_rate_limited_from_the_previous_preview(harness):
     h = harness
-    node = _reference_node(h, rate_limit_N_s=1e4)
+    node = _reference_node(h, rate_limit_N_s=1e4, **{"loop.start_blend_s": 0.0})
     h.measurement(0)
     _new(h, 0)
     for k in range(1, 11):

@@ -183,6 +183,17 @@ def test_controller_freezes_decays_then_falls_back_and_the_component_reports_it(
 
 
 # ----------------------------------------------------------------- closed loop, the issue's cases
+# The law as it was on 2026-12-24 at 13:50 UTC, before the leakage rescheduling, the tied loop-gain
+# regressors, the order-1 residual regression, the design valve time constant, the rate start, the
+# observer NN off and the new hold poles: the cases below then oscillate or saturate, which is what the
+# safety mechanisms (the monitor, the fallback, the NN input clip, relearning) are tested on; the tests
+# also check what today's default makes of each case.
+BEFORE = {"controller__design_tau_factor": 1.0, "controller__gain_regressors": "separate",
+          "controller__leakage_schedule": False, "controller__residual_regression_order": 2,
+          "controller__hold_pole_fast_rad_s": 2000.0, "controller__hold_pole_slow_rad_s": 200.0,
+          "observer__nn_output_scale": 1e-3, "loop__start_blend_min_rate_N_s": 1e9}
+
+
 @functools.lru_cache(maxsize=None)
 def _run(model_scale: str, **over) -> dict:
     cfg = load_config("config/paper_rig.yaml")
@@ -201,19 +212,25 @@ def test_mismatch_case_nn_no_worse_than_without():
     """Bulk 0.5, Kq 1.5, Kc 0.4, tau 1.5: the NN used to set up a +-49 N, 296 Hz oscillation
     (44.4 N here with the monitor off, projection on) against 5.63 N without the NN; the monitor
     freezes and decays it: within 1 % of NN off."""
-    on, off = _run(MISMATCH), _run(MISMATCH, controller__nn_enabled=False)
-    unmonitored = _run(MISMATCH, controller__oscillation_step_N=0.0)
+    on, off = _run(MISMATCH, **BEFORE), _run(MISMATCH, controller__nn_enabled=False, **BEFORE)
+    unmonitored = _run(MISMATCH, controller__oscillation_step_N=0.0, **BEFORE)
     assert on["max_abs_error_N"] <= 1.01 * off["max_abs_error_N"]
     assert unmonitored["max_abs_error_N"] > 3 * off["max_abs_error_N"]
     assert on["controller_weight_norm"] < 1e-6       # frozen and decayed
+    # today's default: no oscillation to freeze; the NN is what holds the case (3 s: 0.116 N vs 3.56 N off)
+    now, now_off = _run(MISMATCH), _run(MISMATCH, controller__nn_enabled=False)
+    assert now["max_abs_error_N"] <= 0.5 * now_off["max_abs_error_N"] and now["max_abs_error_N"] < 2.0
 
 
 def test_valve_mismatch_stable_with_the_fallback():
     """Model tau 2x, k_s 0.7x: the nominal law saturates (1272 N); the fallback holds 1.6 N (<= 5 N)."""
-    m = _run(VALVE)
+    m = _run(VALVE, **BEFORE)
     assert m["max_abs_error_N"] <= 5.0 and m["rms_error_N"] < 2.0
-    nofb = _run(VALVE, controller__robust_fallback=False)
+    nofb = _run(VALVE, controller__robust_fallback=False, **BEFORE)
     assert nofb["max_abs_error_N"] > 100.0
+    # today's default holds it without the fallback (3 s: 0.044 N; the tied regressors and the design tau)
+    now = _run(VALVE, controller__robust_fallback=False)
+    assert now["max_abs_error_N"] < 1.0
 
 
 # the box the samples below were found in (the shipped box was widened on 2026-12-24; its draws differ)
@@ -238,11 +255,13 @@ def test_campaign_sample_20_nn_no_worse_than_without(shipped_box):
     carries ~0.026 V at the sine's negative peak; an error excursion moved its input alpha_1 =
     -K1 z_1 + r' off the learnt support, its output fell to 0 and the error grew to 43.4 N (24.9 N with
     the NN off). With z_1 clipped to +-10 N in the NN's input: 15.3 N (docs/results.md)."""
-    on = _campaign_sample(shipped_box, 20)
-    off = _campaign_sample(shipped_box, 20, controller__nn_enabled=False)
-    unclipped = _campaign_sample(shipped_box, 20, controller__nn_input_error_clip_N=0.0)
+    on = _campaign_sample(shipped_box, 20, **BEFORE)
+    off = _campaign_sample(shipped_box, 20, controller__nn_enabled=False, **BEFORE)
+    unclipped = _campaign_sample(shipped_box, 20, controller__nn_input_error_clip_N=0.0, **BEFORE)
     assert on["max_abs_error_N"] <= 0.8 * off["max_abs_error_N"]
     assert unclipped["max_abs_error_N"] > 1.5 * off["max_abs_error_N"]
+    now = _campaign_sample(shipped_box, 20)         # today's default: NN no worse than off
+    assert now["max_abs_error_N"] <= _campaign_sample(shipped_box, 20, controller__nn_enabled=False)["max_abs_error_N"]
 
 
 def test_nn_relearning_on_the_fallback(shipped_box):
@@ -254,7 +273,7 @@ def test_nn_relearning_on_the_fallback(shipped_box):
 
     box = load_box(FORMER_BOX)
     s = draw_samples(box, 32, 1)[7]
-    cfg = load_config("config/paper_rig.yaml")
+    cfg = load_config("config/paper_rig.yaml").replace(**{k.replace("__", "."): v for k, v in BEFORE.items()})
     on = run_one(RunTask(s, "full", cfg, box.scenario, 3.0, 0.01))
     frozen = run_one(RunTask(s, "full", cfg.replace(**{"controller.fallback_nn_relearn": False}), box.scenario, 3.0, 0.01))
     off = run_one(RunTask(s, "controller_nn_off", cfg, box.scenario, 3.0, 0.01))

@@ -93,7 +93,8 @@ def test_robust_is_five_times_better_than_pid():
 
 
 def test_robust_needs_the_nn_term():
-    """On `robust` the adaptive NN term carries the result: without it the error is several times larger."""
+    """On `robust` the adaptive NN term carries the result: without it the error is several times larger
+    (measured 10 s: 0.587 N with, 2.80 N without)."""
     with_nn, without = metrics("robust", "adaptive"), metrics("robust", "adaptive", controller__nn_enabled=False)
     assert without["max_abs_error_N"] > 3 * with_nn["max_abs_error_N"]
 

@@ -207,17 +207,20 @@ def test_wearer_meets_the_2N_target(cfg):
     1.874 N measured (PID 15.68 N); each of its two parts is needed: eq. (1)'s linear valve instead of
     the orifice map 3.63 N (the gain step where the spool crosses zero at loads away from the null),
     the constant-acceleration kinematic filter at 40 Hz instead of the constant-jerk one at 20 Hz
-    2.41 N (its x_c', x_c'' lag the gait by its jerk)."""
+    2.41 N (its x_c', x_c'' lag the gait by its jerk). Since the design valve time constant (2026-12-24):
+    1.567 N; the linear valve still fails the target (4.79 N), the constant-acceleration filter now meets it
+    (1.825 N) but stays worse than the constant-jerk one."""
     sc = SCENARIOS["wearer"]
     assert sc.model_valve_flow == "orifice" and sc.kinematic_filter_order == 4
     cl = ClosedLoop(cfg, sc, "adaptive")
     assert cl.loop.valve.active and cl.estimator.valve.active
     assert not ClosedLoop(cfg, sc, "pid").loop.valve.active          # the baseline keeps eq. (1)
-    assert run_closed_loop(cfg, sc, "adaptive").metrics["max_abs_error_N"] <= 2.0
+    shipped = run_closed_loop(cfg, sc, "adaptive").metrics["max_abs_error_N"]
+    assert shipped <= 2.0
     linear = dataclasses.replace(sc, model_valve_flow="linear")
-    assert run_closed_loop(cfg, linear, "adaptive").metrics["max_abs_error_N"] > 3.0
+    assert run_closed_loop(cfg, linear, "adaptive").metrics["max_abs_error_N"] > 3.0      # 4.79 N
     accel_filter = dataclasses.replace(sc, kinematic_filter_order=3, kinematic_bandwidth_hz=40.0)
-    assert run_closed_loop(cfg, accel_filter, "adaptive").metrics["max_abs_error_N"] > 2.2
+    assert run_closed_loop(cfg, accel_filter, "adaptive").metrics["max_abs_error_N"] > 1.1 * shipped
 
 
 def test_node_components_build_the_scenarios_valve_map(cfg):

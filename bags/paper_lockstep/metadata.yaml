@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 9286833734
+    nanoseconds: 7188945695
   starting_time:
-    nanoseconds_since_epoch: 1798115543759625800
-  message_count: 12140
+    nanoseconds_since_epoch: 1798125459718855078
+  message_count: 12145
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 93
+    message_count: 109
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -153,7 +153,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 43
+    message_count: 32
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -161,9 +161,9 @@ rosbag2_bagfile_information:
   files:
   - path: paper_lockstep_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1798115543759625800
+      nanoseconds_since_epoch: 1798125459718855078
     duration:
-      nanoseconds: 9286833734
-    message_count: 12140
+      nanoseconds: 7188945695
+    message_count: 12145
   custom_data: {}
   ros_distro: jazzy

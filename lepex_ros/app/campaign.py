@@ -8,10 +8,11 @@ lepex campaign --config config/paper_rig.yaml --box config/uncertainty_box.yaml 
 Every sample draws, from the box (docs/campaign.md has the format): factors on the observer's and
 controller's model (``model_scale``, as ``--model-scale``), factors and values of the plant truth
 (``truth_scale``, ``truth_set``: as ``--truth-set``), a reference and a sensor-noise seed; and runs
-the offline closed loop of ``lepex sim`` three times: the full design and the two ablations
+the offline closed loop of ``lepex sim`` four times: the full design, the two ablations
 ``controller_nn_off`` (``controller.nn_enabled=false``) and ``observer_nn_off``
 (``observer.nn_output_scale=0``: the NN term of eq. (8) and its update (11) are zero; the observer's
-lumped-residual state stays). Sampling: a Latin hypercube (``scipy.stats.qmc.LatinHypercube``) over
+lumped-residual state stays; since the observer NN is off by default this equals the full design) and
+``observer_nn_on`` (``observer.nn_output_scale=1e-3``, the paper's observer NN at the scale it had). Sampling: a Latin hypercube (``scipy.stats.qmc.LatinHypercube``) over
 the box's continuous fields, references and seeds by ``Generator.integers``, everything from
 ``numpy.random.default_rng(--seed)`` in the parent: the numbers depend only on the box, the config
 and the seed, not on ``--workers``.
@@ -58,6 +59,9 @@ PROG = "lepex campaign"
 ABLATIONS: dict[str, dict[str, Any]] = {
     "controller_nn_off": {"controller.nn_enabled": False},
     "observer_nn_off": {"observer.nn_output_scale": 0.0},
+    # the observer NN is off by default since 2026-12-24 (measured not to earn its place): this variant
+    # keeps reporting it on, at the scale it had (docs/interpretation.md, "Observer NN that learns")
+    "observer_nn_on": {"observer.nn_output_scale": 1e-3},
 }
 VARIANTS: dict[str, dict[str, Any]] = {"full": {}, **ABLATIONS}
 BOX_KEYS = ("scenario", "duration_s", "threshold_N", "model_scale", "truth_scale", "truth_set", "references",
@@ -498,7 +502,7 @@ def register(subparsers) -> argparse.ArgumentParser:
         "campaign", help="Monte Carlo of the closed loop over an uncertainty box (success ratio, percentiles)",
         description="Draw --samples model/plant mismatches from an uncertainty box (Latin hypercube, seeded by "
                     "--seed), run each with the offline closed loop of `lepex sim` (full design and the ablations "
-                    "controller_nn_off, observer_nn_off) in a process pool, and report the success ratio "
+                    "controller_nn_off, observer_nn_off, observer_nn_on) in a process pool, and report the success ratio "
                     "(stable, not saturated, max |error| <= threshold), error percentiles and the worst sample. "
                     "Box format: docs/campaign.md.")
     p.add_argument("--config", required=True, type=Path, help="rig YAML, e.g. config/paper_rig.yaml")

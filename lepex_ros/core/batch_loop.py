@@ -54,8 +54,8 @@ import numpy as np
 
 from .batch_plant import BatchPlant
 from .controllers import AdaptiveBackstepping
-from .loop import Estimator, ForceLoop
-from .loop_gain import LoopGainEstimator
+from .loop import Estimator, ForceLoop, design_model
+from .loop_gain import LoopGainEstimator, leakage_scaled
 from .model import Geometry
 from .params import Config
 from .references import Reference
@@ -354,7 +354,8 @@ class BatchLoop:
         # elements with the adaptation off too: their arrays are computed and never used).
         self.lg_on = np.array([fl.loop_gain.active for fl in fls])
         assert self.lg_on.tolist() == [e.loop_gain.active for e in ests]
-        lges = [LoopGainEstimator(m, el.cfg.controller, self.T) for m, el in zip(models, els)]
+        dmodels = [design_model(m, el.cfg) for m, el in zip(models, els)]   # what Estimator / ForceLoop design on
+        lges = [LoopGainEstimator(m, el.cfg.controller, self.T) for m, el in zip(dmodels, els)]
         self.lg_G = _arr([e.G_N_per_A for e in lges])
         self.lg_kv = _arr([e.kv_N_s_per_m for e in lges])
         self.lg_scale = _arr([e.force_scale_N for e in lges])
@@ -365,7 +366,24 @@ class BatchLoop:
         self.lg_beta = _arr([e.beta for e in lges])
         self.lg_p0 = _arr([e.p0 for e in lges])
         self.lg_af = _arr([e.af for e in lges])
+        self.lg_rmin = _arr([e.r_min for e in lges])
+        self.lg_tied = np.array([e.tied for e in lges])
         self.lg_ulim = _arr([fl.loop_gain.u_limit_V for fl in fls])
+        # --- leakage rescheduling (loop_gain.LeakageSchedule; Estimator / ForceLoop switch their designs) --
+        # the designs of a level are computed when an element first moves to it, by the scalar
+        # objects' own design() (the same floats as the scalar cores' precomputed banks)
+        scheds = [fl.loop_gain.schedule for fl in fls]
+        self.lk_on = np.array([sc is not None for sc in scheds])
+        ref_sched = next((sc for sc in scheds if sc is not None), None)
+        sch = [sc or ref_sched for sc in scheds]
+        self.lk_floor = _arr([sc.floor if sc else 1.0 for sc in sch])
+        self.lk_log_step = _arr([sc.log_step if sc else 1.0 for sc in sch])
+        self.lk_band = _arr([sc.band if sc else 0.0 for sc in sch])
+        self.lk_start = np.array([sc.start_samples if sc else 0 for sc in sch])
+        self.lk_top = np.array([len(sc.factors) - 1 if sc else 0 for sc in sch])
+        self._lk_factors = [sc.factors if sc else (1.0,) for sc in sch]
+        self._lk_objs = (dmodels, obs, ctrls)
+        self._lk_cache: dict = {}
         # --- the joint model's x_c'' (loop._ModelAccel) per element ----------------------------------
         tg = [Geometry.from_params(p) for p in truths]        # the truth's, for x_c' = M phi'
         self.t_a, self.t_b, self.t_g0 = _arr([g.a_m for g in tg]), _arr([g.b_m for g in tg]), _arr([g.gamma0_rad for g in tg])
@@ -525,7 +543,13 @@ class BatchLoop:
         self.lg_th = [self.lg_g0.copy(), np.ones(B), z.copy()]
         self.lg_P = [[self.lg_p0.copy() if i == j else z.copy() for j in range(3)] for i in range(3)]
         self.lg_gain = self.lg_g0.copy()
+        self.lg_ratio = self.lg_g0.copy()
         self.lg_samples = 0
+        if getattr(self, "lk_level", None) is not None:     # back to the configured models' designs
+            for i in np.flatnonzero(self.lk_level).tolist():
+                self._lk_set(i, 0)
+        self.lk_level = np.zeros(B, dtype=int)
+        self.lk_changes = np.zeros(B, dtype=int)
         self.lg_yf = self.lg_p1f = self.lg_p2f = None
 
     # ------------------------------------------------------------------ pieces
@@ -621,6 +645,9 @@ class BatchLoop:
             self.lg_xvu = u_sent * b / (1.0 - a)
         s = 1.0 / self.lg_scale
         p1, p2, p3 = self.lg_G * self.lg_xvu * s, -self.lg_kv * vel * s, 1.0
+        tied = self.lg_tied
+        if tied.any():
+            p1, p2 = np.where(tied, p1 + p2, p1), np.where(tied, 0.0, p2)
         y = force * s
         if self.lg_yf is None:
             self.lg_yf, self.lg_p1f, self.lg_p2f = y, p1, p2
@@ -654,10 +681,76 @@ class BatchLoop:
                     Pi[j] = np.where(shrink, Pi[j] * inv, Pi[j])
         self.lg_xvu = a * self.lg_xvu + b * u_sent
         th0 = th[0]
-        g = np.where(np.isfinite(th0), np.minimum(np.maximum(th0, self.lg_gmin), self.lg_gmax), self.lg_gain)
+        fin = np.isfinite(th0)
+        g = np.where(fin, np.minimum(np.maximum(th0, self.lg_gmin), self.lg_gmax), self.lg_gain)
+        ra = np.where(fin, np.minimum(np.maximum(th0, self.lg_rmin), self.lg_gmax), self.lg_ratio)
         # (the elements off keep their initial g: the state is computed for all, never used for them)
         self.lg_gain = np.where(self.lg_on, self.lg_gain + self.lg_beta * (g - self.lg_gain), self.lg_gain)
+        self.lg_ratio = np.where(self.lg_on, self.lg_ratio + self.lg_beta * (ra - self.lg_ratio), self.lg_ratio)
         self.lg_samples += 1
+
+    def _leakage_update(self) -> np.ndarray:
+        """LeakageSchedule.update over the batch (after the loop-gain update); the elements whose level
+        moved, their observer switched to the new design (RbfObserver.use_design, bumpless)."""
+        ratio, floor = self.lg_ratio, self.lk_floor
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.where(ratio < floor, np.log(floor / ratio) / self.lk_log_step, 0.0)
+        move = (self.lk_on & (self.lg_samples >= self.lk_start) & np.isfinite(ratio)
+                & ~(np.abs(w - self.lk_level) <= self.lk_band))
+        if not move.any():
+            return move
+        new = np.minimum(np.maximum(np.floor(w + 0.5), 0), self.lk_top).astype(int)
+        moved = move & (new != self.lk_level)
+        for i in np.flatnonzero(moved).tolist():
+            n3, n4 = self.o_n3[i], self.o_n4[i]
+            self._lk_set(i, int(new[i]), observer=True, controller=False)
+            if self.o_dist[i]:
+                self.o_d[i] = self.o_d[i] + ((self.o_n3[i] - n3) * self.o_f[i] - (self.o_n4[i] - n4))
+        self.lk_level = np.where(moved, new, self.lk_level)
+        self.lk_changes = self.lk_changes + moved
+        return moved
+
+    def _leakage_controller(self, moved) -> None:
+        """AdaptiveBackstepping.use_design for the elements whose level moved at this sample (after the
+        observer's update: the residual steps at its estimate of F_L at t_k)."""
+        for i in np.flatnonzero(moved).tolist():
+            n3, n4 = self.c_n3[i], self.c_n4[i]
+            self._lk_set(i, int(self.lk_level[i]), observer=False, controller=True)
+            dn3, dn4 = self.c_n3[i] - n3, self.c_n4[i] - n4
+            self.nf[i] = self.nf[i] + (dn3 * self.o_f[i] - dn4)
+            if self.reg_on[i]:
+                self.reg_theta[i, 0] = self.reg_theta[i, 0] - dn4
+                self.reg_theta[i, 1] = self.reg_theta[i, 1] + dn3 / self.reg_sr[i]
+            if self.fallback[i]:
+                self.kf[i], self.kx[i] = self.k_fb[0, i], self.k_fb[1, i]
+            else:
+                kf, kx, level = self.k_nom[0, i], self.k_nom[1, i], self.hold_level[i]
+                if level > 0.0:
+                    hf, hx = self.k_hold[0, i], self.k_hold[1, i]
+                    kf, kx = kf + level * (hf - kf), kx + level * (hx - kx)
+                self.kf[i], self.kx[i] = kf, kx
+
+    def _lk_set(self, i: int, j: int, observer: bool = True, controller: bool = True) -> None:
+        """Element i's observer and/or controller constants to the designs of leakage level j."""
+        key = (i, j)
+        if key not in self._lk_cache:
+            models, obs, ctrls = self._lk_objs
+            m = leakage_scaled(models[i], self._lk_factors[i][j])
+            self._lk_cache[key] = (obs[i].design(m), ctrls[i].design(m))
+        od, cd = self._lk_cache[key]
+        if observer:
+            self.o_n3[i], self.o_n4[i] = od.c.n3, od.c.n4
+            for col, v in zip(self.o_lin, self._lin([od.lin])):
+                col[i] = v[0]
+            self.o_ld[:, i] = od.ld
+            self.o_dir[i] = od.dir
+        if controller:
+            self.c_n3[i], self.c_n4[i] = cd.c.n3, cd.c.n4
+            for col, v in zip(self.c_lin, self._lin([cd.lin])):
+                col[i] = v[0]
+            self.k_nom[:, i], self.k_fb[:, i], self.k_hold[:, i] = cd.k_nominal, cd.k_fallback, cd.k_hold
+            self.volts_per_N[i] = cd.volts_per_N
+            self.nn_dead[i] = self._lk_objs[2][i].cp.nn_dead_zone_N * cd.volts_per_N
 
     def _loop_gain_command(self, v):
         """LoopGainMap.command where the adaptation is on: v / g, saturated (non-finite: 0 V)."""
@@ -901,6 +994,7 @@ class BatchLoop:
         table = np.stack(refs)                                    # (G, n, 3)
         ref_idx = self._ref_idx
         gain_on = bool(self.lg_on.any())
+        leak_on = bool(self.lk_on.any())
         clock = time.perf_counter
         wall0 = clock()
         with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
@@ -918,13 +1012,18 @@ class BatchLoop:
                     acc, arm = self._accel(phi, dphi, y)
                 # the loop gain from the measurement at t_k (Estimator.update: before the observer
                 # propagates), applied as the effective voltage g u to the observer and the law
+                moved = None
                 if gain_on:
                     self._loop_gain_update(y, u_meas, v)
+                    if leak_on:
+                        moved = self._leakage_update()
                     u_eff = np.where(self.lg_on, u_meas * self.lg_gain, u_meas)
                 else:
                     u_eff = u_meas
                 # 2. observer
                 self._observe(y, u_eff, v, acc)
+                if moved is not None and moved.any():
+                    self._leakage_controller(moved)
                 if k == 0:      # the bumpless start (ClosedLoop.answer): from the first measured force
                     table, ref_idx = self._start_blend(table, y)
                 # 3. references at t_k

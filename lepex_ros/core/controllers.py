@@ -13,12 +13,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import expm
 
-from .discrete import ackermann, linear_step
-from .model import coefficients
+from .discrete import LinearStep, ackermann, linear_step
+from .model import Coefficients, coefficients
 from .params import ControllerParams, PidParams, PlantParams
 from .rbf import RbfLayer
 
@@ -274,6 +274,17 @@ def state_feedback_gain(phi: np.ndarray, gamma: np.ndarray, z_poles) -> np.ndarr
     return ackermann(phi, gamma, z_poles)
 
 
+class ControllerDesign(NamedTuple):
+    """What :meth:`AdaptiveBackstepping.design` computes for a model (see there)."""
+
+    c: Coefficients
+    lin: LinearStep
+    k_nominal: tuple
+    k_fallback: tuple
+    k_hold: tuple
+    volts_per_N: float
+
+
 class AdaptiveBackstepping:
     """Eq. (14), (18), (20) made for the 1 kHz sampled-data loop (mode ``adaptive``).
 
@@ -310,31 +321,19 @@ class AdaptiveBackstepping:
         if self.delay > 1 and cp.feedforward == "exact":
             raise ValueError("controller.feedforward 'exact' supports loop.delay_samples = 1 only; use 'flat'")
         self.u_limit_V = model.valve_voltage_limit_V
-        self.lin = linear_step(self.c, period_s)
         if cp.feedback_pole_fast_rad_s > 0.0:
             lam = -np.array([cp.feedback_pole_fast_rad_s, cp.feedback_pole_slow_rad_s])
         else:  # the continuous design's own error poles, eq. (15) closed by (18)
             lam = np.linalg.eigvals(np.array([[-cp.K1, 1.0], [-1.0, -cp.K2]]))  # complex pair if |K1-K2| < 2
         self.error_poles_z = tuple(complex(z) if abs(complex(z).imag) > 0 else float(z.real) for z in np.exp(lam * period_s))
-        k = state_feedback_gain(self.lin.phi, self.lin.gu, self.error_poles_z)
-        self._k_nominal = (float(k[0]), float(k[1]))
-        # the robust fallback (docs/interpretation.md, "Safe adaptation"): slower feedback and residual
-        # filter, for a loop the oscillation monitor found oscillating
-        zf = np.exp(-np.array([cp.fallback_pole_fast_rad_s, cp.fallback_pole_slow_rad_s]) * period_s)
-        kf = state_feedback_gain(self.lin.phi, self.lin.gu, tuple(float(z) for z in zf))
-        self._k_fallback = (float(kf[0]), float(kf[1]))
+        d = self.design(model)
+        self.c, self.lin, self._k_nominal, self._k_fallback, self._k_hold, self._volts_per_N = d
         wf = cp.fallback_residual_filter_rad_s
         self._a_res_fallback = 1.0 - math.exp(-wf * period_s) if wf > 0.0 else 1.0
-        # the quiet hold (docs/interpretation.md, "Quiet hold"): slower feedback and residual filter
-        # while the reference and the joint are still, where only the sensor noise excites the loop
-        zh = np.exp(-np.array([cp.hold_pole_fast_rad_s, cp.hold_pole_slow_rad_s]) * period_s)
-        kh = state_feedback_gain(self.lin.phi, self.lin.gu, tuple(float(z) for z in zh))
-        self._k_hold = (float(kh[0]), float(kh[1]))
         wh = cp.hold_residual_filter_rad_s
         self._a_res_hold = 1.0 - math.exp(-wh * period_s) if wh > 0.0 else 1.0
         self._hold_ramp = period_s / cp.hold_blend_s if cp.hold_blend_s > 0.0 else 1.0
         self.monitor = OscillationMonitor(cp, period_s)
-        self._volts_per_N = self.c.n3 / (self.c.n1 * self.c.ks)   # e_V per N of force error, eq. (20)
         self.nn = _NnCompensator(cp, cp.spool_range_A, period_s, self._volts_per_N)
         w = cp.residual_filter_rad_s
         self._a_res_nominal = 1.0 - math.exp(-w * period_s) if w > 0.0 else 1.0
@@ -344,6 +343,50 @@ class AdaptiveBackstepping:
         self._accel_per_force = 1.0 / inertia                       # x_c'' per N, times M^2
         self._accel_per_vel = model.viscous_friction_N_s_per_m / inertia
         self.reset()
+
+    def design(self, model: PlantParams) -> ControllerDesign:
+        """The model-dependent part of the law: eq. (1)'s coefficients, the exact one-sample step, the
+        state feedback gains of the tracking, fallback and hold designs and e_V per N of eq. (20)
+        (for leakage rescheduling, core.loop_gain.LeakageSchedule; the NN's input grid and the
+        residual regression's normalisation stay the configured model's)."""
+        cp, T = self.cp, self.T
+        c = coefficients(model)
+        lin = linear_step(c, T)
+        k = state_feedback_gain(lin.phi, lin.gu, self.error_poles_z)
+        # the robust fallback (docs/interpretation.md, "Safe adaptation"): slower feedback and residual
+        # filter, for a loop the oscillation monitor found oscillating
+        zf = np.exp(-np.array([cp.fallback_pole_fast_rad_s, cp.fallback_pole_slow_rad_s]) * T)
+        kf = state_feedback_gain(lin.phi, lin.gu, tuple(float(z) for z in zf))
+        # the quiet hold (docs/interpretation.md, "Quiet hold"): slower feedback and residual filter
+        # while the reference and the joint are still, where only the sensor noise excites the loop
+        zh = np.exp(-np.array([cp.hold_pole_fast_rad_s, cp.hold_pole_slow_rad_s]) * T)
+        kh = state_feedback_gain(lin.phi, lin.gu, tuple(float(z) for z in zh))
+        return ControllerDesign(c, lin, (float(k[0]), float(k[1])), (float(kf[0]), float(kf[1])),
+                                (float(kh[0]), float(kh[1])), c.n3 / (c.n1 * c.ks))
+
+    def use_design(self, d: ControllerDesign, force_N: float = 0.0) -> None:
+        """Switch to design ``d`` between two samples, keeping every state; the gains in use follow the
+        latched fallback or the hold level as they did. The observer's residual takes up the model
+        change (RbfObserver.use_design), a step of (n3' - n3) F_L - (n4' - n4) at ``force_N``: the
+        filtered residual and the residual regression's fit take the same step, so the feedforward
+        does not see it as a transient."""
+        dn3, dn4 = d.c.n3 - self.c.n3, d.c.n4 - self.c.n4
+        if self._nf is not None:
+            self._nf += dn3 * force_N - dn4
+        if self.regression is not None:
+            th = self.regression.theta     # the fit's features: [1, r s_r, ...]
+            th[0] -= dn4
+            th[1] += dn3 / self.regression.scale_r
+        self.c, self.lin, self._k_nominal, self._k_fallback, self._k_hold, self._volts_per_N = d
+        self.nn._dead_V = self.cp.nn_dead_zone_N * self._volts_per_N
+        if self.fallback:
+            self._kf, self._kx = self._k_fallback
+        else:
+            (kf, kx), level = self._k_nominal, self.hold_level
+            if level > 0.0:
+                hf, hx = self._k_hold
+                kf, kx = kf + level * (hf - kf), kx + level * (hx - kx)
+            self._kf, self._kx = kf, kx
 
     def reset(self, keep_weights: bool = False) -> None:
         """Start afresh (as at construction); ``keep_weights`` keeps the NN weights learnt so far, and

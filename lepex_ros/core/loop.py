@@ -15,12 +15,13 @@ Timing of sample k (t_k = k T), with the one-sample computation delay:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
 
 from .controllers import ControlInput, make_controller
-from .loop_gain import LoopGainMap
+from .loop_gain import DesignBank, LoopGainMap
 from .model import Geometry, coefficients, holding_spool_A, joint_acceleration, orifice_flow_gains
 from .observer import RbfObserver
 from .params import Config, PlantParams
@@ -61,6 +62,14 @@ class Estimate:
     residual_spool_A_s: float = 0.0
     residual_force_accel_N_s2: float = 0.0  # rate of the force residual (disturbance_order 2)
     innovation_N: float = 0.0
+
+
+def design_model(model: PlantParams, cfg: Config) -> PlantParams:
+    """The model the observer and the model-based laws are designed on: ``model`` with its valve time
+    constant times ``controller.design_tau_factor`` (docs/interpretation.md, "Design valve time
+    constant"); ``model`` itself at 1."""
+    f = cfg.controller.design_tau_factor
+    return model if f == 1.0 else dataclasses.replace(model, valve_time_constant_s=model.valve_time_constant_s * f)
 
 
 def initial_spool_A(p: PlantParams, force_N: float) -> float:
@@ -203,11 +212,20 @@ class _ModelAccel:
 class Estimator:
     """The observer node's core: eq. (8) + (11) advanced once per measurement."""
 
-    def __init__(self, model: PlantParams, cfg: Config, initial_force_N: float = 0.0, valve_flow: str = "linear"):
+    def __init__(self, model: PlantParams, cfg: Config, initial_force_N: float = 0.0, valve_flow: str = "linear",
+                 precompute_designs: bool = False):
+        """``precompute_designs``: compute every leakage-rescheduling design now (a node: before the
+        real-time phase) rather than at the first switch to it (DesignBank)."""
+        joint = model                       # the joint model (x_c''): the configured one
+        model = design_model(model, cfg)
         self.observer = RbfObserver(model, cfg.observer, cfg.loop.sample_period_s)
         self.valve = ValveFlowMap(model, valve_flow)
         self.loop_gain = LoopGainMap(model, cfg.controller, cfg.loop.sample_period_s)
-        self.accel = _ModelAccel(model)
+        sch = self.loop_gain.schedule
+        self._designs = (DesignBank(self.observer.design, model, sch.factors, precompute_designs)
+                         if sch is not None else None)
+        self._level = 0
+        self.accel = _ModelAccel(joint)
         self.x0_A = initial_spool_A(model, initial_force_N)
         self.start_at_rest = cfg.observer.start_at_rest
         self.est = Estimate()
@@ -216,6 +234,9 @@ class Estimator:
     def reset(self) -> None:
         self._prev = None
         self.loop_gain.reset()
+        if self._level:
+            self.observer.use_design(self._designs[0])
+            self._level = 0
 
     def update(self, m: Measurement) -> Estimate:
         acc, _ = self.accel(m)
@@ -225,6 +246,10 @@ class Estimator:
             u = self.valve.effective(u, self.valve.gains(m))
         if self.loop_gain.active:   # and with the truth's gain (LoopGainMap)
             u *= self.loop_gain.observe(m.sample, m.force_N, m.valve_command_V, m.cylinder_velocity_m_s)
+            level = self.loop_gain.leakage_level
+            if level != self._level:   # leakage rescheduling: the prediction to t_k uses the new design
+                obs.use_design(self._designs[level])
+                self._level = level
         if self._prev is None:
             obs.reset(force_N=m.force_N, spool_A=self.x0_A)
             if self.start_at_rest:
@@ -244,18 +269,30 @@ class Estimator:
 class ForceLoop:
     """The controller node's core: one voltage per (measurement, estimate, reference) triple."""
 
-    def __init__(self, kind: str, model: PlantParams, cfg: Config, valve_flow: str = "linear"):
+    def __init__(self, kind: str, model: PlantParams, cfg: Config, valve_flow: str = "linear",
+                 precompute_designs: bool = False):
+        """``precompute_designs``: as :class:`Estimator`'s."""
+        joint = model                       # the joint model (x_c''): the configured one
+        if kind != "pid":      # the baseline as tuned, on the model as configured
+            model = design_model(model, cfg)
         self.ctrl = make_controller(kind, model, cfg.controller, cfg.pid, cfg.loop.sample_period_s,
                                     cfg.loop.delay_samples)
         # the orifice map for the model-based laws; PID keeps eq. (1) (the baseline as tuned)
         self.valve = ValveFlowMap(model, valve_flow if kind != "pid" else "linear")
         self.loop_gain = LoopGainMap(model, cfg.controller, cfg.loop.sample_period_s, enabled=kind != "pid")
-        self.accel = _ModelAccel(model)
+        sch = self.loop_gain.schedule
+        self._designs = (DesignBank(self.ctrl.design, model, sch.factors, precompute_designs)
+                         if sch is not None else None)
+        self._level = 0
+        self.accel = _ModelAccel(joint)
         self.inp = ControlInput()
 
     def reset(self) -> None:
         self.ctrl.reset()
         self.loop_gain.reset()
+        if self._level:
+            self.ctrl.use_design(self._designs[0])
+            self._level = 0
 
     def compute(self, m: Measurement, e: Estimate, ref: tuple[float, float, float]) -> float:
         """Voltage for [t_k+1, t_k+2) from the sample at t_k."""
@@ -274,6 +311,10 @@ class ForceLoop:
             u = self.valve.effective(u, gains)
         if self.loop_gain.active:
             u *= self.loop_gain.observe(m.sample, m.force_N, m.valve_command_V, m.cylinder_velocity_m_s)
+            level = self.loop_gain.leakage_level
+            if level != self._level:   # leakage rescheduling, at the sample the observer's core switches
+                self.ctrl.use_design(self._designs[level], e.force_N)
+                self._level = level
         inp.u_applied_V = u
         v = self.ctrl.compute(inp)
         if self.loop_gain.active:

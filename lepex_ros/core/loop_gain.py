@@ -21,15 +21,30 @@ is sent as v / g. So both keep their designed poles with the truth's gain. g is 
 
 The observer's and the controller's cores each hold an estimator fed by the same measurements, so
 they compute the same g (one node does not wait for the other's).
+
+Leakage rescheduling (:class:`LeakageSchedule`): a truth *weaker* than the model (g < 1) is not
+mapped (measured worse, ``gain_min`` 1); below ``leakage_gain_floor`` the gain excess is read as the
+model's leakage K_c + C_in + C_ec being too low. Why that field: in G only the leakage varies by
+more than 2x between rigs and over time (K_c is the valve's null linearisation), and the
+widened box draws it over 0.125-4x against 0.7-1.7x for K_q and k_s. A too low leakage is a
+too slow model force pole n3 (down to ~400 1/s against the truth's 3035 1/s), which the sampled law
+cannot absorb: measured on the shipped campaign, the model's n3 set to the truth's turns 0.62 into
+0.89 success. n3 itself is not observable here (beta cancels out of the quasi-static relation and
+the pole is faster than the loop), but the gain is: the observer and the law switch to the design for
+the model with its leakage scaled by s = floor / g, so the rescheduled model reads g = floor (its
+force pole faster than the base model's by s). The designs are precomputed on a geometric grid
+(``leakage_grid_ratio``, up to ``leakage_max_factor``) before the loop runs, and the factor in use
+moves with a hysteresis of ``leakage_hysteresis`` grid steps.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from .model import coefficients
 from .params import ControllerParams, PlantParams
 
-__all__ = ["LoopGainEstimator", "LoopGainMap"]
+__all__ = ["DesignBank", "LeakageSchedule", "LoopGainEstimator", "LoopGainMap", "leakage_scaled"]
 
 
 class LoopGainEstimator:
@@ -44,9 +59,11 @@ class LoopGainEstimator:
         self.b = (1.0 - self.a) * c.ks
         self.lam = math.exp(-period_s / cp.gain_memory_s)
         self.g_min, self.g_max = cp.gain_min, cp.gain_max
+        self.r_min = 1.0 / cp.gain_max     # the unmapped ratio's clip (LeakageSchedule), symmetric in log
         self.g0 = cp.gain_initial
         self.beta = 1.0 - math.exp(-period_s / cp.gain_smoothing_s) if cp.gain_smoothing_s > 0.0 else 1.0
         self.p0 = cp.gain_prior ** 2
+        self.tied = cp.gain_regressors == "tied"
         # the same low-pass on y and phi: the static relation holds between the filtered signals, and
         # what the model's valve gets wrong (tau) and a transient's oscillation stay out of the fit
         self.af = 1.0 - math.exp(-2.0 * math.pi * cp.gain_filter_hz * period_s) if cp.gain_filter_hz > 0.0 else 1.0
@@ -58,6 +75,7 @@ class LoopGainEstimator:
         p0 = self.p0
         self.P = [[p0, 0.0, 0.0], [0.0, p0, 0.0], [0.0, 0.0, p0]]
         self.gain = self.g0
+        self.ratio = self.g0      # g smoothed alike but clipped to [1 / gain_max, gain_max] only
         self.samples = 0
         self.yf = self.p1f = self.p2f = None
 
@@ -68,6 +86,8 @@ class LoopGainEstimator:
             self.xvu_A = u_sent_V * self.b / (1.0 - self.a)
         s = 1.0 / self.force_scale_N
         p1, p2, p3 = self.G_N_per_A * self.xvu_A * s, -self.kv_N_s_per_m * velocity_m_s * s, 1.0
+        if self.tied:   # one g on the model's whole quasi-static force (the x_c' column left at 0)
+            p1, p2 = p1 + p2, 0.0
         y = force_N * s
         if self.yf is None:
             self.yf, self.p1f, self.p2f = y, p1, p2
@@ -100,8 +120,12 @@ class LoopGainEstimator:
                 Pi[1] *= inv
                 Pi[2] *= inv
         self.xvu_A = self.a * self.xvu_A + self.b * u_sent_V
-        g = min(max(th[0], self.g_min), self.g_max) if math.isfinite(th[0]) else self.gain
+        if math.isfinite(th[0]):
+            g, r = min(max(th[0], self.g_min), self.g_max), min(max(th[0], self.r_min), self.g_max)
+        else:
+            g, r = self.gain, self.ratio
         self.gain += self.beta * (g - self.gain)
+        self.ratio += self.beta * (r - self.ratio)
         self.samples += 1
         return self.gain
 
@@ -112,6 +136,9 @@ class LoopGainMap:
     def __init__(self, model: PlantParams, cp: ControllerParams, period_s: float, enabled: bool = True):
         """``enabled`` False: the identity whatever ``cp.gain_adaptation`` (the PID baseline as tuned)."""
         self.estimator = LoopGainEstimator(model, cp, period_s) if cp.gain_adaptation and enabled else None
+        # leakage rescheduling rides on the estimate: the owner (core.loop) switches its designs to
+        # :attr:`leakage_level` (the same level in the observer's and the controller's core)
+        self.schedule = LeakageSchedule(cp, period_s) if self.estimator is not None and cp.leakage_schedule else None
         self.u_limit_V = model.valve_voltage_limit_V
         self._k = None
 
@@ -123,10 +150,21 @@ class LoopGainMap:
     def gain(self) -> float:
         return self.estimator.gain if self.estimator is not None else 1.0
 
+    @property
+    def leakage_level(self) -> int:
+        """Index of the leakage design in use (0: the model as configured)."""
+        return self.schedule.level if self.schedule is not None else 0
+
+    @property
+    def leakage_factor(self) -> float:
+        return self.schedule.factor if self.schedule is not None else 1.0
+
     def reset(self) -> None:
         if self.estimator is not None:
             self.estimator.reset()
             self._k = None
+        if self.schedule is not None:
+            self.schedule.reset()
 
     def observe(self, sample: int, force_N: float, u_sent_V: float, velocity_m_s: float) -> float:
         """Feed the measurement of ``sample`` once (a repeat of the same sample is not fed twice); g."""
@@ -134,9 +172,89 @@ class LoopGainMap:
             return 1.0
         if sample != self._k:
             self._k = sample
-            self.estimator.update(force_N, u_sent_V, velocity_m_s)
+            est = self.estimator
+            est.update(force_N, u_sent_V, velocity_m_s)
+            if self.schedule is not None:
+                self.schedule.update(est.ratio, est.samples)
         return self.estimator.gain
 
     def command(self, v_V: float) -> float:
         u = v_V / self.gain
         return min(max(u, -self.u_limit_V), self.u_limit_V) if math.isfinite(u) else 0.0
+
+
+def leakage_scaled(model: PlantParams, factor: float) -> PlantParams:
+    """``model`` with its leakage (K_c and C_in + C_ec) times ``factor``: n3 and n4 times it (eq. (1))."""
+    if factor == 1.0:
+        return model
+    return dataclasses.replace(model, flow_pressure_coeff_m3_per_s_Pa=model.flow_pressure_coeff_m3_per_s_Pa * factor,
+                               leakage_m3_per_s_Pa=model.leakage_m3_per_s_Pa * factor)
+
+
+class LeakageSchedule:
+    """Which leakage factor of the design grid is in use, from the unmapped loop-gain ratio g.
+
+    The grid: ``factors[j] = leakage_grid_ratio ** j``, j = 0 (the model as configured) up to
+    ``leakage_max_factor``. The wanted factor is s = max(1, floor / g); on the log grid it is
+    ``w = log(s) / log(ratio)`` steps, and the level in use moves to round(w) (clipped to the grid)
+    when |w - level| > 0.5 + hysteresis. Not before ``leakage_start_s`` of estimator data."""
+
+    def __init__(self, cp: ControllerParams, period_s: float):
+        self.floor = cp.leakage_gain_floor
+        self.log_step = math.log(cp.leakage_grid_ratio)
+        n = int(math.floor(math.log(cp.leakage_max_factor) / self.log_step + 1e-9))
+        self.factors = tuple(cp.leakage_grid_ratio ** j for j in range(n + 1))
+        self.band = 0.5 + cp.leakage_hysteresis
+        self.start_samples = int(round(cp.leakage_start_s / period_s))
+        self.reset()
+
+    def reset(self) -> None:
+        self.level = 0
+        self.changes = 0
+
+    @property
+    def factor(self) -> float:
+        return self.factors[self.level]
+
+    def wanted(self, ratio: float) -> float:
+        """Grid steps (real) of the factor wanted for the ratio g: log(max(1, floor / g)) / log(ratio)."""
+        return math.log(self.floor / ratio) / self.log_step if ratio < self.floor else 0.0
+
+    def update(self, ratio: float, samples: int) -> bool:
+        """One estimate (``samples``: how many the estimator has seen); True if the level moved."""
+        if samples < self.start_samples or not math.isfinite(ratio):
+            return False
+        w = self.wanted(ratio)
+        if abs(w - self.level) <= self.band:
+            return False
+        level = min(max(int(math.floor(w + 0.5)), 0), len(self.factors) - 1)
+        if level == self.level:
+            return False
+        self.level = level
+        self.changes += 1
+        return True
+
+
+class DesignBank:
+    """The designs of a schedule's levels: ``bank[j]`` is ``design(leakage_scaled(model, factors[j]))``.
+
+    ``precompute`` True computes them all here (a node, before its real-time phase: one design
+    costs ~5 ms, far beyond a 1 ms sample); False computes each when first asked for (offline runs,
+    where most levels are never visited)."""
+
+    def __init__(self, design, model: PlantParams, factors, precompute: bool = False):
+        self._design, self._model, self.factors = design, model, tuple(factors)
+        self._cache: dict = {}
+        if precompute:
+            for j in range(len(self.factors)):
+                self[j]
+
+    def computed(self) -> tuple:
+        """The designs computed so far, by level (all of them after ``precompute``)."""
+        return tuple(self._cache[j] for j in sorted(self._cache))
+
+    def __getitem__(self, j: int):
+        d = self._cache.get(j)
+        if d is None:
+            d = self._cache[j] = self._design(leakage_scaled(self._model, self.factors[j]))
+        return d

@@ -27,12 +27,13 @@ Interpretation (docs/interpretation.md, eq. (3)-(8)):
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from .discrete import ackermann, linear_step
-from .model import coefficients
+from .discrete import LinearStep, ackermann, linear_step
+from .model import Coefficients, coefficients
 from .params import ObserverParams, PlantParams, SensorParams
 from .rbf import RbfLayer
 
@@ -74,40 +75,28 @@ def force_noise_std_N(plant: PlantParams, sensors: SensorParams) -> float:
     return math.sqrt((plant.area_A_m2 ** 2 + plant.area_B_m2 ** 2) * var_p)
 
 
+class ObserverDesign(NamedTuple):
+    """What :meth:`RbfObserver.design` computes for a model (see there)."""
+
+    c: Coefficients
+    lin: LinearStep
+    ld: tuple
+    dir: np.ndarray
+
+
 class RbfObserver:
     """Estimates (F_L N, x_v A) once per sample; see the module docstring for the equations."""
 
     def __init__(self, model: PlantParams, op: ObserverParams, period_s: float):
-        self.c = c = coefficients(model)
         self.op = op
         self.period_s = period_s
-        self.lin = linear_step(c, period_s)
-        zp = [math.exp(-op.pole_fast_rad_s * period_s), math.exp(-op.pole_slow_rad_s * period_s)]
         # optional extended states: a lumped residual delta of dF_L/dt (order 1: held over a sample;
         # order 2: with its rate, ramped over a sample), estimated by the same predictor-corrector
         self.disturbance_order = op.disturbance_order if op.disturbance_pole_rad_s > 0.0 else 0
-        n = 2 + self.disturbance_order
-        phi = np.zeros((n, n))
-        phi[:2, :2] = self.lin.phi
-        if self.disturbance_order >= 1:
-            phi[:2, 2], phi[2, 2] = self.lin.gd0, 1.0
-        if self.disturbance_order == 2:
-            phi[:2, 3], phi[2, 3], phi[3, 3] = self.lin.gd1, period_s, 1.0
-        zp += [math.exp(-op.disturbance_pole_rad_s * period_s)] * self.disturbance_order
-        if op.measurement_noise_std_N > 0.0 and self.disturbance_order >= 1:
-            # noise-aware bandwidth (issue 13 item 6): the gain trades the F_L noise variance against a
-            # random walk of the lumped residual (and of its rate for order 2); no process noise on
-            # F_L, x_v: what the model misses is in the residual, not in white noise on them
-            q = np.zeros(n)
-            q[-1] = op.disturbance_walk ** 2 * period_s
-            ld = kalman_gain(phi, q, op.measurement_noise_std_N ** 2).tolist()
-        else:
-            ld = discrete_gain(phi, zp).tolist()
-        self.ld = tuple(ld + [0.0] * (4 - n))
-        l1, l2 = continuous_gain(c.n1, c.n3, c.tau, op.pole_fast_rad_s, op.pole_slow_rad_s)
-        ac = np.array([[-c.n3 - l1, c.n1], [-l2, -1.0 / c.tau]])
         u_max = model.valve_voltage_limit_V
-        self._norm = np.array([op.force_range_N, c.ks * u_max])          # N = diag(...)
+        self._norm = np.array([op.force_range_N, model.valve_gain_A_per_V * u_max])   # N = diag(...)
+        self.c, self.lin, self.ld, self._dir = self.design(model)
+        c = self.c
         self._out = self._norm * op.nn_output_scale
         # residual learning (issue 13 item 4): the force row of W learns the lumped residual in units of
         # the model's own F_L rate scale n3 * force_range (weights O(1) for a residual O(n4))
@@ -116,9 +105,6 @@ class RbfObserver:
         if self.learn:
             self._out[0] = c.n3 * op.force_range_N
             self._mu = min(op.residual_learning_rate * period_s, 1.0)
-        acn = np.diag(1.0 / self._norm) @ ac @ np.diag(self._norm)
-        # eq. (11) direction (y_n^T C A_cn^{-1})^T, per unit normalised output error
-        self._dir = np.linalg.solve(acn.T, np.array([1.0, 0.0])) * op.nn_output_scale
         # third NN input: u as eq. (7)'s z_bar, or the cylinder velocity (the residual's n2 x_c' part;
         # u would make the learnt residual a function of the command the controller computes from it)
         self._by_velocity = op.residual_velocity_range_m_s > 0.0
@@ -134,6 +120,45 @@ class RbfObserver:
         self._dW = np.zeros_like(self.W)   # preallocated: no per-sample arrays in the update
         self._g = np.zeros(2)
         self.reset()
+
+    def design(self, model: PlantParams) -> ObserverDesign:
+        """The model-dependent part of the observer: eq. (1)'s coefficients, the exact one-sample step,
+        the predictor-corrector gain L_d and eq. (11)'s direction (for leakage rescheduling,
+        core.loop_gain.LeakageSchedule; the NN's normalisation stays the configured model's)."""
+        op, period_s = self.op, self.period_s
+        c = coefficients(model)
+        lin = linear_step(c, period_s)
+        zp = [math.exp(-op.pole_fast_rad_s * period_s), math.exp(-op.pole_slow_rad_s * period_s)]
+        n = 2 + self.disturbance_order
+        phi = np.zeros((n, n))
+        phi[:2, :2] = lin.phi
+        if self.disturbance_order >= 1:
+            phi[:2, 2], phi[2, 2] = lin.gd0, 1.0
+        if self.disturbance_order == 2:
+            phi[:2, 3], phi[2, 3], phi[3, 3] = lin.gd1, period_s, 1.0
+        zp += [math.exp(-op.disturbance_pole_rad_s * period_s)] * self.disturbance_order
+        if op.measurement_noise_std_N > 0.0 and self.disturbance_order >= 1:
+            # noise-aware bandwidth (issue 13 item 6): the gain trades the F_L noise variance against a
+            # random walk of the lumped residual (and of its rate for order 2); no process noise on
+            # F_L, x_v: what the model misses is in the residual, not in white noise on them
+            q = np.zeros(n)
+            q[-1] = op.disturbance_walk ** 2 * period_s
+            ld = kalman_gain(phi, q, op.measurement_noise_std_N ** 2).tolist()
+        else:
+            ld = discrete_gain(phi, zp).tolist()
+        l1, l2 = continuous_gain(c.n1, c.n3, c.tau, op.pole_fast_rad_s, op.pole_slow_rad_s)
+        ac = np.array([[-c.n3 - l1, c.n1], [-l2, -1.0 / c.tau]])
+        acn = np.diag(1.0 / self._norm) @ ac @ np.diag(self._norm)
+        # eq. (11) direction (y_n^T C A_cn^{-1})^T, per unit normalised output error
+        direction = np.linalg.solve(acn.T, np.array([1.0, 0.0])) * op.nn_output_scale
+        return ObserverDesign(c, lin, tuple(ld + [0.0] * (4 - n)), direction)
+
+    def use_design(self, d: ObserverDesign) -> None:
+        """Switch to design ``d`` between two samples, bumpless: the lumped residual state takes up the
+        change of eq. (1)'s -n3 F_L + n4 at the current estimate, so the next prediction is unchanged."""
+        if self.disturbance_order >= 1:
+            self.disturbance_N_s += (d.c.n3 - self.c.n3) * self.force_N - (d.c.n4 - self.c.n4)
+        self.c, self.lin, self.ld, self._dir = d
 
     def reset(self, force_N: float = 0.0, spool_A: float = 0.0) -> None:
         """Start from (force_N, spool_A) with fresh seeded initial weights W0 ~ U[0, weight_init_max]."""

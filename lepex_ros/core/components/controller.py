@@ -270,9 +270,17 @@ class ControllerComponent:
     @staticmethod
     def _new_loop(cfg: Config, scenario: Scenario, kind: str) -> ForceLoop:
         try:
-            return ForceLoop(kind, scenario.model_params(cfg.plant), cfg, valve_flow=scenario.model_valve_flow)
+            # the leakage designs before the loop runs (one costs ~5 ms; a switch then only swaps them)
+            loop = ForceLoop(kind, scenario.model_params(cfg.plant), cfg, valve_flow=scenario.model_valve_flow,
+                             precompute_designs=True)
         except (ArithmeticError, ValueError) as exc:
             raise ValueError(f"cannot build the {kind} controller from these values: {exc}") from None
+        for j, d in enumerate(loop._designs.computed() if loop._designs is not None else ()):
+            gains = d.k_nominal + d.k_fallback + d.k_hold + (d.volts_per_N,)
+            if not all(math.isfinite(g) for g in gains):
+                raise ValueError(f"cannot build the {kind} controller from these values: the gains of leakage "
+                                 f"design {j} (factor {loop._designs.factors[j]:g}) are not finite {gains}")
+        return loop
 
     # ------------------------------------------------------------ inputs
     def preview_buffer(self) -> Preview:

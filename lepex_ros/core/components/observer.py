@@ -161,12 +161,16 @@ class ObserverComponent:
     def _new_estimator(cfg: Config, scenario: Scenario) -> Estimator:
         try:
             est = Estimator(scenario.model_params(cfg.plant), cfg, scenario.initial_force_N,
-                            valve_flow=scenario.model_valve_flow)
+                            valve_flow=scenario.model_valve_flow, precompute_designs=True)
         except (ArithmeticError, ValueError) as exc:     # numpy's LinAlgError is a ValueError
             raise ValueError(f"cannot build the observer from these values: {exc}") from None
         gains = est.observer.ld
         if not all(math.isfinite(g) for g in gains):
             raise ValueError(f"cannot build the observer from these values: its gains are not finite {gains}")
+        for j, d in enumerate(est._designs.computed() if est._designs is not None else ()):
+            if not all(math.isfinite(g) for g in d.ld):
+                raise ValueError(f"cannot build the observer from these values: the gains of leakage design {j} "
+                                 f"(factor {est._designs.factors[j]:g}) are not finite {d.ld}")
         return est
 
     def _set_estimator(self, estimator: Estimator) -> None:

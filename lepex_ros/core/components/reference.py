@@ -209,10 +209,12 @@ def start_blend(profile: Reference, start_force_N: float, loop: LoopParams):
     """The reference to deliver from a start at the measured ``start_force_N`` (the first sample):
     a :class:`StartBlend` into ``profile`` over ``loop.start_blend_s``, or ``profile`` itself when
     the blend is off (0 s), the force is unknown (not finite) or within ``loop.start_blend_min_N``
-    of the profile's start (a start at rest on the profile, the sim backend's: nothing to blend)."""
+    of the profile's start with the profile starting slower than ``loop.start_blend_min_rate_N_s``
+    (a start at rest on a profile at rest: nothing to blend)."""
     blend_s = loop.start_blend_s
     if not (blend_s > 0.0 and math.isfinite(start_force_N)):
         return profile
-    if abs(start_force_N - profile.sample(0.0)[0]) <= loop.start_blend_min_N:
+    r0, dr0, _ = profile.sample(0.0)
+    if abs(start_force_N - r0) <= loop.start_blend_min_N and abs(dr0) <= loop.start_blend_min_rate_N_s:
         return profile
     return StartBlend(profile, start_force_N, blend_s)
