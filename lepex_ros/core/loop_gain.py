@@ -155,10 +155,6 @@ class LoopGainMap:
         """Index of the leakage design in use (0: the model as configured)."""
         return self.schedule.level if self.schedule is not None else 0
 
-    @property
-    def leakage_factor(self) -> float:
-        return self.schedule.factor if self.schedule is not None else 1.0
-
     def reset(self) -> None:
         if self.estimator is not None:
             self.estimator.reset()
@@ -212,10 +208,6 @@ class LeakageSchedule:
         self.level = 0
         self.changes = 0
 
-    @property
-    def factor(self) -> float:
-        return self.factors[self.level]
-
     def wanted(self, ratio: float) -> float:
         """Grid steps (real) of the factor wanted for the ratio g: log(max(1, floor / g)) / log(ratio)."""
         return math.log(self.floor / ratio) / self.log_step if ratio < self.floor else 0.0
@@ -249,9 +241,9 @@ class DesignBank:
             for j in range(len(self.factors)):
                 self[j]
 
-    def computed(self) -> tuple:
-        """The designs computed so far, by level (all of them after ``precompute``)."""
-        return tuple(self._cache[j] for j in sorted(self._cache))
+    def computed(self) -> dict:
+        """{level: design} computed so far (every level after ``precompute``)."""
+        return dict(sorted(self._cache.items()))
 
     def __getitem__(self, j: int):
         d = self._cache.get(j)

@@ -275,7 +275,7 @@ class ControllerComponent:
                              precompute_designs=True)
         except (ArithmeticError, ValueError) as exc:
             raise ValueError(f"cannot build the {kind} controller from these values: {exc}") from None
-        for j, d in enumerate(loop._designs.computed() if loop._designs is not None else ()):
+        for j, d in (loop._designs.computed().items() if loop._designs is not None else ()):
             gains = d.k_nominal + d.k_fallback + d.k_hold + (d.volts_per_N,)
             if not all(math.isfinite(g) for g in gains):
                 raise ValueError(f"cannot build the {kind} controller from these values: the gains of leakage "

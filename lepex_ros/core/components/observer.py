@@ -167,7 +167,7 @@ class ObserverComponent:
         gains = est.observer.ld
         if not all(math.isfinite(g) for g in gains):
             raise ValueError(f"cannot build the observer from these values: its gains are not finite {gains}")
-        for j, d in enumerate(est._designs.computed() if est._designs is not None else ()):
+        for j, d in (est._designs.computed().items() if est._designs is not None else ()):
             if not all(math.isfinite(g) for g in d.ld):
                 raise ValueError(f"cannot build the observer from these values: the gains of leakage design {j} "
                                  f"(factor {est._designs.factors[j]:g}) are not finite {d.ld}")
