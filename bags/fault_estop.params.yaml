@@ -62,10 +62,11 @@
       spool_range_A: 0.0154
       alpha_range_N_s: 8000.0
       nn_weight_radius_V: 0.1
-      nn_dead_zone_N: 0.0
+      nn_dead_zone_N: 0.15
       nn_error_filter_rad_s: 0.0
       nn_input_error_clip_N: 10.0
       oscillation_step_N: 2.0
+      oscillation_swing_N: 2.0
       oscillation_min_hz: 40.0
       oscillation_window_s: 0.05
       robust_fallback: true

@@ -118,7 +118,11 @@ def namespace_remaps(namespace: str) -> list[tuple[str, str]]:
 # JointState `name` layouts (position / velocity / effort meanings: docs/ros_interfaces.md)
 MEASUREMENT_NAMES = ["ankle", "cylinder", "load_force", "pressure_A", "pressure_B", "valve"]
 TRUTH_NAMES = ["load_force", "spool"]
-ESTIMATE_NAMES = ["load_force", "spool"]
+# the estimate carries the leakage-rescheduling level its observer used (position[2], an integer), so the
+# controller applies the same design at the same sample (docs/ros_interfaces.md); bags recorded before
+# 2026-12-24 17:40 UTC hold the two-joint layout, which still parses (no level: the controller's own)
+ESTIMATE_NAMES = ["load_force", "spool", "leakage"]
+ESTIMATE_NAMES_V1 = ["load_force", "spool"]
 COMMAND_NAMES = ["valve"]
 REFERENCE_JOINT = "load_force"
 

@@ -12,6 +12,7 @@ elements starting off their profile get ClosedLoop's bumpless start (loop.start_
 Short runs (1-1.5 s).
 """
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -39,7 +40,8 @@ ROBUST_KINEMATIC = dataclasses.replace(SCENARIOS["robust"], name="robust_kinemat
 # mismatch and valve cases then trip the monitor and fall back, which exercises those masked branches
 # (the regression order is batch-wide, so it stays the default here)
 BEFORE = {"controller__design_tau_factor": 1.0, "controller__gain_regressors": "separate",
-          "controller__leakage_schedule": False}
+          "controller__leakage_schedule": False, "controller__nn_dead_zone_N": 0.0,
+          "controller__oscillation_swing_N": 0.0}
 
 
 def _element(cfg, scenario, model_scale=None, truth_set=None, reference=None, duration_s=1.5, **sets):
@@ -226,3 +228,24 @@ def test_bumpless_start_blends_each_element_as_the_scalar_loop(cfg):
     assert r0[2] == pytest.approx(40.0) and r0[3] == pytest.approx(0.0)                            # the profile
     k = int(round(0.2 / els[0].cfg.loop.sample_period_s))
     assert got[0].trace["ref_N"][k] == got[2].trace["ref_N"][k]   # the profile's own floats after the blend
+
+
+def test_the_swing_detector_trips_each_element_as_the_scalar_loop():
+    """Shipped campaign sample 193 at noise seed + 1000 (the NN's 125 Hz limit cycle; the swing rule
+    freezes it at 0.118 s), beside the same sample with the swing rule off and with the NN off."""
+    from lepex_ros.app.campaign import RunTask, _prepare, draw_samples, load_box
+    from lepex_ros.core.params import load_config
+
+    box = load_box(Path(__file__).parent.parent / "config" / "uncertainty_box.yaml")
+    s = draw_samples(box, 256, 1)[192]
+    s = dataclasses.replace(s, noise_seed=s.noise_seed + 1000)
+    cfg = load_config(Path(__file__).parent.parent / "config" / "paper_rig.yaml")
+    els = []
+    for sets in ({}, {"controller.oscillation_swing_N": 0.0}, {"controller.nn_enabled": False}):
+        c, sc, ref = _prepare(RunTask(s, "full", cfg.replace(**sets) if sets else cfg, box.scenario, 0.6, 0.01))
+        els.append(BatchElement(c, sc, ref, 0.6))
+    bl = BatchLoop(els)
+    bl.run(record=False)
+    assert np.isfinite(bl.freeze_time_s).tolist() == [True, False, False]
+    assert bl.freeze_time_s[0] == pytest.approx(0.118)
+    _assert_each_equals_its_scalar_run(els)

@@ -32,7 +32,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 
 from lepex_ros.core.loop import Estimate, Measurement
-from lepex_ros.interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES, TRUTH_NAMES
+from lepex_ros.interfaces import COMMAND_NAMES, ESTIMATE_NAMES, ESTIMATE_NAMES_V1, MEASUREMENT_NAMES, TRUTH_NAMES
 from lepex_ros.ros import codecs
 from lepex_ros.ros import conversions as conv
 from lepex_ros.ros.codecs import COMMAND, ESTIMATE, MEASUREMENT, TRUTH, JointStateCodec, JointStateView
@@ -186,12 +186,12 @@ def test_encode_is_serialize_message(case):
 
 
 def test_encode_none_restores_nan_after_values():
-    ESTIMATE.encode(1, (1.0, 2.0), (3.0, 4.0), (5.0, 6.0))
-    data = ESTIMATE.encode(2, (7.0, 8.0))
+    ESTIMATE.encode(1, (1.0, 2.0, 0.0), (3.0, 4.0, 0.5), (5.0, 6.0, 0.5))
+    data = ESTIMATE.encode(2, (7.0, 8.0, 1.0))
     back = deserialize_message(data, JointState)
-    assert list(back.position) == [7.0, 8.0]
+    assert list(back.position) == [7.0, 8.0, 1.0]
     assert all(math.isnan(v) for v in list(back.velocity) + list(back.effort))
-    assert data == _zero_padding(serialize_message(_msg("estimate", 2, (7.0, 8.0))), ESTIMATE_NAMES)
+    assert data == _zero_padding(serialize_message(_msg("estimate", 2, (7.0, 8.0, 1.0))), ESTIMATE_NAMES)
 
 
 def test_encode_rejects_wrong_count_and_stamp():
@@ -300,10 +300,10 @@ def test_encoders_decode_to_what_was_filled(m, e, u, ns):
 
 def test_view_is_reused():
     """Documented: decode refills one view per codec; a caller must not keep it."""
-    first = ESTIMATE.decode(ESTIMATE.encode(1, (1.0, 2.0), (3.0, 4.0), (5.0, 6.0)))
-    assert first.position == (1.0, 2.0)
-    second = ESTIMATE.decode(ESTIMATE.encode(2, (7.0, 8.0), (3.0, 4.0), (5.0, 6.0)))
-    assert second is first and first.position == (7.0, 8.0) and first.header.stamp.nanosec == 2
+    first = ESTIMATE.decode(ESTIMATE.encode(1, (1.0, 2.0, 0.0), (3.0, 4.0, 0.0), (5.0, 6.0, 0.0)))
+    assert first.position == (1.0, 2.0, 0.0)
+    second = ESTIMATE.decode(ESTIMATE.encode(2, (7.0, 8.0, 3.0), (3.0, 4.0, 0.0), (5.0, 6.0, 0.0)))
+    assert second is first and first.position == (7.0, 8.0, 3.0) and first.header.stamp.nanosec == 2
     assert TRUTH.decode(TRUTH.encode(1, (1.0, 2.0))) is not first   # one view per codec
     assert first.name is ESTIMATE.names
 
@@ -311,13 +311,14 @@ def test_view_is_reused():
 def test_frame_id_goes_through_the_fallback():
     for name in LAYOUTS:
         values = [0.5] * len(CODECS[name].names)
-        msg = _msg(name, 123_456_789_012, values, values, values)
+        pos = values[:2] + [1.0] if name == "estimate" else values     # the level is an integer
+        msg = _msg(name, 123_456_789_012, pos, values, values)
         msg.header.frame_id = "rig"
         out = CODECS[name].decode(serialize_message(msg))
         assert isinstance(out, JointState) and out == msg
         assert _outcome(name, out)[0] == "ok"
         assert codecs.stamp_ns(serialize_message(msg)) == 123_456_789_012
-    est = _msg("estimate", 1, (1.0, 2.0), (3.0, 4.0), (5.0, 6.0))
+    est = _msg("estimate", 1, (1.0, 2.0, 0.0), (3.0, 4.0, 0.0), (5.0, 6.0, 0.0))
     est.header.frame_id = "rig"
     assert conv.parse_estimate(ESTIMATE.decode(serialize_message(est)), Estimate()).innovation_N == 5.0
 
@@ -357,12 +358,40 @@ def test_wrong_layouts_rejected(name):
         variants["short velocity"] = (names, n, n - 1, n)
     if name == "estimate":
         variants["long effort"] = (names, n, n, n + 1)
+        # the two-joint layout without the level is the one of older bags (it parses: test below)
+        variants["missing joint"] = (names[:1], 1, 1, 1)
+        variants["old names, new sizes"] = (ESTIMATE_NAMES_V1, n, n, n)
     for what, (nm, n_pos, n_vel, n_eff) in variants.items():
         msg = JointState()
         msg.name, msg.position = nm, [0.5] * n_pos
         msg.velocity, msg.effort = [0.5] * n_vel, [0.5] * n_eff
         text = _layout_rejected(name, serialize_message(msg))
         assert name[:4] in text or "valve" in text, (what, text)
+
+
+def test_estimate_carries_the_leakage_level_and_the_old_layout_still_parses():
+    """position[2] is the observer's leakage-rescheduling level: an integer within the reader's grid
+    (``InputBounds.leakage_level_max``); the two-joint layout of older bags parses with level -1."""
+    from lepex_ros.core.checks import InputBounds, OUT_OF_RANGE, NON_FINITE
+
+    e = Estimate(force_N=100.0, spool_A=1e-3, leakage_level=3)
+    out = conv.parse_estimate(ESTIMATE.decode(codecs.encode_estimate(e, 10**9)), Estimate())
+    assert out.leakage_level == 3 and out.force_N == 100.0
+    grid = InputBounds(leakage_level_max=2.0)
+    for level, reason in ((3.0, OUT_OF_RANGE), (1.5, OUT_OF_RANGE), (-2.0, OUT_OF_RANGE), (math.nan, NON_FINITE)):
+        msg = _msg("estimate", 1, (100.0, 1e-3, level), (0.0, 0.0, math.nan), (0.0, 0.0, math.nan))
+        with pytest.raises(BadMessage, match="leakage level") as exc:
+            conv.parse_estimate(ESTIMATE.decode(serialize_message(msg)), Estimate(), grid)
+        assert exc.value.reason == reason
+    assert conv.parse_estimate(ESTIMATE.decode(codecs.encode_estimate(Estimate(leakage_level=2), 1)), Estimate(),
+                               grid).leakage_level == 2
+    old = JointState()
+    old.name, old.position, old.velocity, old.effort = ESTIMATE_NAMES_V1, [5.0, 2e-3], [1.0, 2.0], [0.5, math.nan]
+    got = conv.parse_estimate(ESTIMATE.decode(serialize_message(old)), Estimate(leakage_level=4), grid)
+    assert (got.leakage_level, got.force_N, got.residual_spool_A_s, got.innovation_N) == (-1, 5.0, 2.0, 0.5)
+    old.position = [5.0]
+    with pytest.raises(BadMessage, match="position has 1 values, expected 2"):
+        conv.parse_estimate(ESTIMATE.decode(serialize_message(old)), Estimate())
 
 
 @pytest.mark.parametrize("name", LAYOUTS)

@@ -154,6 +154,70 @@ def test_the_cores_switch_at_the_same_sample_and_stay(cfg):
     assert np.all(np.diff(levels) >= 0)          # the estimate falls from the prior g = 1: up only
 
 
+def _lossy_run(cfg, carried: bool):
+    """`paper` with the model's K_c 0.1x, 3 s, the controller's core missing 10 % of the samples in its
+    loop-gain estimator (a late or dropped pair on the node stack); ``carried`` False: the estimate
+    carries no level (a bag from before it did), so the controller follows its own schedule."""
+    mm = apply(cfg, get_scenario("paper"), Mismatch.parse(f"{KC}=0.1"))
+    cl = ClosedLoop(mm.cfg, mm.scenario, "adaptive", None)
+    cl.driver.enable()
+    lg, loop = cl.loop.loop_gain, cl.loop
+    fed, compute = lg.observe, loop.compute
+    rng = np.random.default_rng(1)
+
+    def lossy(sample, *args):
+        return lg.estimator.gain if rng.random() < 0.1 else fed(sample, *args)
+
+    def legacy(m, e, ref):
+        e.leakage_level = -1
+        return compute(m, e, ref)
+
+    lg.observe = lossy
+    if not carried:
+        loop.compute = legacy
+    apart, err = [], []
+    for m, e, r, *_ in cl.run(3001):
+        apart.append(cl.estimator._level - loop._level)
+        err.append(m.true_force_N - r[0])
+    return np.array(apart), float(np.abs(err[1000:]).max()), loop._level
+
+
+def test_the_controller_follows_the_level_its_estimate_carries(cfg):
+    """Each core feeds its own loop-gain estimator, and a controller that misses samples lags the
+    observer's schedule. Measured with 10 % missed: following its own schedule, the controller's level
+    differs from the observer's on 168 samples (during the climb to level 7, up to 0.63 s) and the
+    double-shifted residual states cost 4.53 N over t >= 1 s against 0.29 N; following the level the
+    estimate carries, the levels never differ and the error is that of the loss-free run."""
+    apart, err, level = _lossy_run(cfg, carried=True)
+    assert not apart.any() and level >= 7
+    own_apart, own_err, own_level = _lossy_run(cfg, carried=False)
+    assert np.count_nonzero(own_apart) > 50 and own_level == level
+    mm = apply(cfg, get_scenario("paper"), Mismatch.parse(f"{KC}=0.1"))
+    clean = run_closed_loop(mm.cfg, mm.scenario, "adaptive", duration_s=3.0).metrics["max_abs_error_N"]
+    assert err == pytest.approx(clean, rel=1e-9)
+    assert own_err > 5 * err
+
+
+def test_a_level_outside_the_grid_is_refused(cfg):
+    """The controller's core refuses an estimate's level its grid does not have (the node's input check
+    rejects it first: test_codecs); the level it uses stays."""
+    mm = apply(cfg, get_scenario("paper"), Mismatch.parse(f"{KC}=0.1"))
+    cl = ClosedLoop(mm.cfg, mm.scenario, "adaptive", None)
+    cl.driver.enable()
+    compute = cl.loop.compute
+    n = len(cl.loop._designs.factors)
+
+    def bad(m, e, ref):
+        e.leakage_level = n
+        return compute(m, e, ref)
+
+    cl.loop.compute = bad
+    with pytest.raises(ValueError, match=f"estimate leakage level {n}: this controller's leakage schedule has {n} levels"):
+        for _ in cl.run(100):
+            pass
+    assert cl.loop._level == 0
+
+
 def test_reset_restores_the_configured_designs(cfg):
     mm = apply(cfg, get_scenario("paper"), Mismatch.parse(f"{KC}=0.1"))
     model = mm.scenario.model_params(mm.cfg.plant)

@@ -119,10 +119,14 @@ def _batch_elements(cfg):
     from test_batch_loop import _element
 
     kc = "flow_pressure_coeff_m3_per_s_Pa=2.6"
-    on = {"controller__gain_adaptation": True, "controller__design_tau_factor": 1.0}
+    # the NN as it was when these were measured (no dead zone, no swing rule): the off element oscillates
+    # on the fallback, and its trajectory with the dead zone amplifies the plant's last-bit differences
+    # between the batch and the scalar integration (1e-19 m/s in x_c' at 35 ms) to 1.8e-8 N by 45 ms
+    was = {"controller__nn_dead_zone_N": 0.0, "controller__oscillation_swing_N": 0.0}
+    on = {"controller__gain_adaptation": True, "controller__design_tau_factor": 1.0, **was}
     return [
         _element(cfg, "paper", kc, **on, controller__gain_min=0.05, controller__gain_filter_hz=0.0),
-        _element(cfg, "paper", kc, controller__gain_adaptation=False, controller__design_tau_factor=1.0),
+        _element(cfg, "paper", kc, controller__gain_adaptation=False, controller__design_tau_factor=1.0, **was),
         _element(cfg, "paper", kc, **on),     # the defaults: gain_min 1, the 10 Hz filter
         _element(cfg, "paper", "flow_gain_m3_per_s_A=2.0", **on, controller__gain_min=0.05, controller__gain_smoothing_s=0.0,
                  controller__gain_regressors="separate"),

@@ -69,7 +69,7 @@ def test_dead_zone_stops_learning_on_pure_noise(cfg):
     noise without the dead zone does; an error beyond it learns only the part beyond it."""
     dz = 0.3
     nn, c = _nn(cfg, **{"controller.nn_dead_zone_N": dz})
-    free, _ = _nn(cfg)
+    free, _ = _nn(cfg, **{"controller.nn_dead_zone_N": 0.0})
     v_per_N = c.n3 / (c.n1 * c.ks)
     rng = np.random.default_rng(11)
     for _ in range(5000):
@@ -81,7 +81,7 @@ def test_dead_zone_stops_learning_on_pure_noise(cfg):
     assert np.all(nn.W == 0.0)
     assert free.weight_norm() > 1e-5
     # 0.5 N of error with a 0.3 N dead zone learns as 0.2 N does without one
-    a, b = _nn(cfg, **{"controller.nn_dead_zone_N": dz})[0], _nn(cfg)[0]
+    a, b = _nn(cfg, **{"controller.nn_dead_zone_N": dz})[0], _nn(cfg, **{"controller.nn_dead_zone_N": 0.0})[0]
     for m, e in ((a, 0.5), (b, 0.2)):
         m.output(1e-3, 100.0)
         m.adapt(e * v_per_N)
@@ -113,8 +113,43 @@ def test_monitor_ignores_noise_and_steps_and_trips_on_an_oscillation(cfg):
     mon.reset(hard=True)
     assert mon.reason == "" and not mon(0.0)
     # off: never trips
-    off = OscillationMonitor(cfg.replace(**{"controller.oscillation_step_N": 0.0}).controller, T)
+    off = OscillationMonitor(cfg.replace(**{"controller.oscillation_step_N": 0.0,
+                                            "controller.oscillation_swing_N": 0.0}).controller, T)
     assert not any(off(49.0 * math.sin(2 * math.pi * 296.0 * i * T)) for i in range(300))
+
+
+def test_swing_detector_counts_an_oscillation_slower_than_the_sample_rate(cfg):
+    """A +-5 N error at 125 Hz (the NN limit cycle of campaign sample 193, below): its per-sample steps
+    are small at the peaks, so the step rule alone never counts it; the swing rule (beyond +-2 N about
+    the mean, alternating) trips within 30 ms. Neither trips on sensor noise, a reference step's
+    decay or a slow, large tracking error (+-8 N at 5 Hz: a gait reference's error in a bad sample)."""
+    cp = cfg.controller
+    assert cp.oscillation_swing_N == 2.0                              # on by default
+    steps_only = cfg.replace(**{"controller.oscillation_swing_N": 0.0}).controller
+
+    def osc(i):
+        return 5.0 * math.sin(2 * math.pi * 125.0 * i * T + 0.3)
+
+    mon = OscillationMonitor(steps_only, T)
+    assert not any(mon(osc(i), i * T) for i in range(300))
+    mon = OscillationMonitor(cp, T)
+    trip = next(i for i in range(300) if mon(osc(i), i * T))
+    assert trip < 30 and "swings beyond +-2 N" in mon.reason
+    rng = np.random.default_rng(4)
+    quiet = OscillationMonitor(cp, T)
+    k = 0
+    for _ in range(3000):                         # noise on F_L as on `robust`
+        assert not quiet(rng.normal(0.0, 0.16), k * T)
+        k += 1
+    for i in range(500):                          # a 120 N step's decay
+        assert not quiet(120.0 * math.exp(-i / 5.0) + rng.normal(0.0, 0.16), k * T)
+        k += 1
+    for i in range(3000):                         # slow and large: not an oscillation
+        assert not quiet(8.0 * math.sin(2 * math.pi * 5.0 * i * T) + rng.normal(0.0, 0.16), k * T)
+        k += 1
+    # a trip resets the swing state: a hard reset starts counting afresh
+    mon.reset(hard=True)
+    assert mon.reason == "" and mon._side == 0 and not mon(0.0)
 
 
 def _oscillating_input(k: int) -> ControlInput:
@@ -185,13 +220,14 @@ def test_controller_freezes_decays_then_falls_back_and_the_component_reports_it(
 # ----------------------------------------------------------------- closed loop, the issue's cases
 # The law as it was on 2026-12-24 at 13:50 UTC, before the leakage rescheduling, the tied loop-gain
 # regressors, the order-1 residual regression, the design valve time constant, the rate start, the
-# observer NN off and the new hold poles: the cases below then oscillate or saturate, which is what the
+# observer NN off, the new hold poles, the NN dead zone and the swing detector: the cases below then oscillate or saturate, which is what the
 # safety mechanisms (the monitor, the fallback, the NN input clip, relearning) are tested on; the tests
 # also check what today's default makes of each case.
 BEFORE = {"controller__design_tau_factor": 1.0, "controller__gain_regressors": "separate",
           "controller__leakage_schedule": False, "controller__residual_regression_order": 2,
           "controller__hold_pole_fast_rad_s": 2000.0, "controller__hold_pole_slow_rad_s": 200.0,
-          "observer__nn_output_scale": 1e-3, "loop__start_blend_min_rate_N_s": 1e9}
+          "observer__nn_output_scale": 1e-3, "loop__start_blend_min_rate_N_s": 1e9,
+          "controller__nn_dead_zone_N": 0.0, "controller__oscillation_swing_N": 0.0}
 
 
 @functools.lru_cache(maxsize=None)
@@ -279,3 +315,30 @@ def test_nn_relearning_on_the_fallback(shipped_box):
     off = run_one(RunTask(s, "controller_nn_off", cfg, box.scenario, 3.0, 0.01))
     assert on["stable"] and on["max_abs_error_N"] <= 0.4 * off["max_abs_error_N"], (on, off)
     assert frozen["max_abs_error_N"] > 0.9 * off["max_abs_error_N"]
+
+
+def _shipped_sample_193(**over):
+    """Sample 193 of the shipped campaign (seed 1; `multisine`, model K_c 7.2x, tau 0.76x, truth Coulomb
+    friction 277 N) with its noise seed + 1000, as `lepex campaign` runs it, 3 s."""
+    import dataclasses
+
+    from lepex_ros.app.campaign import RunTask, draw_samples, load_box, run_one
+
+    box = load_box("config/uncertainty_box.yaml")
+    s = draw_samples(box, 256, 1)[192]
+    assert s.index == 193 and s.reference == "multisine"
+    s = dataclasses.replace(s, noise_seed=s.noise_seed + 1000)
+    cfg = load_config("config/paper_rig.yaml")
+    cfg = cfg.replace(**{k.replace("__", "."): v for k, v in over.items()}) if over else cfg
+    return run_one(RunTask(s, "full", cfg, box.scenario, 3.0, 0.01))
+
+
+def test_the_swing_detector_stops_the_nn_limit_cycle_of_sample_193():
+    """The learnt NN map, at its projection radius, acts as a steep feedback of the force error through
+    its input alpha_1 = -K1 z_1 + r' and holds a +-5 N, 125 Hz limit cycle from the start: 6.65 N with
+    the step rule alone against 0.79 N with the NN off. The swing rule freezes the NN at 0.118 s:
+    0.68 N (docs/results.md, "The NN's own feedback")."""
+    on, steps_only = _shipped_sample_193(), _shipped_sample_193(controller__oscillation_swing_N=0.0)
+    off = _shipped_sample_193(controller__nn_enabled=False)
+    assert steps_only["max_abs_error_N"] > 5.0 * off["max_abs_error_N"]
+    assert on["max_abs_error_N"] <= off["max_abs_error_N"]

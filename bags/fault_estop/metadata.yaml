@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 10276250687
+    nanoseconds: 9344753345
   starting_time:
-    nanoseconds_since_epoch: 1798125492843819844
-  message_count: 10192
+    nanoseconds_since_epoch: 1798132985296294984
+  message_count: 10134
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -50,7 +50,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-    message_count: 2501
+    message_count: 2500
   - topic_metadata:
       name: /lepex/estimate
       type: sensor_msgs/msg/JointState
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 139
+    message_count: 91
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -138,7 +138,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 49
+    message_count: 40
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -146,9 +146,9 @@ rosbag2_bagfile_information:
   files:
   - path: fault_estop_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1798125492843819844
+      nanoseconds_since_epoch: 1798132985296294984
     duration:
-      nanoseconds: 10276250687
-    message_count: 10192
+      nanoseconds: 9344753345
+    message_count: 10134
   custom_data: {}
   ros_distro: jazzy

@@ -110,7 +110,7 @@ __all__ = [
 # The contract of docs/ros_interfaces.md, shared with the nodes (lepex_ros.interfaces is ROS-free).
 from ..bag.mcap_scan import MCAP_MAGIC, McapScan, read_mcap_messages_tolerant  # noqa: E402,F401
 from ..interfaces import COMMAND_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, REFERENCE_TOPIC  # noqa: E402
-from ..interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, JOINT_STATE, JOINT_TRAJECTORY,  # noqa: E402,F401
+from ..interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, ESTIMATE_NAMES_V1, JOINT_STATE, JOINT_TRAJECTORY,  # noqa: E402,F401
                           MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES)
 from ..interfaces import LOOP_TOPIC_TYPES as CONTRACT_TYPES  # noqa: E402
 from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC  # noqa: E402
@@ -145,6 +145,7 @@ FIELD_DOC = {
     "residual_spool_A_s": "/lepex/estimate velocity[1]: residual of dx_v/dt [A/s]",
     "innovation_N": "/lepex/estimate effort[0] [N]",
     "residual_force_accel_N_s2": "/lepex/estimate effort[1]: rate of the force residual [N/s^2]",
+    "leakage_level": "/lepex/estimate position[2]: the leakage-rescheduling level the observer used (NaN: not recorded)",
     "ref_N": "reference r at the stamp [N]: the newest /lepex/reference preview starting at or before it, "
              "point round((k - start)/T), Taylor to k (the controller's rule)",
     "ref_rate_N_s": "reference r' at the stamp [N/s] (same rule)",
@@ -255,9 +256,13 @@ def _decode_truth(msg) -> list[float]:
 
 
 def _decode_estimate(msg) -> list[float]:
+    if list(msg.name) == ESTIMATE_NAMES_V1:     # recorded before the estimate carried its leakage level
+        return (_seq(msg.position, 2, "estimate position") + _seq(msg.velocity, 2, "estimate velocity", pad=True)
+                + _seq(msg.effort, 2, "estimate effort", pad=True) + [math.nan])
     _names(msg, ESTIMATE_NAMES, "estimate")
-    return (_seq(msg.position, 2, "estimate position") + _seq(msg.velocity, 2, "estimate velocity", pad=True)
-            + _seq(msg.effort, 2, "estimate effort", pad=True))
+    pos = _seq(msg.position, 3, "estimate position")
+    return (pos[:2] + _seq(msg.velocity, 2, "estimate velocity", pad=True)
+            + _seq(msg.effort, 2, "estimate effort", pad=True) + pos[2:])
 
 
 def _decode_preview(data: bytes, out: Preview) -> Preview:
@@ -303,7 +308,7 @@ SPECS = (
     _Spec("truth", TRUTH_TOPIC, ("force_true_N", "spool_true_A"), _decode_truth, "last"),
     _Spec("estimate", ESTIMATE_TOPIC,
           ("force_hat_N", "spool_hat_A", "residual_force_N_s", "residual_spool_A_s", "innovation_N",
-           "residual_force_accel_N_s2"), _decode_estimate, "last"),
+           "residual_force_accel_N_s2", "leakage_level"), _decode_estimate, "last"),
     _Spec("reference", REFERENCE_TOPIC, ("ref_N", "ref_rate_N_s", "ref_accel_N_s2"), None, "preview"),
     _Spec("command", COMMAND_TOPIC, ("u_cmd_V",), _decode_command, "first"),
 )

@@ -291,10 +291,10 @@ def rerun_controller(run: RunData, cfg: Config, scenario: str | Scenario = "pape
     safety = {**spec_defaults(CONTROLLER_SAFETY_SPECS), **(safety or {})}
     comp = ControllerComponent()
     comp.configure(cfg, sc, kind, safety, runout_mode)
-    bounds = input_bounds(cfg.plant, safety)
+    bounds = input_bounds(cfg.plant, safety, cfg.controller)
     f = run.fields
     est_cols = [f[n].tolist() for n in ("force_hat_N", "spool_hat_A", "residual_force_N_s", "residual_spool_A_s",
-                                        "innovation_N", "residual_force_accel_N_s2")]
+                                        "innovation_N", "residual_force_accel_N_s2", "leakage_level")]
     flagged = (run.has_estimate & ~np.isfinite(f["force_hat_N"]) & ~np.isfinite(f["spool_hat_A"])).tolist()
     # the events in log order: (log ns, topic order, index); a tie keeps measurement, estimate, preview
     events = []
@@ -327,8 +327,9 @@ def rerun_controller(run: RunData, cfg: Config, scenario: str | Scenario = "pape
                 item = BadMessage("estimate: the observer's fault flag", OBSERVER_FAULT)
             else:
                 (e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
-                 accel) = (c[k] for c in est_cols)
+                 accel, level) = (c[k] for c in est_cols)
                 e.residual_force_accel_N_s2 = accel if math.isfinite(accel) else 0.0
+                e.leakage_level = int(level) if math.isfinite(level) else -1   # NaN: a bag from before the level
                 item = checked(check_estimate, e, bounds)
             out = comp.on_estimate(int(run.samples[k]), item)
         else:

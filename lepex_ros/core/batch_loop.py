@@ -335,6 +335,8 @@ class BatchLoop:
         self.fb_relearn = np.array([cp.fallback_nn_relearn for cp in cps])
         mons = [c.monitor for c in ctrls]
         self.mon_step = _arr([m.step_N for m in mons])
+        self.mon_swing = _arr([m.swing_N for m in mons])
+        self.mon_a_mean = _arr([m._a_mean for m in mons])
         self.mon_a = _arr([m._a for m in mons])
         self.mon_max = _arr([m._rate_max for m in mons])
         regs = [c.regression for c in ctrls]
@@ -533,6 +535,7 @@ class BatchLoop:
         self.projections = np.zeros(B, dtype=int)
         self.mon_has = np.zeros(B, dtype=bool)
         self.mon_z, self.mon_dz, self.mon_rate = z.copy(), z.copy(), z.copy()
+        self.mon_mean, self.mon_side = z.copy(), z.copy()
         nf = self.reg_nf
         self.reg_theta = np.zeros((B, nf))
         self.reg_P = np.eye(nf)[None, :, :] * self.reg_p0[:, None, None]
@@ -910,14 +913,27 @@ class BatchLoop:
     def _monitor(self, e, t: float) -> None:
         """OscillationMonitor fed past the re-arm time (infinite once nothing more is left to do); a trip:
         AdaptiveBackstepping._tripped."""
-        fed = (t >= self.rearm) & (self.mon_step > 0.0)
+        fed = (t >= self.rearm) & ((self.mon_step > 0.0) | (self.mon_swing > 0.0))
         if not fed.any():
             return
         step = self.mon_step
         was = fed & self.mon_has
         dz = e - self.mon_z
         dzp = self.mon_dz
-        hit = ((dz * dzp < 0.0) & (np.abs(dz) > step) & (np.abs(dzp) > step)).astype(float)
+        hit = (step > 0.0) & (dz * dzp < 0.0) & (np.abs(dz) > step) & (np.abs(dzp) > step)
+        sw = self.mon_swing
+        if (sw > 0.0).any():
+            # the swing detector (OscillationMonitor): the error about its low-passed mean, Schmitt-triggered
+            swing = was & (sw > 0.0)
+            mean = np.where(swing, self.mon_mean + self.mon_a_mean * (e - self.mon_mean),
+                            np.where(fed & ~self.mon_has, e, self.mon_mean))
+            dev = e - mean
+            side = np.where(dev > sw, 1.0, np.where(dev < -sw, -1.0, 0.0))
+            new_side = swing & (side != 0.0) & (side != self.mon_side)
+            hit = hit | (new_side & (self.mon_side != 0.0))
+            self.mon_side = np.where(new_side, side, self.mon_side)
+            self.mon_mean = mean
+        hit = hit.astype(float)
         rate = np.where(was, self.mon_rate + self.mon_a * (hit - self.mon_rate), self.mon_rate)
         self.mon_dz = np.where(was, dz, self.mon_dz)
         self.mon_z = np.where(fed, e, self.mon_z)
@@ -948,6 +964,7 @@ class BatchLoop:
         self.mon_has = self.mon_has & ~trip
         self.mon_dz = np.where(trip, 0.0, self.mon_dz)
         self.mon_rate = np.where(trip, 0.0, self.mon_rate)
+        self.mon_side = np.where(trip, 0.0, self.mon_side)
 
     def _adapt(self, S, error_V) -> None:
         """_NnCompensator.adapt: eq. (20) with filter, dead zone and projection; decay where frozen."""

@@ -59,12 +59,13 @@ class InputBounds:
     ``pressure_max_Pa``, ``angle_rad`` (|phi|), ``cylinder_min_m``/``cylinder_max_m`` (x_c),
     ``joint_velocity_rad_s``, ``cylinder_velocity_m_s``, ``valve_V`` (|u| of the measurement),
     ``spool_A`` (|x_v_hat|), ``force_rate_N_s`` (|residual of dF_L/dt|, |r'|), ``spool_rate_A_s``
-    (|residual of dx_v/dt|).
+    (|residual of dx_v/dt|), ``leakage_level_max`` (the highest leakage-rescheduling level an estimate
+    may carry: the controller's grid, :func:`leakage_level_max`).
     """
 
     __slots__ = ("force_N", "pressure_min_Pa", "pressure_max_Pa", "angle_rad", "cylinder_min_m",
                  "cylinder_max_m", "joint_velocity_rad_s", "cylinder_velocity_m_s", "valve_V", "spool_A",
-                 "force_rate_N_s", "spool_rate_A_s")
+                 "force_rate_N_s", "spool_rate_A_s", "leakage_level_max")
 
     def __init__(self, **bounds: float):
         for name in self.__slots__:
@@ -157,7 +158,7 @@ def check_measurement(m, b: InputBounds) -> None:
 
 
 def check_estimate_values(f: float, x: float, rf: float, rx: float, innov: float, accel: float,
-                          b: InputBounds) -> None:
+                          b: InputBounds, level: float = -1.0) -> None:
     """Raise the BadMessage of an estimate's values: reason ``observer_fault`` when force and spool are
     both NaN (the observer's fault flag), else the first value outside ``b``: F_L_hat (N), x_v_hat,
     the force and spool residuals (N/s, A/s), the innovation (N), the rate of the force residual
@@ -173,6 +174,11 @@ def check_estimate_values(f: float, x: float, rf: float, rx: float, innov: float
             ("spool residual", rx, -b.spool_rate_A_s, b.spool_rate_A_s),
             ("innovation", innov, -_BIG, _BIG),
             ("load_force residual rate", 0.0 if accel != accel else accel, -_BIG, _BIG)))
+    if level != -1.0 and not (0.0 <= level <= b.leakage_level_max and level == int(level)):
+        if level != level or abs(level) == math.inf:
+            raise BadMessage(f"estimate: leakage level is not finite ({level})", NON_FINITE)
+        raise BadMessage(f"estimate: leakage level = {level:.6g} is not an integer in the controller's grid "
+                         f"[0, {b.leakage_level_max:.6g}]", OUT_OF_RANGE)
 
 
 def checked(check, item, b: InputBounds):
@@ -187,7 +193,7 @@ def checked(check, item, b: InputBounds):
 def check_estimate(e, b: InputBounds) -> None:
     """:func:`check_estimate_values` of a :class:`~lepex_ros.core.loop.Estimate`."""
     check_estimate_values(e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
-                          e.residual_force_accel_N_s2, b)
+                          e.residual_force_accel_N_s2, b, e.leakage_level)
 
 
 class StampGate:
@@ -400,15 +406,28 @@ PLAUSIBILITY_SPECS = (
 INPUT_CHECK_SPECS = STAMP_CHECK_SPECS + PLAUSIBILITY_SPECS
 
 
-def input_bounds(plant: PlantParams, values: Mapping[str, Any]) -> InputBounds:
-    """:meth:`InputBounds.from_plant` with the ``input_check.*`` values of :data:`PLAUSIBILITY_SPECS`."""
+def leakage_level_max(cp) -> int:
+    """The highest leakage-rescheduling level of controller parameters ``cp`` (0: no schedule)."""
+    from .loop_gain import LeakageSchedule
+
+    if not (cp.leakage_schedule and cp.gain_adaptation):    # LoopGainMap's condition for a schedule
+        return 0
+    return len(LeakageSchedule(cp, 1e-3).factors) - 1
+
+
+def input_bounds(plant: PlantParams, values: Mapping[str, Any], controller=None) -> InputBounds:
+    """:meth:`InputBounds.from_plant` with the ``input_check.*`` values of :data:`PLAUSIBILITY_SPECS`;
+    ``controller`` (ControllerParams): the leakage levels an estimate may carry are its grid's."""
     p = "input_check."
-    return InputBounds.from_plant(
+    b = InputBounds.from_plant(
         plant, range_factor=values[p + "range_factor"], pressure_min_Pa=values[p + "pressure_min_Pa"],
         pressure_max_factor=values[p + "pressure_max_factor"], angle_margin_rad=values[p + "angle_margin_rad"],
         stroke_margin_m=values[p + "stroke_margin_m"],
         max_joint_velocity_rad_s=values[p + "max_joint_velocity_rad_s"],
         max_cylinder_velocity_m_s=values[p + "max_cylinder_velocity_m_s"])
+    if controller is not None:
+        b.leakage_level_max = float(leakage_level_max(controller))
+    return b
 
 
 

@@ -159,14 +159,21 @@ class OscillationMonitor:
     both exceed ``oscillation_step_N`` (white sensor noise makes steps far smaller, 0.23 N rms on
     `robust`; a reference step gives one large step, not an alternating pair), averages the count
     with time constant ``oscillation_window_s`` and trips when it exceeds 2 ``oscillation_min_hz`` T
-    (a sinusoid at f Hz alternates 2 f times a second). A few float operations per sample. Latched:
-    ``reason`` stays set until :meth:`reset` (``hard``).
+    (a sinusoid at f Hz alternates 2 f times a second). The swing rule (``oscillation_swing_N`` > 0)
+    counts into the same rate: the error about its mean (first-order low-pass at ``oscillation_min_hz``
+    / 4) crossing from beyond +swing to beyond -swing or back (a Schmitt trigger), which an oscillation
+    well below the sample rate does while its per-sample steps stay small at its peaks (the NN's
+    125 Hz limit cycle of docs/results.md, "The NN's own feedback"). A few float operations per sample.
+    Latched: ``reason`` stays set until :meth:`reset` (``hard``).
     """
 
     def __init__(self, cp: ControllerParams, period_s: float):
         self.step_N = cp.oscillation_step_N
+        self.swing_N = cp.oscillation_swing_N
         self.cp, self.T = cp, period_s
         self._a = period_s / cp.oscillation_window_s
+        # the swing detector's mean: a quarter of the slowest frequency it is meant to count
+        self._a_mean = 1.0 - math.exp(-2.0 * math.pi * cp.oscillation_min_hz / 4.0 * period_s)
         self._rate_max = 2.0 * cp.oscillation_min_hz * period_s     # counted sign changes per sample
         self.reason = ""
         self.reset(hard=True)
@@ -175,24 +182,38 @@ class OscillationMonitor:
         """Forget the error history; ``hard`` also clears a trip."""
         self._z_prev = None
         self._dz_prev = 0.0
+        self._mean = 0.0      # the swing detector's low-passed error, N
+        self._side = 0        # the side (+1, -1) of the mean the error last swung beyond; 0: none yet
         self.rate = 0.0       # averaged counted sign changes per sample
         if hard:
             self.reason = ""
 
     def __call__(self, error_N: float, time_s: float = math.nan) -> bool:
         """Feed this sample's force error (N); True when tripped (now or before)."""
-        if self.reason or self.step_N <= 0.0:
+        if self.reason or (self.step_N <= 0.0 and self.swing_N <= 0.0):
             return bool(self.reason)
         zp = self._z_prev
         self._z_prev = error_N
         if zp is None:
+            self._mean = error_N
             return False
         dz, dzp, step = error_N - zp, self._dz_prev, self.step_N
         self._dz_prev = dz
-        hit = 1.0 if (dz * dzp < 0.0 and abs(dz) > step and abs(dzp) > step) else 0.0
+        hit = 1.0 if (step > 0.0 and dz * dzp < 0.0 and abs(dz) > step and abs(dzp) > step) else 0.0
+        sw = self.swing_N
+        if sw > 0.0:
+            self._mean += self._a_mean * (error_N - self._mean)
+            dev = error_N - self._mean
+            side = 1 if dev > sw else (-1 if dev < -sw else 0)
+            if side != 0 and side != self._side:
+                if self._side != 0:
+                    hit = 1.0
+                self._side = side
         self.rate += self._a * (hit - self.rate)
         if self.rate > self._rate_max:
-            self.reason = (f"oscillation at t = {time_s:.4f} s: force-error steps > {step:g} N alternating in sign "
+            what = " or ".join(w for w, on in ((f"force-error steps > {step:g} N", step > 0.0),
+                                                (f"swings beyond +-{sw:g} N about the mean", sw > 0.0)) if on)
+            self.reason = (f"oscillation at t = {time_s:.4f} s: {what} alternating in sign "
                            f"at {self.rate / (2.0 * self.T):.1f} Hz (> {self.cp.oscillation_min_hz:g} Hz) averaged "
                            f"over {self.cp.oscillation_window_s:g} s")
             return True

@@ -62,6 +62,7 @@ class Estimate:
     residual_spool_A_s: float = 0.0
     residual_force_accel_N_s2: float = 0.0  # rate of the force residual (disturbance_order 2)
     innovation_N: float = 0.0
+    leakage_level: int = -1   # the leakage-rescheduling design the observer used (LeakageSchedule); -1: not carried
 
 
 def design_model(model: PlantParams, cfg: Config) -> PlantParams:
@@ -263,6 +264,7 @@ class Estimator:
         e.residual_force_N_s, e.residual_spool_A_s = obs.nn_rate
         e.residual_force_accel_N_s2 = obs.disturbance_rate_N_s2
         e.innovation_N = obs.innovation_N
+        e.leakage_level = self._level
         return e
 
 
@@ -311,8 +313,14 @@ class ForceLoop:
             u = self.valve.effective(u, gains)
         if self.loop_gain.active:
             u *= self.loop_gain.observe(m.sample, m.force_N, m.valve_command_V, m.cylinder_velocity_m_s)
-            level = self.loop_gain.leakage_level
-            if level != self._level:   # leakage rescheduling, at the sample the observer's core switches
+            # leakage rescheduling at the sample the observer's core switches: the level its estimate
+            # carries (its own schedule could lag by samples this core missed, and a switch at another
+            # sample than the observer's leaves the residual states shifted twice or not at all)
+            level = e.leakage_level if e.leakage_level >= 0 else self.loop_gain.leakage_level
+            if level != self._level:
+                if self._designs is None or level >= len(self._designs.factors):
+                    raise ValueError(f"estimate leakage level {level}: this controller's leakage schedule has "
+                                     f"{0 if self._designs is None else len(self._designs.factors)} levels")
                 self.ctrl.use_design(self._designs[level], e.force_N)
                 self._level = level
         inp.u_applied_V = u

@@ -195,7 +195,7 @@ class ForceControllerNode(Node):
         except ValueError as exc:
             raise ParameterError(f"{self.get_fully_qualified_name()} (start-up parameters)", "controller_kind", kind,
                                  "a control law the configured values can build", str(exc)) from None
-        self.bounds = input_bounds(cfg.plant, self.safety)
+        self.bounds = input_bounds(cfg.plant, self.safety, cfg.controller)
         self.timing = TimingStats()
 
         # the 1 kHz topics as raw CDR (ros.codecs): ~45 us per message on the EventsExecutor instead of ~100 us
@@ -243,7 +243,7 @@ class ForceControllerNode(Node):
             values = dict(self.safety)
             for k in safety:
                 values[k] = check_spec_value(_SAFETY_BY_KEY[k], changed[k], source)
-            bounds = input_bounds(cfg.plant, values)
+            bounds = input_bounds(cfg.plant, values, cfg.controller)
             scenario = get_scenario(changed["scenario"]) if "scenario" in changed else comp.scenario
             with self._lock:           # the loop manager's tick boundary (stepped); uncontended otherwise
                 commands = comp.configure(cfg, scenario, changed.get("controller_kind", comp.kind), values,

@@ -33,7 +33,8 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..core.loop import Estimate, Measurement
 
-from ..interfaces import COMMAND_NAMES, ESTIMATE_NAMES, MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES
+from ..interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, ESTIMATE_NAMES_V1, MEASUREMENT_NAMES, REFERENCE_JOINT,
+                          TRUTH_NAMES)
 from ..interfaces import (PREVIEW_MAX_POINTS, Preview, PreviewEncoder, PreviewError, check_preview,  # noqa: F401
                           decode_preview, preview_from_msg, preview_span_ns)
 
@@ -110,18 +111,18 @@ def fill_truth(msg: JointState, m: Measurement, stamp_ns: int) -> JointState:
 
 def fill_estimate(msg: JointState, e: Estimate, stamp_ns: int) -> JointState:
     set_stamp_ns(msg.header.stamp, stamp_ns)
-    msg.position = [e.force_N, e.spool_A]
-    msg.velocity = [e.residual_force_N_s, e.residual_spool_A_s]
-    msg.effort = [e.innovation_N, e.residual_force_accel_N_s2]
+    msg.position = [e.force_N, e.spool_A, float(e.leakage_level)]
+    msg.velocity = [e.residual_force_N_s, e.residual_spool_A_s, NAN]
+    msg.effort = [e.innovation_N, e.residual_force_accel_N_s2, NAN]
     return msg
 
 
 def fill_estimate_invalid(msg: JointState, stamp_ns: int) -> JointState:
     """The observer's fault flag: an estimate at ``stamp_ns`` whose every value is NaN."""
     set_stamp_ns(msg.header.stamp, stamp_ns)
-    msg.position = [NAN, NAN]
-    msg.velocity = [NAN, NAN]
-    msg.effort = [NAN, NAN]
+    msg.position = [NAN, NAN, NAN]
+    msg.velocity = [NAN, NAN, NAN]
+    msg.effort = [NAN, NAN, NAN]
     return msg
 
 
@@ -173,16 +174,26 @@ def parse_estimate(msg: JointState, out: Estimate, bounds: InputBounds = FINITE)
     """Fill ``out`` from an estimate message.
 
     Raises BadMessage: reason ``observer_fault`` for the observer's fault flag (all ``position``
-    values NaN), else for a wrong layout, a non-finite value or one outside ``bounds``. The
-    effort slot 1 (rate of the force residual) may be NaN ("not estimated": read as 0).
+    values NaN), else for a wrong layout, a non-finite value or one outside ``bounds`` (the leakage
+    level: an integer in [0, ``bounds.leakage_level_max``]). The effort slot 1 (rate of the force
+    residual) may be NaN ("not estimated": read as 0). The two-joint layout of bags recorded before
+    the level was carried (:data:`ESTIMATE_NAMES_V1`) parses with ``leakage_level`` -1.
     """
     pos, vel, eff = msg.position, msg.velocity, msg.effort
-    if msg.name != ESTIMATE_NAMES or len(pos) != 2 or len(vel) != 2 or len(eff) != 2:
-        _layout(msg, ESTIMATE_NAMES, "estimate", ("position", "velocity", "effort"))
-    f, x = pos
-    rf, rx = vel
-    innov, accel = eff
-    check_estimate_values(f, x, rf, rx, innov, accel, bounds)
+    if msg.name == ESTIMATE_NAMES and len(pos) == 3 and len(vel) == 3 and len(eff) == 3:
+        f, x, level = pos
+        rf, rx, _ = vel
+        innov, accel, _ = eff
+    elif msg.name == ESTIMATE_NAMES_V1 and len(pos) == 2 and len(vel) == 2 and len(eff) == 2:
+        f, x = pos
+        rf, rx = vel
+        innov, accel = eff
+        level = -1.0
+    else:
+        _layout(msg, ESTIMATE_NAMES_V1 if msg.name == ESTIMATE_NAMES_V1 else ESTIMATE_NAMES, "estimate",
+                ("position", "velocity", "effort"))
+    check_estimate_values(f, x, rf, rx, innov, accel, bounds, level)
+    out.leakage_level = int(level)
     out.force_N, out.spool_A = f, x
     out.residual_force_N_s, out.residual_spool_A_s = rf, rx
     out.innovation_N = innov
