@@ -172,6 +172,41 @@ def test_success_ratio_and_figures_from_rows(runs):
     assert 0.0 < doc["success_ratio"] < 1.0, [r["max_abs_error_N"] for r in doc["rows"]]
 
 
+def test_full_against_each_ablation_counts_from_the_rows(runs):
+    """`full_against_it`: on how many samples the full design's max |error| is worse than the ablation's
+    (at all, by more than 10 %, by more than 0.1 N) and the worst ratio, recomputed from the rows."""
+    doc = runs["w1"]
+    for name in ABLATIONS:
+        p = doc["ablations"][name]["full_against_it"]
+        a = np.array([r["max_abs_error_N"] for r in doc["rows"]])
+        b = np.array([r["ablations"][name]["max_abs_error_N"] for r in doc["rows"]])
+        assert p["worse"] == int((a > b).sum()) and p["worse_by_10_percent"] == int((a > 1.1 * b).sum())
+        assert p["worse_by_0.1_N"] == int((a > b + 0.1).sum())
+        j = int(np.argmax(a / b))
+        assert p["worst_ratio"] == pytest.approx(float(a[j] / b[j]), rel=1e-12)
+        assert p["worst_ratio_sample"] == doc["rows"][j]["sample"]
+    # observer_nn_off is the default (the observer NN is off): identical, never worse
+    same = doc["ablations"]["observer_nn_off"]["full_against_it"]
+    assert same["worse"] == 0 and same["worst_ratio"] == 1.0
+
+
+def test_noise_seed_offset_moves_only_the_noise(runs, rig, shipped_box, tmp_path, capsys):
+    """--noise-seed-offset K: the same draws (factors, references), every noise seed + K, other figures;
+    refused when negative."""
+    doc = _campaign(rig, shipped_box, tmp_path / "k", 1, "--noise-seed-offset", "1000")
+    base = runs["w1"]
+    assert doc["noise_seed_offset"] == 1000 and base["noise_seed_offset"] == 0
+    for r, r0 in zip(doc["rows"], base["rows"]):
+        assert r["factors"] == r0["factors"] and r["reference"] == r0["reference"]
+        assert r["noise_seed"] == r0["noise_seed"] + 1000
+    assert [r["max_abs_error_N"] for r in doc["rows"]] != [r["max_abs_error_N"] for r in base["rows"]]
+    assert "Noise seeds: the box's + 1000" in (tmp_path / "k" / "c.md").read_text()
+    argv = ["campaign", "--config", str(rig), "--box", str(shipped_box), "--samples", "2", "--seed", "1",
+            "--noise-seed-offset", "-1", "--json", str(tmp_path / "x.json"), "--markdown", str(tmp_path / "x.md")]
+    assert main(argv) == 2
+    assert "--noise-seed-offset: got -1" in capsys.readouterr().err
+
+
 def test_reproducible_for_a_seed_and_any_workers(runs):
     assert _numbers(runs["w1"]) == _numbers(runs["w2"]) == _numbers(runs["w2b"])
     assert runs["w2"]["workers"] == 2 and runs["w1"]["workers"] == 1

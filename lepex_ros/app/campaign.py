@@ -34,6 +34,7 @@ sample: its draws and every run's figures). The Markdown has the summary and the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import shlex
@@ -436,6 +437,23 @@ def summarize(runs: list[dict], samples: list[Sample], threshold_N: float) -> di
     }
 
 
+def paired(full_runs: list[dict], other_runs: list[dict], samples: list[Sample]) -> dict:
+    """The full design against one ablation sample by sample (same draws, same noise): on how many samples
+    its max |error| is worse, worse by more than 10 % and by more than 0.1 N, and the worst ratio (issue 13
+    item 3, "the NN never worse than without it on any sample"). A failed run counts as infinite error."""
+    a = np.array([_inf(r["max_abs_error_N"]) for r in full_runs])
+    b = np.array([_inf(r["max_abs_error_N"]) for r in other_runs])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(a == b, 1.0, a / b)          # equal (0 and 0, inf and inf): 1
+    ratio = np.where(np.isnan(ratio), 1.0, ratio)
+    worse = a > b
+    j = int(np.argmax(ratio)) if len(a) else None
+    return {"worse": int(worse.sum()), "worse_by_10_percent": int((a > 1.1 * b).sum()),
+            "worse_by_0.1_N": int((a > b + 0.1).sum()),
+            "worst_ratio": None if j is None else _json_num(float(ratio[j])),
+            "worst_ratio_sample": None if j is None else samples[j].index}
+
+
 def _fmt(v, digits: int = 4) -> str:
     if v is None:
         return "inf"
@@ -471,6 +489,13 @@ def format_markdown(doc: dict) -> str:
         lines.append(f"| {name} | {s['success_ratio']:.3f} | {_fmt(e['p50'])} | {_fmt(e['p95'])} | {_fmt(e['max'])} "
                      f"| {_fmt(r['p50'])} | {_fmt(r['p95'])} | {_fmt(r['max'])} | {s['n_unstable']} | "
                      f"{s['n_saturated']} | {s['worst']['sample'] if s['worst'] else '-'} |")
+    lines += ["", "The full design against each ablation, sample by sample (same draws, same noise): "
+              + "; ".join(f"{name}: worse on {p['worse']} ({p['worse_by_10_percent']} by > 10 %, "
+                          f"{p['worse_by_0.1_N']} by > 0.1 N), worst ratio {_fmt(p['worst_ratio'], 3)} "
+                          f"(sample {p['worst_ratio_sample']})"
+                          for name, p in ((n, doc["ablations"][n]["full_against_it"]) for n in ABLATIONS)) + "."]
+    if doc.get("noise_seed_offset"):
+        lines += ["", f"Noise seeds: the box's + {doc['noise_seed_offset']} (--noise-seed-offset)."]
     w = doc["worst"]
     if w:
         lines += ["", f"Worst sample of the full design: {w['sample']} ({_fmt(w['max_abs_error_N'])} N): "
@@ -517,6 +542,10 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float, default=None, metavar="N",
                    help=f"success threshold on max |error| in N (default: the box's threshold_N, else "
                         f"{DEFAULT_THRESHOLD_N:g})")
+    p.add_argument("--noise-seed-offset", type=int, default=0, metavar="K",
+                   help="add K to every sample's noise seed (the same draws of the box under another sensor "
+                        "noise realisation: how much of a difference between variants is the noise's; needs "
+                        "the box's noise_seeds; default 0)")
     p.add_argument("--saturation-fraction", type=float, default=DEFAULT_SATURATION_FRACTION, metavar="F",
                    help="saturated: the valve at its limit on more than this fraction of the evaluation window "
                         f"(default {DEFAULT_SATURATION_FRACTION:g})")
@@ -563,6 +592,11 @@ def build(args: argparse.Namespace) -> tuple[dict, list[Sample], list[RunTask]]:
                 raise ParameterError(f"{box.path}: {d.key} = {v:g} on {cfg.source}", exc.key, exc.value, exc.allowed,
                                      exc.problem) from None
     samples = draw_samples(box, args.samples, args.seed)
+    if args.noise_seed_offset:
+        if args.noise_seed_offset < 0 or not box.noise_seeds:
+            raise ValueError(f"--noise-seed-offset: got {args.noise_seed_offset}; allowed: integer >= 0, and only "
+                             f"with a box that draws noise seeds ({box.path} has no noise_seeds)")
+        samples = [dataclasses.replace(s, noise_seed=s.noise_seed + args.noise_seed_offset) for s in samples]
     tasks = [RunTask(s, v, cfg, scenario, duration, args.saturation_fraction) for s in samples for v in VARIANTS]
     settings = {"scenario": scenario, "duration_s": duration if duration is not None else
                 get_scenario(scenario).duration_s, "threshold_N": float(threshold),
@@ -579,7 +613,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     chunks = args.chunks if args.chunks is not None else args.json.with_name(args.json.stem + "_chunks")
     identity = {"config": dump_config(cfg), "box": box.raw, "samples": len(samples), "seed": int(args.seed),
                 "scenario": settings["scenario"], "duration_s": settings["duration_s"],
-                "saturation_fraction": float(args.saturation_fraction), "variants": VARIANTS}
+                "saturation_fraction": float(args.saturation_fraction), "variants": VARIANTS,
+                "noise_seed_offset": int(args.noise_seed_offset)}
     store = ChunkStore(chunks, identity, RESULT_COLUMNS)
     done = store.open(resume=args.resume)
     if done:
@@ -597,6 +632,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     threshold = settings["threshold_N"]
     full = summarize(by["full"], samples, threshold)
     ablations = {v: summarize(by[v], samples, threshold) for v in ABLATIONS}
+    for v in ABLATIONS:
+        ablations[v]["full_against_it"] = paired(by["full"], by[v], samples)
     rows = []
     for i, s in enumerate(samples):
         mm = s.mismatch(cfg)
@@ -616,7 +653,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             w = ablations[v]["worst"]
             w["command"] = _command(next(t for t in tasks if t.sample.index == w["sample"] and t.variant == v),
                                     config_path)
-    doc = {"samples": len(samples), "seed": int(args.seed), "threshold_N": threshold,
+    doc = {"samples": len(samples), "seed": int(args.seed), "noise_seed_offset": int(args.noise_seed_offset),
+           "threshold_N": threshold,
            "success_ratio": full["success_ratio"], "max_abs_error_N": full["max_abs_error_N"],
            "rms_error_N": full["rms_error_N"], "worst": full["worst"], "n_success": full["n_success"],
            "n_unstable": full["n_unstable"], "n_saturated": full["n_saturated"], "ablations": ablations,
