@@ -41,6 +41,18 @@ def test_a_reject_streak_is_answered_with_0_V_as_in_the_node(run, cfg):
     assert res.computed[1205] and u[1205] != 0.0
 
 
+def test_a_recorded_leakage_level_is_judged_as_the_node_judges_it(run, cfg):
+    """The bag's estimates carry the observer's leakage level (position[2]); a non-integer one and one
+    beyond the controller's grid are rejected (out_of_range) as the node's parse rejects them, not
+    truncated; a NaN (a bag from before the level) is no level."""
+    assert np.all(run.fields["leakage_level"] == 0.0)
+    run.fields["leakage_level"][1200] = 0.5
+    run.fields["leakage_level"][1300] = 99.0
+    run.fields["leakage_level"][1400:1410] = np.nan
+    s = rerun_controller(run, cfg, "paper").summary
+    assert s["rejected_by_reason"] == {"out_of_range": 2} and s["rejected_by_topic"] == {"estimate": 2}
+
+
 def test_a_lost_preview_stretch_holds_or_waits_per_runout_mode(run, cfg, monkeypatch):
     """Without the recorded previews after t = 1 s the controller has no reference past the last
     one's end: `hold` answers those samples 0 V (counted as run-outs); `wait` leaves them unanswered."""

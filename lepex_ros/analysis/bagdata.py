@@ -110,8 +110,8 @@ __all__ = [
 # The contract of docs/ros_interfaces.md, shared with the nodes (lepex_ros.interfaces is ROS-free).
 from ..bag.mcap_scan import MCAP_MAGIC, McapScan, read_mcap_messages_tolerant  # noqa: E402,F401
 from ..interfaces import COMMAND_TOPIC, ESTIMATE_TOPIC, MEASUREMENT_TOPIC, REFERENCE_TOPIC  # noqa: E402
-from ..interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, ESTIMATE_NAMES_V1, JOINT_STATE, JOINT_TRAJECTORY,  # noqa: E402,F401
-                          MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES)
+from ..interfaces import (COMMAND_NAMES, ESTIMATE_NAMES, ESTIMATE_NAMES_V1, JOINT_STATE,  # noqa: E402,F401
+                          JOINT_TRAJECTORY, MEASUREMENT_NAMES, REFERENCE_JOINT, TRUTH_NAMES)
 from ..interfaces import LOOP_TOPIC_TYPES as CONTRACT_TYPES  # noqa: E402
 from ..interfaces import SIM_TRUTH_TOPIC as TRUTH_TOPIC  # noqa: E402
 from ..interfaces import (WALL_CLOCK_MIN_NS, Preview, PreviewError, check_preview, decode_preview,  # noqa: E402

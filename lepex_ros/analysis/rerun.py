@@ -329,8 +329,11 @@ def rerun_controller(run: RunData, cfg: Config, scenario: str | Scenario = "pape
                 (e.force_N, e.spool_A, e.residual_force_N_s, e.residual_spool_A_s, e.innovation_N,
                  accel, level) = (c[k] for c in est_cols)
                 e.residual_force_accel_N_s2 = accel if math.isfinite(accel) else 0.0
-                e.leakage_level = int(level) if math.isfinite(level) else -1   # NaN: a bag from before the level
+                # NaN: a bag from before the level; any other value is judged as the node's parse judges it
+                e.leakage_level = -1 if math.isnan(level) else level
                 item = checked(check_estimate, e, bounds)
+                if item is e:                   # passed: an integer (or -1), the index the law uses
+                    e.leakage_level = int(e.leakage_level)
             out = comp.on_estimate(int(run.samples[k]), item)
         else:
             try:                           # as the node's parse_preview: decode, then the preview contract

@@ -302,7 +302,8 @@ def encode_truth(m: Measurement, stamp_ns: int, codec: JointStateCodec = TRUTH) 
 def encode_estimate(e: Estimate, stamp_ns: int, codec: JointStateCodec = ESTIMATE) -> bytes:
     """The bytes of ``fill_estimate(new_estimate_msg(), e, stamp_ns)``."""
     return codec.encode(stamp_ns, (e.force_N, e.spool_A, float(e.leakage_level)),
-                        (e.residual_force_N_s, e.residual_spool_A_s, NAN), (e.innovation_N, e.residual_force_accel_N_s2, NAN))
+                        (e.residual_force_N_s, e.residual_spool_A_s, NAN),
+                        (e.innovation_N, e.residual_force_accel_N_s2, NAN))
 
 
 def encode_estimate_invalid(stamp_ns: int, codec: JointStateCodec = ESTIMATE) -> bytes:
