@@ -128,6 +128,41 @@ def test_lepex_run_refuses_a_bad_namespace_before_starting_anything(repo_root, t
     assert code == 2 and "lepex run: error: namespace '2left'" in err, err
 
 
+@pytest.mark.parametrize("extra", [None, "0", "2"])
+def test_lepex_run_extra_readers_raise_the_drivers_start_gate(repo_root, tmp_path, monkeypatch, extra):
+    """`--extra-readers N`: the driver's first sample waits for N measurement readers beyond the stack's
+    own (the probe of the two-ankle test below is one); the rest of the parameter file is unchanged."""
+    import yaml
+
+    import lepex_ros.app.run as run_mod
+    from lepex_ros.app.cli import main
+
+    seen = []
+
+    def fake_run_stack(spec, params, env, logs, timeout, during=None):
+        seen.append(yaml.safe_load(params.read_text()))
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(run_mod, "run_stack", fake_run_stack)
+    argv = ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper", "--duration",
+            "0.1", "--record", str(tmp_path / "bag"), "--namespace", "left"]
+    assert main(argv + (["--extra-readers", extra] if extra else [])) != 0      # stopped before starting anything
+    drv = seen[0]["/left/hydraulic_driver"]["ros__parameters"]
+    assert drv["min_measurement_readers"] == 3 + 1 + int(extra or 0)     # observer, reference, controller, recorder
+
+
+@pytest.mark.parametrize("bad", ["-1", "65", "one", "1.5"])
+def test_lepex_run_refuses_a_bad_extra_readers_count(repo_root, tmp_path, capsys, bad):
+    from lepex_ros.app.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper",
+              "--record", str(tmp_path / "bag"), "--extra-readers", bad])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"extra readers {bad!r}: allowed an integer in [0, 64]" in err, err
+    assert not (tmp_path / "bag").exists()
+
+
 @pytest.fixture()
 def launch_module(repo_root):
     import importlib.util
@@ -279,11 +314,14 @@ def test_load_run_picks_a_namespace_and_names_them_when_it_must(tmp_path):
 @pytest.fixture(scope="module")
 def two_ankles(tmp_path_factory, repo_root):
     """`lepex run --namespace left` and `--namespace right`, lockstep, at the same time in one domain,
-    while a probe in this process counts what each clock topic carries."""
+    while a probe in this process counts what each clock topic carries (each driver's first sample
+    waits for the probe: `--extra-readers 1`)."""
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
 
     from lepex_ros.app.run import ros_env, stop_process
 
@@ -296,6 +334,12 @@ def two_ankles(tmp_path_factory, repo_root):
     clocks = {t: [] for t in ("/clock", "/left/clock", "/right/clock")}
     for t in clocks:
         node.create_subscription(Clock, t, lambda m, t=t: clocks[t].append(m.clock.sec * 10**9 + m.clock.nanosec), 10)
+    # a measurement reader per stack, which `--extra-readers 1` makes each driver's first sample wait
+    # for: the probe has discovered that driver before its clock ticks (a late match saw no tick of a
+    # whole 1.5 s run on a loaded machine). Best effort: a monitor must never hold a lockstep loop back.
+    monitor_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+    for side in ("left", "right"):
+        node.create_subscription(JointState, qualify(MEASUREMENT_TOPIC, side), lambda m: None, monitor_qos, raw=True)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     procs = {}
@@ -303,7 +347,8 @@ def two_ankles(tmp_path_factory, repo_root):
         for side in ("left", "right"):
             argv = [str(BIN / "lepex"), "run", "--config", str(repo_root / "config" / "paper_rig.yaml"),
                     "--scenario", "paper", "--duration", str(DURATION_S), "--mode", "lockstep", "--namespace", side,
-                    "--record", str(out / side), "--json", str(out / f"{side}.json"), "--domain-id", str(domain)]
+                    "--record", str(out / side), "--json", str(out / f"{side}.json"), "--domain-id", str(domain),
+                    "--extra-readers", "1"]
             log = open(out / f"{side}.log", "wb")
             procs[side] = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
             log.close()

@@ -75,6 +75,17 @@ RUN_SUMMARY_KEYS = SUMMARY_KEYS[:6] + ("deadline_miss_ratio", "late_command_rati
                                       "emulator_true_max_abs_error_N", "wall_s")
 
 
+def _readers(text: str) -> int:
+    """``--extra-readers N``: an integer 0..64 (argparse reports the message)."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = None
+    if n is None or not 0 <= n <= 64:
+        raise argparse.ArgumentTypeError(f"extra readers {text!r}: allowed an integer in [0, 64]")
+    return n
+
+
 def _port(text: str) -> int:
     """``--foxglove PORT``: a TCP port 1..65535 (argparse reports the message)."""
     try:
@@ -139,6 +150,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         next(n for n in spec.composed if n.name == "hydraulic_driver")
     drv.parameters.update({"sampling_priority": args.sampling_priority, "sampling_cpu": args.sampling_cpu,
                            "lock_memory": bool(args.lock_memory)})
+    # readers of the measurement outside the stack (a monitor or plotter) the first sample waits for too
+    drv.parameters["min_measurement_readers"] += getattr(args, "extra_readers", 0)
     params = spec.write_params_file(logs / "params.yaml")
     env = ros_env(args.domain_id, localhost_only=not args.network_discovery)
     timeout = args.timeout or (60.0 + duration * (40.0 if args.mode == "lockstep" else 2.0))
@@ -305,6 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run the stack in namespace NAME (e.g. left: topics /left/lepex/..., clock /left/clock, "
                           "statuses left/... on /diagnostics), so several ankles share one domain; default: none "
                           "(/lepex/...); docs/ros_interfaces.md")
+    run.add_argument("--extra-readers", type=_readers, default=0, metavar="N",
+                     help="the driver's first sample also waits for N matched readers of the measurement topic "
+                          "outside the stack (a monitor or plotter that must see the run from its first sample; "
+                          "lockstep waits for them, realtime up to its reader timeout); default 0")
     run.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random)")
     run.add_argument("--network-discovery", action="store_true", help="allow discovery beyond localhost")
     run.add_argument("--timeout", type=float, default=None, help="give up after this many wall seconds")
