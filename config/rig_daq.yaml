@@ -83,6 +83,12 @@ filter:
   # (lepex_ros/daq/velocity.py). Measured on the emulator, robust, 3 s: 5 Hz 0.75 N, 10 Hz 0.76,
   # 20 Hz 0.74, 40 Hz 0.77; a plain 150 Hz filtered difference: 4.0 N (paper plant: 50 N).
   velocity_bandwidth_hz: 20.0
+  # model: the joint model predicts (a joint only the cylinder moves). kinematic: the model-free
+  # filter of the sim's wearer scenario (core.sensors.KinematicFilter), for a person moving the
+  # ankle; the measurement then carries its x_c'' (effort[1]), which observer and controller use
+  # instead of the joint model's (docs/results.md "A wearer").
+  velocity_method: model
+  kinematic_order: 4              # kinematic: 3 constant acceleration, 4 constant jerk
 fault_detection:
   rail_margin_counts: 0
   missed_samples_limit: 0         # the first missed scan is a fault

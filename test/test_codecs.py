@@ -205,7 +205,7 @@ def test_encode_rejects_wrong_count_and_stamp():
 
 measurements = st.builds(Measurement, **{f: any_float for f in (
     "pressure_A_Pa", "pressure_B_Pa", "force_N", "joint_angle_rad", "joint_velocity_rad_s", "cylinder_position_m",
-    "cylinder_velocity_m_s", "valve_command_V", "true_force_N", "true_spool_A")})
+    "cylinder_velocity_m_s", "cylinder_accel_m_s2", "valve_command_V", "true_force_N", "true_spool_A")})
 estimates = st.builds(Estimate, **{f: any_float for f in (
     "force_N", "spool_A", "residual_force_N_s", "residual_spool_A_s", "residual_force_accel_N_s2", "innovation_N")})
 
@@ -392,6 +392,38 @@ def test_estimate_carries_the_leakage_level_and_the_old_layout_still_parses():
     old.position = [5.0]
     with pytest.raises(BadMessage, match="position has 1 values, expected 2"):
         conv.parse_estimate(ESTIMATE.decode(serialize_message(old)), Estimate())
+
+
+def test_measurement_carries_the_measured_cylinder_acceleration_or_nan():
+    """effort[1] is x_c'' as the driver measured it (a kinematic filter's), NaN when it has none (the
+    nodes then take the joint model's); an empty effort (a message built without it) parses as NaN; a
+    wrong count, a non-finite or implausible value is rejected naming it."""
+    from lepex_ros.core.checks import InputBounds, LAYOUT, NON_FINITE, OUT_OF_RANGE
+    from lepex_ros.core.params import PlantParams
+
+    m = Measurement(pressure_A_Pa=2e6, pressure_B_Pa=1e6, force_N=500.0, cylinder_position_m=0.0,
+                    cylinder_accel_m_s2=1.25)
+    out = conv.parse_measurement(MEASUREMENT.decode(codecs.encode_measurement(m, 10**9)), 1000, 1.0, Measurement())
+    assert out.cylinder_accel_m_s2 == 1.25 and out.force_N == 500.0
+    m.cylinder_accel_m_s2 = math.nan
+    data = codecs.encode_measurement(m, 10**9)
+    assert len(MEASUREMENT.decode(data).effort) == 6 and all(map(math.isnan, MEASUREMENT.decode(data).effort))
+    assert math.isnan(conv.parse_measurement(MEASUREMENT.decode(data), 1000, 1.0,
+                                             Measurement(cylinder_accel_m_s2=3.0)).cylinder_accel_m_s2)
+    pos, vel = (0.0, 0.0, 500.0, 2e6, 1e6, 0.0), (0.0, 0.0) + (math.nan,) * 4
+    bare = _msg("measurement", 1, pos, vel)
+    bare.effort = []
+    assert math.isnan(conv.parse_measurement(bare, 1, 0.001, Measurement(cylinder_accel_m_s2=3.0)).cylinder_accel_m_s2)
+    bounds = InputBounds.from_plant(PlantParams())
+    for effort, reason, text in (([math.nan, 1.0], LAYOUT, "effort has 2 values, expected 6"),
+                                 ([math.nan, math.inf] + [math.nan] * 4, NON_FINITE, "cylinder acceleration"),
+                                 ([math.nan, -1e4] + [math.nan] * 4, OUT_OF_RANGE, "cylinder acceleration")):
+        msg = _msg("measurement", 1, pos, vel)
+        msg.effort = effort
+        with pytest.raises(BadMessage, match=text) as exc:
+            conv.parse_measurement(MEASUREMENT.decode(serialize_message(msg)), 1, 0.001, Measurement(), bounds)
+        assert exc.value.reason == reason
+    assert bounds.cylinder_accel_m_s2 == 500.0
 
 
 @pytest.mark.parametrize("name", LAYOUTS)

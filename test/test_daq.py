@@ -94,6 +94,9 @@ def test_pressures_give_the_load_force(cfg, daq):
     (lambda d: d["analog_outputs"]["valve"].pop("gain"), "analog_outputs.valve.gain", "missing required key"),
     (lambda d: d["device"].update(driver="nidaq"), "device.driver", "not an allowed choice"),
     (lambda d: d["filter"].update(velocity_bandwidth_hz=0.0), "filter.velocity_bandwidth_hz", "out of range"),
+    (lambda d: d["filter"].update(velocity_method="magic"), "filter.velocity_method", "not an allowed choice"),
+    (lambda d: d["filter"].update(kinematic_order=5), "filter.kinematic_order", "out of range"),
+    (lambda d: d["emulator"].update(scenario="robust_kinematic"), "emulator.scenario", "not an allowed choice"),
     (lambda d: d.update(extras={}), "extras", "unknown key"),
     (lambda d: d["digital_outputs"]["pump_enable"].update(channel=0), "digital_outputs.pump_enable.channel",
      "duplicate channel"),
@@ -196,10 +199,43 @@ def test_the_offline_daq_loop_starts_bumpless(cfg, daq):
     assert closed.metrics["max_abs_error_all_N"] > 300.0               # 316 N at t = 0
 
 
+def test_a_wearer_on_the_rig_needs_the_kinematic_velocity_filter(cfg, daq):
+    """The emulator's `wearer` plant (a person moves the ankle) through the rig's A/D: the model-aided
+    velocity filter predicts with the joint model, which has no person in it, and the nodes take x_c''
+    from that model too: 22.2 N max true error (3 s, t >= 1 s). `filter.velocity_method: kinematic`
+    (the sim's kinematic filter; the measurement carries its x_c''): 1.28 N. On `robust` (the cylinder
+    alone moves the joint) the model-aided filter stays the better one: 0.445 N against 0.597 N."""
+    import dataclasses
+
+    def kinematic(d):
+        return dataclasses.replace(d, filter=dataclasses.replace(d.filter, velocity_method="kinematic"))
+
+    got = {}
+    for scenario in ("wearer", "robust"):
+        for name, d in (("model", daq), ("kinematic", kinematic(daq))):
+            emu, drv, res = closed_loop(cfg, d, scenario)
+            assert drv.fault is None, (scenario, name, drv.fault)
+            got[scenario, name] = truth_metrics(emu.log.arrays(), res.trace["t_s"], res.trace["ref_N"], 1.0,
+                                                10.0)["emulator_true_max_abs_error_N"]
+    assert got["wearer", "kinematic"] < 2.0 and got["wearer", "model"] > 10.0, got
+    assert got["robust", "kinematic"] < 1.0 and got["robust", "model"] < got["robust", "kinematic"], got
+    # what the driver puts into the measurement: the filter's x_c'' (kinematic), NaN (model)
+    for d, carried in ((kinematic(daq), True), (daq, False)):
+        drv = DaqDriver(cfg, d, LocalEmulatedDevice(RigEmulator(cfg, d, scenario="wearer")))
+        drv.enable()
+        accel = []
+        for _ in range(20):
+            accel.append(drv.sample().cylinder_accel_m_s2)
+            drv.advance(0.0)
+        assert all(math.isfinite(a) for a in accel[1:]) if carried else all(math.isnan(a) for a in accel)
+
+
 def test_plain_difference_velocity_would_fail(cfg, daq):
     """Why the velocity filter is model-aided: a difference filter lets the position's quantisation
     through into x_c', and this loop is that sensitive (documented in daq/velocity.py)."""
     class DifferenceVelocity:
+        cylinder_accel_m_s2 = math.nan      # none: the nodes take the joint model's
+
         def __init__(self, T):
             self.T, self.last, self.v = T, None, 0.0
 

@@ -197,17 +197,25 @@ def test_status_values_name_every_counter(cfg):
     assert rig.core.take_window()["samples"] == 0           # the window starts afresh
 
 
-def test_the_wearer_scenario_is_refused_on_the_node_stack():
-    """`wearer` needs the measured x_c'' (core.closed_loop.MeasuredAccel) the nodes do not have: the
-    driver refuses it, naming the scenario and where it runs, instead of running it wrong."""
+@pytest.mark.parametrize("scenario", ["wearer", "robust_kinematic"])
+def test_a_kinematic_scenario_gets_a_driver_whose_measurement_carries_the_filtered_acceleration(scenario):
+    """`wearer` and `robust_kinematic` sense the joint through the position channel's kinematic filter:
+    the sim backend is a KinematicSimDriver and its measurement carries x_c'' (what the observer and
+    controller nodes use instead of the joint model's); a truth-sensed scenario's carries NaN."""
+    from lepex_ros.core.closed_loop import KinematicSimDriver
+
     cfg = Config()
-    s = check_settings({"scenario": "wearer", "mode": "lockstep"}, cfg)
-    with pytest.raises(ValueError, match=r"'wearer'.*offline only: lepex sim\|sweep\|campaign"):
-        open_hardware(cfg, s)
-    # the campaign's scenario senses the joint the same way (issue 13)
-    s = check_settings({"scenario": "robust_kinematic", "mode": "lockstep"}, cfg)
-    with pytest.raises(ValueError, match=r"'robust_kinematic'.*offline only"):
-        open_hardware(cfg, s)
+    hw, what = open_hardware(cfg, check_settings({"scenario": scenario, "mode": "lockstep"}, cfg))
+    assert isinstance(hw, KinematicSimDriver) and what == f"sim:{scenario}"
+    accel = []
+    for _ in range(50):
+        m = hw.sample()
+        accel.append(m.cylinder_accel_m_s2)
+        assert m.cylinder_accel_m_s2 == hw.joint.cylinder_accel_m_s2
+        hw.advance(0.0)
+    assert all(math.isfinite(a) for a in accel) and len(set(accel)) > 1
+    plain, _ = open_hardware(cfg, check_settings({"scenario": "robust", "mode": "lockstep"}, cfg))
+    assert not isinstance(plain, KinematicSimDriver) and math.isnan(plain.sample().cylinder_accel_m_s2)
 
 
 def test_the_window_report_logs_a_trip_naming_the_missing_input_and_new_rejects_once(cfg):

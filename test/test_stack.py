@@ -97,7 +97,7 @@ def test_bag_alone_reproduces_the_run(lockstep_run):
     assert np.all(np.isfinite(d["u_cmd_V"])) and np.all(np.abs(d["u_applied_V"]) <= 10.0)
 
 
-def lockstep_record_problems(bag, cfg, duration_s: float) -> tuple[list[str], list[str]]:
+def lockstep_record_problems(bag, cfg, duration_s: float, scenario: str = "paper") -> tuple[list[str], list[str]]:
     """(what the recorder missed, where the loop differs from lepex sim) for a lockstep bag.
 
     The two are judged apart: a lockstep loop must be deterministic, and a sample the recorder lost
@@ -106,7 +106,7 @@ def lockstep_record_problems(bag, cfg, duration_s: float) -> tuple[list[str], li
     be named as one, not passed off as a different run. Every recorded value is compared with lepex
     sim's at its own stamp, so a loop difference is found even in a bag with gaps.
     """
-    trace = run_closed_loop(cfg, get_scenario("paper"), "adaptive", duration_s=duration_s).trace
+    trace = run_closed_loop(cfg, get_scenario(scenario), "adaptive", duration_s=duration_s).trace
     n = len(trace["t_s"])
     run = load_run(bag)
     period_ns = round(cfg.loop.sample_period_s * 1e9)
@@ -143,6 +143,36 @@ def composed_lockstep_argv(repo_root, out, duration_s, offset):
     return ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "paper",
             "--duration", str(duration_s), "--mode", "lockstep", "--composed", "--record", str(out / "bag"),
             "--json", str(out / "m.json"), "--domain-id", str(_domain(offset))]
+
+
+def test_the_wearer_runs_on_the_node_stack_and_equals_lepex_sim(tmp_path, repo_root):
+    """`wearer` (a person moves the ankle; the joint sensed through the A/D and the kinematic filter)
+    on the five-process lockstep stack: the driver's measurement carries the filter's x_c'' (effort[1]),
+    which the observer and controller nodes use instead of the joint model's, so the loop equals
+    `lepex sim` sample by sample. The bag holds that x_c'', and the node re-runs on it reproduce the
+    recorded estimate and command; without it (the joint model's x_c'', what the nodes did before)
+    they do not (in `lepex sim`, 2 s: 1.33 N with the measured x_c'', 180.8 N with the joint model's)."""
+    from lepex_ros.analysis.rerun import rerun
+
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    argv = ["run", "--config", str(repo_root / "config" / "paper_rig.yaml"), "--scenario", "wearer",
+            "--duration", "1.0", "--mode", "lockstep", "--record", str(tmp_path / "bag"), "--json",
+            str(tmp_path / "m.json"), "--domain-id", str(_domain(7))]
+    assert main(argv) == 0
+    lost, differ = lockstep_record_problems(tmp_path / "bag", cfg, 1.0, scenario="wearer")
+    assert not differ, f"the wearer's lockstep loop differs from lepex sim: {differ}"
+    assert not lost, f"the recorder lost samples: {lost}"
+    sim = run_closed_loop(cfg, get_scenario("wearer"), "adaptive", duration_s=1.0).metrics
+    got = json.loads((tmp_path / "m.json").read_text())
+    assert abs(got["max_abs_error_N"] - sim["max_abs_error_N"]) <= 1e-6
+    run = load_run(tmp_path / "bag")
+    acc = run.fields["cylinder_accel_m_s2"]
+    assert np.isfinite(acc).all() and np.ptp(acc) > 0.0
+    for component in ("observer", "controller"):
+        assert rerun(run, component, cfg, "wearer").reproduced, component
+    run.fields["cylinder_accel_m_s2"][:] = np.nan          # as if the driver had not carried it
+    for component in ("observer", "controller"):
+        assert not rerun(run, component, cfg, "wearer").reproduced, component
 
 
 def test_composed_lockstep_run_equals_lepex_sim(tmp_path, repo_root):

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from lepex_ros.core.closed_loop import ClosedLoop, KinematicSimDriver, MeasuredAccel, sim_driver
+from lepex_ros.core.closed_loop import ClosedLoop, KinematicSimDriver, sim_driver
+from lepex_ros.core.model import Geometry
 from lepex_ros.core.params import ParameterError
 from lepex_ros.core.plants import TwoChamberPlant, WornTwoChamberPlant, make_plant
 from lepex_ros.core.scenarios import SCENARIOS
@@ -151,7 +152,11 @@ def test_scenario_wires_the_measured_kinematics(cfg):
     assert sc.reference.cadence_hz == Wearer().motion.cadence_hz          # phase-locked
     cl = ClosedLoop(cfg, sc, "adaptive")
     assert isinstance(cl.driver, KinematicSimDriver)
-    assert isinstance(cl.loop.accel, MeasuredAccel) and isinstance(cl.estimator.accel, MeasuredAccel)
+    assert cl.loop.accel is cl.estimator.accel          # one x_c'' per sample for both
+    m = cl.driver.sample()                               # the measurement carries the filter's x_c''
+    assert m.cylinder_accel_m_s2 == cl.driver.joint.cylinder_accel_m_s2
+    assert cl.loop.accel(m) == (m.cylinder_accel_m_s2, Geometry.from_params(sc.model_params(cfg.plant)).kinematics(
+        m.joint_angle_rad, m.joint_velocity_rad_s)[1])
     assert type(sim_driver(cfg, SCENARIOS["robust"])) is not KinematicSimDriver
     with pytest.raises(ParameterError, match="joint_sensing"):
         sim_driver(cfg, dataclasses.replace(sc, joint_sensing="psychic"))

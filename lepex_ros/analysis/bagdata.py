@@ -137,6 +137,8 @@ FIELD_DOC = {
     "u_applied_V": "measurement position[5]: valve voltage held over [t_k, t_k+1) [V]",
     "joint_velocity_rad_s": "measurement velocity[0] [rad/s]",
     "cylinder_velocity_m_s": "measurement velocity[1] [m/s]",
+    "cylinder_accel_m_s2": "measurement effort[1]: x_c'' as the driver measured it [m/s^2] (NaN: none "
+                           "carried, the nodes used the joint model's)",
     "force_true_N": "/lepex/sim_truth position[0]: true F_L [N] (NaN if not recorded)",
     "spool_true_A": "/lepex/sim_truth position[1]: true x_v [A] (NaN if not recorded)",
     "force_hat_N": "/lepex/estimate position[0]: F_L_hat [N]",
@@ -247,7 +249,8 @@ def _names(msg, expected: list[str], what: str) -> None:
 
 def _decode_measurement(msg) -> list[float]:
     _names(msg, MEASUREMENT_NAMES, "measurement")
-    return _seq(msg.position, 6, "measurement position") + _seq(msg.velocity, 2, "measurement velocity")
+    return (_seq(msg.position, 6, "measurement position") + _seq(msg.velocity, 2, "measurement velocity")
+            + _seq(msg.effort, 2, "measurement effort", pad=True)[1:])     # x_c'', NaN when not carried
 
 
 def _decode_truth(msg) -> list[float]:
@@ -304,7 +307,8 @@ class _Spec:
 SPECS = (
     _Spec("measurement", MEASUREMENT_TOPIC,
           ("joint_angle_rad", "cylinder_position_m", "force_meas_N", "pressure_A_Pa", "pressure_B_Pa",
-           "u_applied_V", "joint_velocity_rad_s", "cylinder_velocity_m_s"), _decode_measurement, "last"),
+           "u_applied_V", "joint_velocity_rad_s", "cylinder_velocity_m_s", "cylinder_accel_m_s2"),
+          _decode_measurement, "last"),
     _Spec("truth", TRUTH_TOPIC, ("force_true_N", "spool_true_A"), _decode_truth, "last"),
     _Spec("estimate", ESTIMATE_TOPIC,
           ("force_hat_N", "spool_hat_A", "residual_force_N_s", "residual_spool_A_s", "innovation_N",

@@ -148,8 +148,11 @@ def _eval_start(run: RunData, eval_start_s: float) -> float:
 
 
 def _measurement_rows(run: RunData, T: float):
-    """Per sample: (valid, sample index, time s, the eight measurement values) as Python floats."""
-    cols = [run.fields[name].tolist() for name in MEASUREMENT_FIELDS]
+    """Per sample: (valid, sample index, time s, the eight measurement values and the measured x_c''
+    (NaN when the driver carried none, as the node reads it)) as Python floats."""
+    accel = run.fields.get("cylinder_accel_m_s2")
+    cols = [run.fields[name].tolist() for name in MEASUREMENT_FIELDS] + [
+        accel.tolist() if accel is not None else [math.nan] * len(run)]
     stamps = run.samples.tolist()
     valid = np.all(np.isfinite(np.column_stack([run.fields[n] for n in MEASUREMENT_FIELDS])), axis=1).tolist()
     for k, ns in enumerate(stamps):
@@ -160,7 +163,7 @@ def _measurement_rows(run: RunData, T: float):
 def _fill(m: Measurement, sample: int, time_s: float, v: list[float]) -> Measurement:
     m.sample, m.time_s = sample, time_s
     (m.joint_angle_rad, m.cylinder_position_m, m.force_N, m.pressure_A_Pa, m.pressure_B_Pa,
-     m.valve_command_V, m.joint_velocity_rad_s, m.cylinder_velocity_m_s) = v
+     m.valve_command_V, m.joint_velocity_rad_s, m.cylinder_velocity_m_s, m.cylinder_accel_m_s2) = v
     return m
 
 

@@ -9,7 +9,7 @@ sensor seed) and reference, and steps them in :class:`~.closed_loop.ClosedLoop`'
    with ``joint_sensing`` 'kinematic' also through the angle and position channels and their
    :class:`~.sensors.KinematicFilter` (:class:`~.closed_loop.KinematicSimDriver`: state (B, 2 channels)
    per derivative, order 3 or 4 per element, the generators' draws the scalar's), whose x_c' and x_c''
-   the observer and the law use (:class:`~.closed_loop.MeasuredAccel`) in place of the plant's x_c'
+   the observer and the law use (the measurement's ``cylinder_accel_m_s2``, :class:`~.loop._ModelAccel`) in place of the plant's x_c'
    and the joint model's x_c'';
    with ``controller.gain_adaptation`` (core.loop_gain, a mask per element) the loop-gain RLS fed the
    measurement at t_k before the observer propagates (:class:`~.loop.Estimator`'s order): theta (3 x
@@ -459,7 +459,7 @@ class BatchLoop:
         return np.stack([rng.standard_normal((self.JOINT_BLOCK, 2)) for rng in self._j_rngs])
 
     def _joint_measure(self, phi_true, xc_true):
-        """JointChannels.measure + MeasuredAccel per element: (phi rad, x_c' m/s, x_c'' m/s^2, M m), the
+        """JointChannels.measure + the measured x_c'' per element: (phi rad, x_c' m/s, x_c'' m/s^2, M m), the
         angle as measured, x_c', x_c'' from the position's filter, M from the model at the measured angle."""
         if self._j_ni == self.JOINT_BLOCK:
             self._j_noise = self._draw_joint_noise()
@@ -483,7 +483,7 @@ class BatchLoop:
             self.j_x, self.j_v, self.j_a = x + kx * r, v + kv * r, a + ka * r
             self.j_j = np.where(self._j_o4, J + kj * r, 0.0)
         phi = y[:, 0]
-        # MeasuredAccel: model.Geometry.kinematics' moment arm at the measured angle
+        # the measured x_c'' (loop._ModelAccel): model.Geometry.kinematics' moment arm at the measured angle
         a, b = self.g_a, self.g_b
         g = self.g_g0 + phi
         length = np.sqrt(a * a + b * b - 2.0 * a * b * np.cos(g))
@@ -1021,7 +1021,7 @@ class BatchLoop:
                 # 1. sample the plant at t_k
                 _, _, y = self._measure()
                 u_meas = self.u_now
-                if self.kinematic:      # KinematicSimDriver's channels, MeasuredAccel
+                if self.kinematic:      # KinematicSimDriver's channels, the measured x_c''
                     phi, v, acc, arm = self._joint_measure(pl.joint_angle_rad, pl.cylinder_position_m)
                 else:
                     phi, dphi = pl.joint_angle_rad, pl.joint_velocity_rad_s

@@ -30,6 +30,7 @@ __all__ = ["LAYOUT", "NON_FINITE", "OUT_OF_RANGE", "STAMP_PAST", "STAMP_FUTURE",
            "check_estimate_values"]
 
 _BIG = sys.float_info.max
+NAN = float("nan")
 _MEASUREMENT_NAMES = MEASUREMENT_NAMES     # the names a rejection uses
 
 # BadMessage.reason values, in the order diagnostics list them (= lepex_ros.ros.conversions.REASONS)
@@ -57,14 +58,16 @@ class InputBounds:
     finite floats). :meth:`from_plant` derives physical bounds from the rig's parameters.
     Attributes (all floats): ``force_N`` (|F_L|, |F_L_hat|, |r|), ``pressure_min_Pa``,
     ``pressure_max_Pa``, ``angle_rad`` (|phi|), ``cylinder_min_m``/``cylinder_max_m`` (x_c),
-    ``joint_velocity_rad_s``, ``cylinder_velocity_m_s``, ``valve_V`` (|u| of the measurement),
+    ``joint_velocity_rad_s``, ``cylinder_velocity_m_s``, ``cylinder_accel_m_s2`` (|x_c''| when a
+    measurement carries it), ``valve_V`` (|u| of the measurement),
     ``spool_A`` (|x_v_hat|), ``force_rate_N_s`` (|residual of dF_L/dt|, |r'|), ``spool_rate_A_s``
     (|residual of dx_v/dt|), ``leakage_level_max`` (the highest leakage-rescheduling level an estimate
     may carry: the controller's grid, :func:`leakage_level_max`).
     """
 
     __slots__ = ("force_N", "pressure_min_Pa", "pressure_max_Pa", "angle_rad", "cylinder_min_m",
-                 "cylinder_max_m", "joint_velocity_rad_s", "cylinder_velocity_m_s", "valve_V", "spool_A",
+                 "cylinder_max_m", "joint_velocity_rad_s", "cylinder_velocity_m_s", "cylinder_accel_m_s2",
+                 "valve_V", "spool_A",
                  "force_rate_N_s", "spool_rate_A_s", "leakage_level_max")
 
     def __init__(self, **bounds: float):
@@ -77,7 +80,8 @@ class InputBounds:
     @classmethod
     def from_plant(cls, plant: PlantParams, range_factor: float = 3.0, pressure_min_Pa: float = -1e6,
                    pressure_max_factor: float = 2.0, angle_margin_rad: float = 0.2, stroke_margin_m: float = 0.01,
-                   max_joint_velocity_rad_s: float = 50.0, max_cylinder_velocity_m_s: float = 5.0) -> "InputBounds":
+                   max_joint_velocity_rad_s: float = 50.0, max_cylinder_velocity_m_s: float = 5.0,
+                   max_cylinder_accel_m_s2: float = 500.0) -> "InputBounds":
         """Bounds for the rig ``plant`` (f = ``range_factor``):
 
         - |F_L|, |F_L_hat|, |r| <= f A1 p_s (the stall force at supply pressure, 1787.5 N on the
@@ -85,7 +89,8 @@ class InputBounds:
         - p_A, p_B in [pressure_min_Pa, pressure_max_factor p_s] ([-1, 11] MPa on the paper rig);
         - |phi| <= joint_angle_limit_rad + angle_margin_rad; x_c within the stroke
           [dead - l0, dead - l0 + stroke] widened by stroke_margin_m on each side;
-        - |phi'| <= max_joint_velocity_rad_s, |x_c'| <= max_cylinder_velocity_m_s;
+        - |phi'| <= max_joint_velocity_rad_s, |x_c'| <= max_cylinder_velocity_m_s, |x_c''| <=
+          max_cylinder_accel_m_s2 (a gait's is ~1 m/s^2; 500 m/s^2 is 5 m/s gained in 10 ms);
         - |u| <= valve_voltage_limit_V (the driver saturates there; relative tolerance 1e-9);
         - |x_v_hat| <= f k_s u_max; |residual of dx_v/dt| <= f 2 k_s u_max / tau (the spool's
           fastest slew);
@@ -105,6 +110,7 @@ class InputBounds:
             cylinder_max_m=lo + plant.stroke_m + stroke_margin_m,
             joint_velocity_rad_s=max_joint_velocity_rad_s,
             cylinder_velocity_m_s=max_cylinder_velocity_m_s,
+            cylinder_accel_m_s2=max_cylinder_accel_m_s2,
             valve_V=plant.valve_voltage_limit_V * (1.0 + 1e-9),
             spool_A=range_factor * spool,
             force_rate_N_s=range_factor * (c.n1 * spool + c.n3 * stall),
@@ -132,29 +138,33 @@ def _fault(what: str, checks) -> None:
 
 
 def check_measurement_values(a: float, xc: float, f: float, pa: float, pb: float, u: float, w: float, v: float,
-                             b: InputBounds) -> None:
+                             b: InputBounds, acc: float = NAN) -> None:
     """Raise the BadMessage naming the first of a measurement's values outside ``b`` (NaN included):
     joint angle (rad), cylinder position (m), load force (N), p_A, p_B (Pa), valve (V), joint and
-    cylinder velocity (rad/s, m/s). One chained comparison on the good path."""
+    cylinder velocity (rad/s, m/s), cylinder acceleration (m/s^2; NaN allowed: "not measured", the
+    joint model's is used). One chained comparison on the good path."""
     if not (-b.angle_rad <= a <= b.angle_rad and b.cylinder_min_m <= xc <= b.cylinder_max_m
             and -b.force_N <= f <= b.force_N and b.pressure_min_Pa <= pa <= b.pressure_max_Pa
             and b.pressure_min_Pa <= pb <= b.pressure_max_Pa and -b.valve_V <= u <= b.valve_V
             and -b.joint_velocity_rad_s <= w <= b.joint_velocity_rad_s
-            and -b.cylinder_velocity_m_s <= v <= b.cylinder_velocity_m_s):
+            and -b.cylinder_velocity_m_s <= v <= b.cylinder_velocity_m_s
+            and (-b.cylinder_accel_m_s2 <= acc <= b.cylinder_accel_m_s2 or acc != acc)):
         n = _MEASUREMENT_NAMES
         _fault("measurement", (
             (n[0], a, -b.angle_rad, b.angle_rad), (n[1], xc, b.cylinder_min_m, b.cylinder_max_m),
             (n[2], f, -b.force_N, b.force_N), (n[3], pa, b.pressure_min_Pa, b.pressure_max_Pa),
             (n[4], pb, b.pressure_min_Pa, b.pressure_max_Pa), (n[5], u, -b.valve_V, b.valve_V),
             (n[0] + " velocity", w, -b.joint_velocity_rad_s, b.joint_velocity_rad_s),
-            (n[1] + " velocity", v, -b.cylinder_velocity_m_s, b.cylinder_velocity_m_s)))
+            (n[1] + " velocity", v, -b.cylinder_velocity_m_s, b.cylinder_velocity_m_s),
+            (n[1] + " acceleration", 0.0 if acc != acc else acc, -b.cylinder_accel_m_s2, b.cylinder_accel_m_s2)))
 
 
 def check_measurement(m, b: InputBounds) -> None:
     """:func:`check_measurement_values` of a :class:`~lepex_ros.core.loop.Measurement` (what a node's
     ``parse_measurement`` checks of the message, applied to the core object)."""
     check_measurement_values(m.joint_angle_rad, m.cylinder_position_m, m.force_N, m.pressure_A_Pa, m.pressure_B_Pa,
-                             m.valve_command_V, m.joint_velocity_rad_s, m.cylinder_velocity_m_s, b)
+                             m.valve_command_V, m.joint_velocity_rad_s, m.cylinder_velocity_m_s, b,
+                             m.cylinder_accel_m_s2)
 
 
 def check_estimate_values(f: float, x: float, rf: float, rx: float, innov: float, accel: float,

@@ -66,19 +66,8 @@ class KinematicSimDriver(SimDriver):
             self._sampled = self.k
             self._joint = self.joint.measure(m.joint_angle_rad, m.cylinder_position_m)
         m.joint_angle_rad, m.cylinder_position_m, m.joint_velocity_rad_s, m.cylinder_velocity_m_s = self._joint
+        m.cylinder_accel_m_s2 = self.joint.cylinder_accel_m_s2    # the filter's x_c'', what the loop uses
         return m
-
-
-class MeasuredAccel:
-    """(x_c'' m/s^2, M(phi) m) with x_c'' from the position channel's filter, in place of the joint
-    model's (``Estimator.accel`` / ``ForceLoop.accel``): a wearer's cuff torque is not in eq. (1) line 1."""
-
-    def __init__(self, model: PlantParams, channels: JointChannels):
-        self.geom, self.channels = Geometry.from_params(model), channels
-
-    def __call__(self, m: Measurement) -> tuple[float, float]:
-        _, arm, _, _ = self.geom.kinematics(m.joint_angle_rad, m.joint_velocity_rad_s)
-        return self.channels.cylinder_accel_m_s2, arm
 
 
 def sim_driver(cfg: Config, scenario: Scenario) -> SimDriver:
@@ -125,11 +114,9 @@ class ClosedLoop:
         flow = scenario.model_valve_flow
         self.estimator = Estimator(model, cfg, scenario.initial_force_N, valve_flow=flow)
         self.loop = ForceLoop(controller, model, cfg, valve_flow=flow)
-        if isinstance(self.driver, KinematicSimDriver):     # the measured x_c'', not the joint model's
-            self.estimator.accel = MeasuredAccel(model, self.driver.joint)
-            self.loop.accel = MeasuredAccel(model, self.driver.joint)
-        else:       # one joint-model evaluation per sample for both (the same measurement, the same model)
-            self.loop.accel = self.estimator.accel
+        # one x_c'' per sample for both (the same measurement, the same model): the measurement's own
+        # when the driver carries one (KinematicSimDriver), else the joint model's
+        self.loop.accel = self.estimator.accel
         self.reference = self.profile = reference or scenario.reference
         self._loop_params = cfg.loop
         self._started = False

@@ -46,6 +46,9 @@ class Measurement:
     cylinder_position_m: float = 0.0
     cylinder_velocity_m_s: float = 0.0
     valve_command_V: float = 0.0          # held over [t_k, t_k+1)
+    # x_c'' [m/s^2] as a driver measures it (the position channel's kinematic filter); NaN: the driver
+    # has none and the observer and controller take the joint model's (eq. (1) line 1, _ModelAccel)
+    cylinder_accel_m_s2: float = NAN
     true_force_N: float = NAN
     true_spool_A: float = NAN
 
@@ -189,7 +192,10 @@ class ValveFlowMap:
 
 
 class _ModelAccel:
-    """x_c'' at a measurement from the joint model (observer and controller both need it).
+    """x_c'' at a measurement (observer and controller both need it): the measured one when the
+    measurement carries it (``Measurement.cylinder_accel_m_s2``, a kinematic filter's: a wearer's cuff
+    torque is not in eq. (1) line 1, so the joint model is off by far, docs/results.md "A wearer"),
+    else the joint model's.
 
     Remembers its last answer: :class:`~.closed_loop.ClosedLoop` gives the estimator and the
     controller one instance, so the model is evaluated once per sample (same inputs, same floats)."""
@@ -199,7 +205,14 @@ class _ModelAccel:
         self._key = self._val = None
 
     def __call__(self, m: Measurement) -> tuple[float, float]:
-        """(x_c'' m/s^2, M(phi) m) at the measured angle, velocity and force."""
+        """(x_c'' m/s^2, M(phi) m) at the measured angle, velocity and force (or measured x_c'')."""
+        acc = m.cylinder_accel_m_s2
+        if acc == acc:         # measured; the moment arm at the measured angle
+            key = (m.joint_angle_rad, m.joint_velocity_rad_s, acc, None)
+            if key != self._key:
+                self._val = acc, self.geom.kinematics(key[0], key[1])[1]
+                self._key = key
+            return self._val
         key = (m.joint_angle_rad, m.joint_velocity_rad_s, m.force_N)
         if key != self._key:
             # model.cylinder_acceleration's body, with its kinematics evaluated once for the arm too

@@ -29,6 +29,8 @@ OUTPUTS = {"valve": "V"}
 DIGITAL = ("valve_enable", "pump_enable")
 DEVICE_DRIVERS = ("comedi", "emulated")
 DEFAULT_PATH = "config/rig_daq.yaml"
+# the plants the rig emulator runs (a scenario's plant; robust_kinematic is robust's plant sensed otherwise)
+EMULATOR_SCENARIOS = ("paper", "robust", "wearer")
 
 
 @dataclass(frozen=True)
@@ -79,10 +81,17 @@ class DigitalCalibration:
 
 @dataclass(frozen=True)
 class FilterSection:
-    """Velocity from position and angle: the model-aided alpha-beta filter of :mod:`.velocity`."""
+    """Velocity (and x_c'') from position and angle: :mod:`.velocity`'s filters."""
 
     velocity_bandwidth_hz: float = P(20.0, "Hz", 0.0, 400.0, lo_open=True,
-                                     doc="error bandwidth of the velocity filter (double pole at exp(-2 pi f T))")
+                                     doc="error bandwidth of the velocity filter (double pole at exp(-2 pi f T); "
+                                         "kinematic: its multiple pole)")
+    velocity_method: str = P("model", "", choices=("model", "kinematic"),
+                             doc="model: the joint model predicts (eq. (1) line 1; a joint the cylinder alone "
+                                 "moves); kinematic: the model-free filter, whose x_c'' the measurement carries too "
+                                 "(a person moves the joint: the joint model's acceleration is wrong)")
+    kinematic_order: int = P(4, "", 3, 4, doc="kinematic: 3 constant acceleration, 4 constant jerk "
+                                              "(core.sensors.KinematicFilter)")
 
 
 @dataclass(frozen=True)
@@ -95,7 +104,8 @@ class FaultSection:
 class EmulatorSection:
     """The rig emulator's own settings (ignored by a real device)."""
 
-    scenario: str = P("robust", "", choices=("paper", "robust"), doc="which plant the emulator runs (core.scenarios)")
+    scenario: str = P("robust", "", choices=EMULATOR_SCENARIOS,
+                      doc="which plant the emulator runs (core.scenarios; wearer: a person moves the ankle)")
     seed: int = P(11, "", 0, 2**31 - 1, doc="sensor noise seed")
     start: str = P("valve_closed", "", choices=("valve_closed", "held_force"),
                    doc="the plant's initial state. valve_closed: at rest with 0 V on the valve (spool closed, both "

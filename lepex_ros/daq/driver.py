@@ -9,7 +9,8 @@ It has :class:`lepex_ros.core.loop.SimDriver`'s interface (``sample``, ``integra
 - ``sample()`` scans the inputs and converts them (config/rig_daq.yaml): p_A, p_B in Pa, x_c in m,
   phi in rad; F_L = A1 p_A - A2 p_B (eq. 1's load force from the measured pressures); x_c' and phi'
   by the model-aided alpha-beta filter of :mod:`.velocity` (``filter.velocity_bandwidth_hz``), 0 at
-  the first sample.
+  the first sample; with ``filter.velocity_method: kinematic`` by the model-free kinematic filter
+  instead, whose x_c'' the measurement carries (a wearer moves the joint).
 - Every scan goes through :class:`~.faults.SensorFaultDetector` (on a device that does not pace
   the plant by its scans, with the time that really passed since the previous good scan, so that
   a late tick of a realtime driver is not taken for a spike). A fault puts the rig in the safe
@@ -33,7 +34,7 @@ from ..core.params import Config
 from .calibration import INPUTS, DaqConfig
 from .device import AnalogDevice, DeviceError, SampleMissed
 from .faults import SensorFault, SensorFaultDetector
-from .velocity import JointVelocity
+from .velocity import joint_velocity
 
 NAN = float("nan")
 
@@ -58,7 +59,7 @@ class DaqDriver:
         self.enabled = False
         self._volts = [0.0] * len(self.cal)
         self._phys = [0.0] * len(self.cal)
-        self.velocity = JointVelocity(cfg.plant, self.T, daq.filter.velocity_bandwidth_hz)
+        self.velocity = joint_velocity(cfg.plant, self.T, daq.filter)
         self.missed = 0
         self._scan_t: Optional[float] = None     # monotonic time of the last good scan (wall-clock devices)
         device.open()
@@ -126,6 +127,7 @@ class DaqDriver:
         m.pressure_A_Pa, m.pressure_B_Pa, m.force_N = pa, pb, force
         m.cylinder_position_m, m.cylinder_velocity_m_s = pos, dxc
         m.joint_angle_rad, m.joint_velocity_rad_s = phi, dphi
+        m.cylinder_accel_m_s2 = self.velocity.cylinder_accel_m_s2     # NaN unless filter.velocity_method kinematic
         return fault
 
     def integrate(self) -> None:

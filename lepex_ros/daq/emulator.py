@@ -60,7 +60,7 @@ import numpy as np
 from ..core.params import Config
 from ..core.plants import closed_valve_rest, make_plant
 from ..core.scenarios import get_scenario
-from .calibration import DIGITAL, INPUTS, DaqConfig
+from .calibration import DIGITAL, EMULATOR_SCENARIOS, INPUTS, DaqConfig
 from .device import AnalogDevice, DeviceChannels, DeviceError, SampleMissed
 
 CLOCKS = ("scan", "wall")
@@ -580,7 +580,7 @@ def register(sub) -> None:
                                    "Comedi device is present (lepex run --backend daq --device emulated starts it).")
     p.add_argument("--config", type=Path, default=Path("config/paper_rig.yaml"), help="rig YAML (plant, loop)")
     p.add_argument("--daq-config", type=Path, default=None, help="channel map and calibration (default config/rig_daq.yaml)")
-    p.add_argument("--scenario", default=None, choices=("paper", "robust"), help="plant (default: rig_daq.yaml emulator.scenario)")
+    p.add_argument("--scenario", default=None, choices=EMULATOR_SCENARIOS, help="plant (default: rig_daq.yaml emulator.scenario)")
     p.add_argument("--socket", default=None, help="AF_UNIX socket path (default: rig_daq.yaml device.emulator_socket)")
     p.add_argument("--clock", default="scan", choices=CLOCKS,
                    help="scan: one period per scan (lockstep, tests); wall: the plant follows the wall clock")

@@ -22,6 +22,9 @@ import math
 
 from ..core.model import Geometry, joint_acceleration
 from ..core.params import PlantParams
+from ..core.sensors import KinematicFilter
+
+NAN = float("nan")
 
 
 class AlphaBeta:
@@ -47,7 +50,11 @@ class AlphaBeta:
 
 
 class JointVelocity:
-    """phi' and x_c' from the angle and position channels with eq. (1)'s joint model."""
+    """phi' and x_c' from the angle and position channels with eq. (1)'s joint model
+    (``filter.velocity_method: model``). ``cylinder_accel_m_s2`` is NaN: the nodes evaluate the same
+    joint model themselves."""
+
+    cylinder_accel_m_s2 = NAN
 
     def __init__(self, plant: PlantParams, period_s: float, bandwidth_hz: float):
         self.p, self.geom = plant, Geometry.from_params(plant)
@@ -64,3 +71,30 @@ class JointVelocity:
         ddphi = joint_acceleration(self.p, arm, force_N, arm * dphi, self.phi.x)
         self._acc = (ddphi, arm * ddphi + darm * dphi * dphi)
         return dphi, dxc
+
+
+class KinematicVelocity:
+    """phi', x_c' and x_c'' from the angle and position channels by the model-free
+    :class:`~lepex_ros.core.sensors.KinematicFilter` (``filter.velocity_method: kinematic``): for a
+    joint a person moves, whose acceleration the joint model gets wrong (the cuff torque is not in
+    eq. (1) line 1; docs/results.md "A wearer"). The same filter as the sim's kinematic scenarios
+    (core.closed_loop.KinematicSimDriver)."""
+
+    def __init__(self, period_s: float, bandwidth_hz: float, order: int = 4):
+        self.phi = KinematicFilter(period_s, bandwidth_hz, order)
+        self.xc = KinematicFilter(period_s, bandwidth_hz, order)
+        self.cylinder_accel_m_s2 = NAN      # until the first sample
+
+    def update(self, phi_rad: float, xc_m: float, force_N: float) -> tuple[float, float]:
+        """(phi' rad/s, x_c' m/s) at this sample (``force_N`` unused: no model); x_c'' in
+        ``cylinder_accel_m_s2``."""
+        dphi, _ = self.phi.update(phi_rad)
+        dxc, self.cylinder_accel_m_s2 = self.xc.update(xc_m)
+        return dphi, dxc
+
+
+def joint_velocity(plant: PlantParams, period_s: float, section) -> JointVelocity | KinematicVelocity:
+    """The velocity filter a ``daq.calibration.FilterSection`` asks for."""
+    if section.velocity_method == "kinematic":
+        return KinematicVelocity(period_s, section.velocity_bandwidth_hz, section.kinematic_order)
+    return JointVelocity(plant, period_s, section.velocity_bandwidth_hz)

@@ -291,7 +291,9 @@ def encode_measurement(m: Measurement, stamp_ns: int, codec: JointStateCodec = M
     """The bytes of ``fill_measurement(new_measurement_msg(), m, stamp_ns)``."""
     return codec.encode(stamp_ns, (m.joint_angle_rad, m.cylinder_position_m, m.force_N, m.pressure_A_Pa,
                                    m.pressure_B_Pa, m.valve_command_V),
-                        (m.joint_velocity_rad_s, m.cylinder_velocity_m_s, NAN, NAN, NAN, NAN))
+                        (m.joint_velocity_rad_s, m.cylinder_velocity_m_s, NAN, NAN, NAN, NAN),
+                        None if m.cylinder_accel_m_s2 != m.cylinder_accel_m_s2 else    # NaN: the template's
+                        (NAN, m.cylinder_accel_m_s2, NAN, NAN, NAN, NAN))
 
 
 def encode_truth(m: Measurement, stamp_ns: int, codec: JointStateCodec = TRUTH) -> bytes:

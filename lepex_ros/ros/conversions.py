@@ -100,6 +100,8 @@ def fill_measurement(msg: JointState, m: Measurement, stamp_ns: int) -> JointSta
     msg.position = [m.joint_angle_rad, m.cylinder_position_m, m.force_N, m.pressure_A_Pa, m.pressure_B_Pa,
                     m.valve_command_V]
     msg.velocity = [m.joint_velocity_rad_s, m.cylinder_velocity_m_s, NAN, NAN, NAN, NAN]
+    acc = m.cylinder_accel_m_s2
+    msg.effort = [NAN, NAN if acc != acc else acc, NAN, NAN, NAN, NAN]     # NaN: none measured
     return msg
 
 
@@ -155,18 +157,22 @@ def parse_measurement(msg: JointState, sample: int, time_s: float, out: Measurem
     """Fill ``out`` from a measurement message (the sample index and time come from the stamp).
 
     Raises BadMessage for a wrong layout, a non-finite value (the ``velocity`` slots 2..5 are NaN by
-    contract and not read) or a value outside ``bounds``.
+    contract and not read) or a value outside ``bounds``. ``effort[1]`` is the measured x_c'' (m/s^2)
+    or NaN (the joint model's is used); ``effort`` may be empty (none measured: the layout before it).
     """
-    pos, vel = msg.position, msg.velocity
-    if msg.name != MEASUREMENT_NAMES or len(pos) != 6 or len(vel) != 6:
+    pos, vel, eff = msg.position, msg.velocity, msg.effort
+    if msg.name != MEASUREMENT_NAMES or len(pos) != 6 or len(vel) != 6 or len(eff) not in (0, 6):
+        if len(eff) not in (0, 6):
+            raise BadMessage(f"measurement: effort has {len(eff)} values, expected 6 (or none)", LAYOUT)
         _layout(msg, MEASUREMENT_NAMES, "measurement", ("position", "velocity"))
     a, xc, f, pa, pb, u = pos
     w, v = vel[0], vel[1]
-    check_measurement_values(a, xc, f, pa, pb, u, w, v, bounds)
+    acc = eff[1] if eff else NAN
+    check_measurement_values(a, xc, f, pa, pb, u, w, v, bounds, acc)
     out.sample, out.time_s = sample, time_s
     out.joint_angle_rad, out.cylinder_position_m, out.force_N = a, xc, f
     out.pressure_A_Pa, out.pressure_B_Pa, out.valve_command_V = pa, pb, u
-    out.joint_velocity_rad_s, out.cylinder_velocity_m_s = w, v
+    out.joint_velocity_rad_s, out.cylinder_velocity_m_s, out.cylinder_accel_m_s2 = w, v, acc
     return out
 
 

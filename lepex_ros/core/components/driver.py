@@ -158,13 +158,11 @@ def open_hardware(cfg: Config, s: DriverSettings, daq: Mapping[str, str] | None 
     ValueError (the device's error; nothing was written to it) when it cannot be opened."""
     hw_cfg = cfg if s.mode == "lockstep" else cfg.replace(**{"loop.delay_samples": 1})
     if s.backend == "sim":
-        scenario = get_scenario(s.scenario)
-        if scenario.joint_sensing != "truth":
-            # the observer and controller nodes would take x_c'' from the joint model, which a person
-            # moving the ankle breaks (measured: 182 N max error against 4.6 N offline, docs/results.md)
-            raise ValueError(f"scenario {s.scenario!r} (joint_sensing {scenario.joint_sensing!r}) runs offline only: "
-                             f"lepex sim|sweep|campaign; the nodes have no measured x_c'' yet")
-        return SimDriver(hw_cfg, scenario), f"sim:{s.scenario}"
+        # joint_sensing 'kinematic' (wearer, robust_kinematic): a KinematicSimDriver, whose measurement
+        # carries the filter's x_c'' (effort[1]) for the observer and controller nodes
+        from ..closed_loop import sim_driver
+
+        return sim_driver(hw_cfg, get_scenario(s.scenario)), f"sim:{s.scenario}"
     from ...daq.calibration import default_daq_config_path, load_daq_config
     from ...daq.device import DeviceError
     from ...daq.driver import DaqDriver, make_device
