@@ -21,8 +21,7 @@ from typing import Callable, Iterator, NamedTuple
 
 from .components.reference import start_blend
 from .loop import Estimate, Estimator, ForceLoop, Measurement, SimDriver
-from .model import Geometry
-from .params import Config, ParameterError, PlantParams
+from .params import Config, ParameterError
 from .references import Reference
 from .scenarios import Scenario
 from .sensors import JointChannels
