@@ -428,6 +428,78 @@ def test_lepex_analyze_picks_each_ankle_from_a_bag_holding_both(two_ankles, tmp_
     assert "no loop topic in namespace /middle" in capsys.readouterr().err
 
 
+def test_foxglove_layout_for_a_namespace_moves_every_topic_status_and_the_script(repo_root, tmp_path, capsys):
+    """`lepex foxglove-layout --namespace NAME`: the shipped layout with every /lepex/ topic under the
+    namespace (message paths and the script's source alike), the script's name and output topic its
+    own, the diagnostics panels on that stack's statuses; the default namespace gives it unchanged;
+    a bad namespace is refused naming it."""
+    import re
+
+    from lepex_ros.app.cli import main
+    from lepex_ros.app.foxglove_layout import namespaced_layout, script_topic
+
+    shipped = json.loads((repo_root / "config" / "foxglove_layout.json").read_text())
+    assert namespaced_layout(shipped, "/") == shipped and namespaced_layout(shipped, "") == shipped
+    for ns, tag in (("left", "left"), ("/exo/left", "exo_left")):
+        got = namespaced_layout(shipped, ns)
+        text = json.dumps(got)
+        full = normalize_namespace(ns)
+        assert text.count(f"{full}/lepex/") == json.dumps(shipped).count("/lepex/") > 10
+        assert not re.search(r'(?<![A-Za-z0-9_])/lepex/', text.replace(f"{full}/lepex/", "")), "a topic left out"
+        assert script_topic(ns) == f"/foxglove_script/lepex_tracking_error_{tag}"
+        assert list(got["userNodes"]) == [f"lepex_tracking_error_{tag}"]
+        src = got["userNodes"][f"lepex_tracking_error_{tag}"]["sourceCode"]
+        assert f'export const output = "{script_topic(ns)}"' in src
+        assert f'export const inputs = ["{full}/lepex/measurement", "{full}/lepex/reference"]' in src
+        panels = got["configById"]
+        status = panels["DiagnosticStatusPanel!lepex_driver"]
+        prefix = full[1:] + "/"
+        assert (status["selectedName"], status["selectedHardwareId"]) == (prefix + "hydraulic_driver: loop",
+                                                                          prefix + "sim:paper")
+        assert panels["DiagnosticSummary!lepex_diag"]["hardwareIdFilter"] == prefix
+        assert all(p["foxglovePanelTitle"].endswith(f"[{full}]") for p in panels.values())
+        assert got["layout"] == shipped["layout"]
+    assert main(["foxglove-layout", "--namespace", "left", "--output", str(tmp_path / "l.json")]) == 0
+    assert json.loads((tmp_path / "l.json").read_text()) == namespaced_layout(shipped, "left")
+    assert main(["foxglove-layout", "--namespace", "2left", "--output", str(tmp_path / "x.json")]) == 2
+    assert "namespace '2left'" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
+
+
+def test_the_namespaced_layout_resolves_on_that_ankles_bag(two_ankles):
+    """Every plot path of `lepex foxglove-layout --namespace left` names a topic of the left ankle's bag
+    and resolves to a finite number there (what the app will plot); the script reads topics it has."""
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+
+    from lepex_ros.app.foxglove_layout import namespaced_layout, script_topic
+    from lepex_ros.ros.node_utils import message_class
+    from test_foxglove_bridge import _resolve
+
+    out, _ = two_ankles
+    layout = namespaced_layout(json.loads((Path(__file__).parents[1] / "config" / "foxglove_layout.json")
+                                          .read_text()), "left")
+    topics = qualified_topics(RECORDED_TOPICS, "left")
+    wanted: dict[str, set[str]] = {}
+    for pid, panel in layout["configById"].items():
+        for s in panel.get("paths", ()):
+            topic = next((t for t in (*topics, script_topic("left")) if s["value"].startswith(t + ".")), None)
+            assert topic is not None, f"{pid}: {s['value']} names no topic of the left stack"
+            wanted.setdefault(topic, set()).add(s["value"][len(topic):])
+    wanted.pop(script_topic("left"))
+    assert len(wanted) >= 4
+    seen: dict[str, int] = {}
+    with open(next((out / "left").glob("*.mcap")), "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages(topics=list(wanted)):
+            if seen.get(channel.topic, 0) >= 20:
+                continue
+            msg = deserialize_message(message.data, message_class(schema.name))
+            for path in wanted[channel.topic]:
+                v = _resolve(msg, path)
+                assert isinstance(v, float) and np.isfinite(v), (channel.topic, path, v)
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+    assert set(seen) == set(wanted), seen
+
+
 def test_the_foxglove_bridge_of_a_namespaced_stack_serves_that_stack(tmp_path):
     """A bridge started like the stack's other processes (`-r __ns:=/left -r /clock:=/left/clock`) serves
     /left/lepex/... and /left/clock under those names; other contract names are accepted as given (one

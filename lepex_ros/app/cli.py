@@ -158,8 +158,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"lepex run: {len(spec.nodes)} nodes, ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, mode={args.mode}, "
           f"backend {args.backend}{f' ({args.device})' if args.device else ''}, {duration:g} s, bag {record}, logs {logs}")
     if getattr(args, "foxglove", None) is not None:     # docs/foxglove.md
+        layout = ("config/foxglove_layout.json" if spec.namespace == "/" else
+                  f"lepex foxglove-layout --namespace {spec.namespace} --output LAYOUT.json")
         print(f"lepex run: live view for the Foxglove app: ws://127.0.0.1:{args.foxglove} "
-              "(Open connection -> Foxglove WebSocket; layout config/foxglove_layout.json)")
+              f"(Open connection -> Foxglove WebSocket; layout {layout})")
     if emulator is not None:
         emulator.start()
     try:
@@ -333,6 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     __import__("lepex_ros.app.replay", fromlist=["register"]).register(sub)   # lepex replay (rclpy imported lazily)
     __import__("lepex_ros.app.analyze", fromlist=["register"]).register(sub)   # lepex analyze, lepex export
     __import__("lepex_ros.daq.emulator", fromlist=["register"]).register(sub)   # lepex rig-emulator
+    __import__("lepex_ros.app.foxglove_layout", fromlist=["register"]).register(sub)   # lepex foxglove-layout
     __import__("lepex_ros.app.bench.run", fromlist=["register"]).register(sub)
     __import__("lepex_ros.app.sweep", fromlist=["register"]).register(sub)   # lepex sweep
     __import__("lepex_ros.app.campaign", fromlist=["register"]).register(sub)   # lepex campaign (issue 13)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from ..core.params import P, ParameterError, check_spec_value, read_yaml_file, spec_of
+from ..shipped import shipped_path
 from .device import AnalogChannel, DeviceChannels, DigitalChannel
 
 #: input channel name -> required physical unit (what the driver's Measurement needs)
@@ -237,16 +238,4 @@ def load_daq_config(path: str | Path) -> DaqConfig:
 
 def default_daq_config_path() -> Path:
     """``config/rig_daq.yaml`` of this checkout, else of the installed package (``share/lepex_ros/config``)."""
-    here = Path(__file__).resolve()
-    checkout = here.parents[2] / DEFAULT_PATH
-    if checkout.exists():
-        return checkout
-    for parent in here.parents:             # colcon: <prefix>/lib/python3.X/site-packages/lepex_ros/daq/
-        installed = parent / "share" / "lepex_ros" / DEFAULT_PATH
-        if installed.exists():
-            return installed
-    try:
-        from ament_index_python.packages import get_package_share_directory  # a full ROS install
-        return Path(get_package_share_directory("lepex_ros")) / DEFAULT_PATH
-    except Exception:  # noqa: BLE001 - report the checkout path: the error then names it
-        return checkout
+    return shipped_path(DEFAULT_PATH)
