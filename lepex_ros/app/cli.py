@@ -75,26 +75,21 @@ RUN_SUMMARY_KEYS = SUMMARY_KEYS[:6] + ("deadline_miss_ratio", "late_command_rati
                                       "emulator_true_max_abs_error_N", "wall_s")
 
 
-def _readers(text: str) -> int:
-    """``--extra-readers N``: an integer 0..64 (argparse reports the message)."""
-    try:
-        n = int(text)
-    except ValueError:
-        n = None
-    if n is None or not 0 <= n <= 64:
-        raise argparse.ArgumentTypeError(f"extra readers {text!r}: allowed an integer in [0, 64]")
-    return n
+def _int_in(what: str, lo: int, hi: int):
+    """An argparse type: an integer in [lo, hi], else the message naming ``what``, the text and the range."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = None
+        if n is None or not lo <= n <= hi:
+            raise argparse.ArgumentTypeError(f"{what} {text!r}: allowed an integer in [{lo}, {hi}]")
+        return n
+    return parse
 
 
-def _port(text: str) -> int:
-    """``--foxglove PORT``: a TCP port 1..65535 (argparse reports the message)."""
-    try:
-        port = int(text)
-    except ValueError:
-        port = None
-    if port is None or not 1 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"port {text!r}: allowed an integer in [1, 65535]")
-    return port
+_readers = _int_in("extra readers", 0, 64)      # --extra-readers N
+_port = _int_in("port", 1, 65535)               # --foxglove PORT (a TCP port)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
