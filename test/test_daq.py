@@ -219,6 +219,14 @@ def test_a_wearer_on_the_rig_needs_the_kinematic_velocity_filter(cfg, daq):
                                                 10.0)["emulator_true_max_abs_error_N"]
     assert got["wearer", "kinematic"] < 2.0 and got["wearer", "model"] > 10.0, got
     assert got["robust", "kinematic"] < 1.0 and got["robust", "model"] < got["robust", "kinematic"], got
+    # the driver node warns at configure when a wearer scenario meets the model-aided filter
+    from lepex_ros.core.components.driver import check_settings, velocity_mismatch
+
+    for scenario, d, warned in (("wearer", daq, True), ("wearer", kinematic(daq), False), ("robust", daq, False),
+                                ("robust_kinematic", daq, True)):
+        drv = DaqDriver(cfg, d, LocalEmulatedDevice(RigEmulator(cfg, d, scenario="robust")))
+        note = velocity_mismatch(check_settings({"backend": "daq", "scenario": scenario}, cfg), drv)
+        assert bool(note) == warned and (not warned or "filter.velocity_method: kinematic" in note), (scenario, note)
     # what the driver puts into the measurement: the filter's x_c'' (kinematic), NaN (model)
     for d, carried in ((kinematic(daq), True), (daq, False)):
         drv = DaqDriver(cfg, d, LocalEmulatedDevice(RigEmulator(cfg, d, scenario="wearer")))

@@ -59,6 +59,7 @@ class DaqDriver:
         self.enabled = False
         self._volts = [0.0] * len(self.cal)
         self._phys = [0.0] * len(self.cal)
+        self.velocity_method = daq.filter.velocity_method
         self.velocity = joint_velocity(cfg.plant, self.T, daq.filter)
         self.missed = 0
         self._scan_t: Optional[float] = None     # monotonic time of the last good scan (wall-clock devices)

@@ -46,7 +46,7 @@ from ..params import Config, ParameterError
 from ..scenarios import SCENARIOS, get_scenario
 from ..watchdog import DEFAULT_HOLD_S, DEFAULT_RAMP_S, StallPolicy
 
-__all__ = ["DriverComponent", "DriverSettings", "check_settings", "open_hardware", "limit_violation",
+__all__ = ["DriverComponent", "DriverSettings", "check_settings", "open_hardware", "limit_violation", "velocity_mismatch",
            "BACKENDS", "MODES", "DEFAULT_MAX_REJECTS", "SETTING_DEFAULTS", "SETTING_DOCS"]
 
 BACKENDS = ("sim", "daq")
@@ -186,6 +186,21 @@ def open_hardware(cfg: Config, s: DriverSettings, daq: Mapping[str, str] | None 
     return drv, device.describe()
 
 
+def velocity_mismatch(s: DriverSettings, hw: Hardware) -> str:
+    """The warning ('' if none) for a rig backend whose velocity filter leans on the joint model while
+    the scenario says a person moves the joint (``joint_sensing`` 'kinematic', e.g. ``wearer``): the
+    model-aided filter and the joint model's x_c'' are then wrong (measured on the emulator's wearer,
+    3 s: 22.2 N against 1.28 N with ``filter.velocity_method: kinematic``; docs/rig.md)."""
+    if s.backend != "daq" or get_scenario(s.scenario).joint_sensing != "kinematic":
+        return ""
+    if getattr(hw, "velocity_method", None) == "model":
+        return (f"scenario {s.scenario!r}: a person moves the joint, but the rig's velocity filter is model-aided "
+                f"(daq config filter.velocity_method: model): phi', x_c' and x_c'' come from the joint model, which "
+                f"has no person in it (22.2 N against 1.28 N on the emulator's wearer); set "
+                f"filter.velocity_method: kinematic")
+    return ""
+
+
 def limit_violation(m: Measurement, relief_Pa: float, force_limit_N: float, angle_limit_rad: float) -> str:
     """What of ``m`` is beyond a limit ('' if nothing): a chamber pressure above relief, |F_L| above
     the force limit, |phi| beyond the joint limit (the first of them, named with its value)."""
@@ -276,6 +291,9 @@ class DriverComponent:
         self.u_committed = hw.u_now_V
         self.thread_fault = ""
         self.sensor_fault = ""
+        note = velocity_mismatch(s, hw)
+        if note:
+            self._log("warning", note)
 
     def describe(self, timing: str = "") -> str:
         """The configure log line (``timing``: the sampling thread's method, realtime)."""
