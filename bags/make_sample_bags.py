@@ -41,6 +41,8 @@ RUNS = {
     "paper_realtime": ["--scenario", "paper", "--mode", "realtime", "--duration", "3"],
     "step_lockstep": ["--scenario", "paper", "--mode", "lockstep", "--duration", "2",
                       "--reference", "step:amplitude_N=150,time_s=0.5"],
+    # a person moves the ankle; the measurement carries the kinematic filter's x_c'' (effort[1])
+    "wearer_lockstep": ["--scenario", "wearer", "--mode", "lockstep", "--duration", "3"],
 }
 FAULT = "fault_estop"
 FAULT_DURATION_S = 2.5

@@ -8,7 +8,7 @@ from lepex_ros.analysis import load
 from lepex_ros.analysis.run_metrics import run_metrics
 from ros_test_utils import diagnostics_keys
 
-BAGS = ["paper_lockstep", "paper_realtime", "step_lockstep", "fault_estop"]
+BAGS = ["paper_lockstep", "paper_realtime", "step_lockstep", "fault_estop", "wearer_lockstep"]
 # what only the live run knew (wall time, process exit codes, the driver's last diagnostics, paths);
 # duration_s: lepex run writes the requested duration, a realtime bag's stamps span more (missed deadlines)
 NOT_FROM_BAG = {"wall_s", "exit_codes", "driver_diagnostics", "config", "bag", "controller", "scenario",
@@ -48,6 +48,22 @@ def test_fault_bag_holds_the_safe_state_after_the_estop(repo_root):
     assert 1001 <= first <= 1005, first
     assert (run.u_applied_V[first:] == 0.0).all()
     assert (run.u_applied_V[:first] != 0.0).all()
+
+
+def test_the_wearer_bag_carries_the_measured_acceleration_the_nodes_used(repo_root):
+    """wearer_lockstep: every measurement carries the kinematic filter's x_c'' (effort[1]); the node
+    re-runs reproduce the recorded estimate and command from the bag with it, not without it."""
+    import numpy as np
+
+    from lepex_ros.analysis.rerun import rerun
+    from lepex_ros.core.params import load_config
+
+    run = load(repo_root / "bags" / "wearer_lockstep")
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    acc = run.fields["cylinder_accel_m_s2"]
+    assert np.isfinite(acc).all() and np.ptp(acc) > 0.5, (np.ptp(acc), acc[:5])
+    assert all(rerun(run, c, cfg, "wearer").reproduced for c in ("observer", "controller"))
+    assert np.isnan(load(repo_root / "bags" / "paper_lockstep").fields["cylinder_accel_m_s2"]).all()
 
 
 def test_readme_spans_match_the_bags_metadata(repo_root):
