@@ -16,6 +16,8 @@ namespace; ``left``: every node under ``/left``, its topics ``/left/lepex/...``,
 ``/left/clock``, its statuses ``left/...`` on the one /diagnostics; as ``lepex run --namespace``;
 docs/ros_interfaces.md "Namespaces"). Two ankles side by side:
 ``ros2 launch lepex_ros ankle.launch.py namespace:=left`` and another with ``namespace:=right``.
+``extra_readers`` (0): the driver's first sample also waits for this many measurement readers outside
+the stack (a monitor or plotter; as ``lepex run --extra-readers``).
 On the rig: ``ros2 launch lepex_ros ankle.launch.py backend:=daq mode:=realtime duration:=0``; with
 the emulator, start ``lepex rig-emulator --clock wall`` first (docs/rig.md).
 
@@ -33,7 +35,8 @@ from lepex_ros.app.launch_spec import stack_spec
 
 ARGUMENTS = {"config": "", "scenario": "paper", "controller": "adaptive", "mode": "lockstep", "duration": "10.0",
              "record": "", "reference": "", "backend": "sim", "device": "", "daq_config": "", "emulator_socket": "",
-             "rt_chain": "false", "foxglove": "", "in_process": "false", "composed": "false", "namespace": ""}
+             "rt_chain": "false", "foxglove": "", "in_process": "false", "composed": "false", "namespace": "",
+             "extra_readers": "0"}
 
 
 def nodes_for(values: dict):
@@ -49,9 +52,21 @@ def nodes_for(values: dict):
                       rt_chain=(values.get("rt_chain") or "false").lower() in ("true", "1", "yes"),
                       foxglove_port=_foxglove_port(values.get("foxglove") or ""),
                       in_process=_flag(values, "in_process"), composed=_flag(values, "composed"),
-                      namespace=_namespace(values.get("namespace") or ""))
+                      namespace=_namespace(values.get("namespace") or ""),
+                      extra_readers=_extra_readers(values.get("extra_readers") or "0"))
     params = spec.write_params_file(Path(tempfile.mkdtemp(prefix="lepex_launch_")) / "params.yaml")
     return spec, params
+
+
+def _extra_readers(text: str) -> int:
+    """Launch argument ``extra_readers`` (as ``lepex run --extra-readers``; ValueError names a bad one)."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if not 0 <= n <= 64:
+        raise ValueError(f"launch argument extra_readers:={text!r}: allowed an integer in [0, 64]")
+    return n
 
 
 def _flag(values: dict, key: str) -> bool:

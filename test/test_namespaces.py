@@ -150,6 +150,19 @@ def test_lepex_run_extra_readers_raise_the_drivers_start_gate(repo_root, tmp_pat
     drv = seen[0]["/left/hydraulic_driver"]["ros__parameters"]
     assert drv["min_measurement_readers"] == 3 + 1 + int(extra or 0)     # observer, reference, controller, recorder
 
+    # the same through stack_spec (what the launch file calls) in every variant, and its refusal
+    cfg = load_config(repo_root / "config" / "paper_rig.yaml")
+    for kw in ({}, {"composed": True}, {"in_process": True, "mode": "realtime"}, {"foxglove_port": 0}):
+        plain = stack_spec(cfg, scenario="paper", record_dir=tmp_path / "b", **kw)
+        more = stack_spec(cfg, scenario="paper", record_dir=tmp_path / "b", extra_readers=int(extra or 0), **kw)
+
+        def gate(sp):
+            return next(n for n in (*sp.nodes, *sp.composed) if n.name == "hydraulic_driver").parameters[
+                "min_measurement_readers"]
+        assert gate(more) == gate(plain) + int(extra or 0), kw
+    with pytest.raises(ValueError, match=r"extra readers -1: allowed an integer in \[0, 64\]"):
+        stack_spec(cfg, scenario="paper", extra_readers=-1)
+
 
 @pytest.mark.parametrize("bad", ["-1", "65", "one", "1.5"])
 def test_lepex_run_refuses_a_bad_extra_readers_count(repo_root, tmp_path, capsys, bad):
@@ -196,6 +209,12 @@ def test_launch_argument_namespace_gives_launch_ros_the_namespace_and_the_clock_
         launch_module.remove_params(Path(nodes[0].kwargs["parameters"][0]))
     with pytest.raises(ValueError, match="namespace:='x y'"):
         launch_module.nodes_for({**base, "namespace": "x y"})
+    spec, params = launch_module.nodes_for({**base, "extra_readers": "2"})     # as lepex run --extra-readers 2
+    launch_module.remove_params(params)
+    assert spec == stack_spec(cfg, scenario="paper", record_dir=str(tmp_path / "bag"),
+                              reference=get_scenario("paper").reference, extra_readers=2)
+    with pytest.raises(ValueError, match=r"extra_readers:='-1': allowed an integer in \[0, 64\]"):
+        launch_module.nodes_for({**base, "extra_readers": "-1"})
 
 
 # --------------------------------------------------------------------------- rcl's rules on real nodes

@@ -136,7 +136,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                       record_dir=record, reference=reference, backend=args.backend, composed=args.composed,
                       daq=daq_params, in_process=args.in_process, scheduling=parse_sched(args.sched),
                       rt_chain=args.rt_chain, foxglove_port=getattr(args, "foxglove", None),
-                      namespace=getattr(args, "namespace", None))
+                      namespace=getattr(args, "namespace", None), extra_readers=getattr(args, "extra_readers", 0))
     from .launch_spec import with_plant_overrides
 
     # issue 13: observer and controller get the model's plant.* values in their own sections
@@ -145,8 +145,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         next(n for n in spec.composed if n.name == "hydraulic_driver")
     drv.parameters.update({"sampling_priority": args.sampling_priority, "sampling_cpu": args.sampling_cpu,
                            "lock_memory": bool(args.lock_memory)})
-    # readers of the measurement outside the stack (a monitor or plotter) the first sample waits for too
-    drv.parameters["min_measurement_readers"] += getattr(args, "extra_readers", 0)
     params = spec.write_params_file(logs / "params.yaml")
     env = ros_env(args.domain_id, localhost_only=not args.network_discovery)
     timeout = args.timeout or (60.0 + duration * (40.0 if args.mode == "lockstep" else 2.0))

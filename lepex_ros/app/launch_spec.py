@@ -111,7 +111,7 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
                reference: Reference | None = None, backend: str = "sim",
                command_timeout_s: float = DEFAULT_HOLD_S, composed: bool = False, daq: dict | None = None,
                in_process: bool = False, scheduling: dict | None = None, rt_chain: bool = False,
-               foxglove_port: int | None = None, namespace: str | None = None) -> StackSpec:
+               foxglove_port: int | None = None, namespace: str | None = None, extra_readers: int = 0) -> StackSpec:
     """Nodes and parameters of one run. Start order is the tuple order (the recorder first).
 
     ``composed``: the four loop nodes run in one process (executable ``lepex_stack``, same node
@@ -128,7 +128,11 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
     ``foxglove_port``: also the live view, ``foxglove_bridge`` on that port (:func:`with_foxglove_bridge`).
     ``namespace``: the stack's namespace (None or ``/``: the default; ``left`` -> ``/left``; ValueError
     names a bad one): its loop topics, the recorder's, the bridge's and its clock move there.
+    ``extra_readers``: the driver's first sample also waits for this many measurement readers outside
+    the stack (a monitor or plotter; an integer in [0, 64], ValueError names another).
     """
+    if isinstance(extra_readers, bool) or not isinstance(extra_readers, int) or not 0 <= extra_readers <= 64:
+        raise ValueError(f"extra readers {extra_readers!r}: allowed an integer in [0, 64]")
     if foxglove_port is not None:      # the same stack, plus the bridge process (issue 14, live view)
         same = {k: v for k, v in locals().items() if k not in ("cfg", "foxglove_port")}
         return with_foxglove_bridge(stack_spec(cfg, **same), foxglove_port, scheduling)
@@ -158,9 +162,10 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
         n.parameters.update((scheduling or {}).get(n.name, {}))
     if in_process and (composed or mode != "realtime"):
         raise ValueError("in_process: realtime only, and not together with composed")
+    driver = next(n for n in nodes if n.executable == "hydraulic_driver").parameters
     if in_process:               # only the recorder reads the measurement over DDS
-        next(n for n in nodes if n.executable == "hydraulic_driver").parameters["min_measurement_readers"] = \
-            int(record_dir is not None)
+        driver["min_measurement_readers"] = int(record_dir is not None)
+    driver["min_measurement_readers"] += extra_readers
     if composed or in_process:
         loop = [n for n in nodes if n.executable != "bag_recorder"]
         merged = NodeSpec("lepex_loop", "lepex_loop", {}) if in_process else NodeSpec("lepex_stack", "lepex_stack", {})
