@@ -167,6 +167,6 @@ hydraulic_driver:
     duration_s: 2.5
     command_timeout_s: 0.02
     autostart: true
-    min_measurement_readers: 4
+    min_measurement_readers: 5
     rt_priority: 0
     nice: 0

@@ -84,7 +84,9 @@ def make_run(name: str, domain_id: int) -> None:
 def make_fault(name: str, domain_id: int) -> None:
     """A lockstep paper run with the e-stop called at 1.0 s of sim time, ended at 2.5 s."""
     import numpy as np
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
     from std_srvs.srv import Trigger
 
     from lepex_ros.analysis.bagdata import load_run
@@ -94,6 +96,7 @@ def make_fault(name: str, domain_id: int) -> None:
     from lepex_ros.core.scenarios import get_scenario
     from lepex_ros.app.launch_spec import stack_spec
     from lepex_ros.ros.conversions import stamp_to_ns
+    from lepex_ros.interfaces import MEASUREMENT_TOPIC
     from lepex_ros.ros.node_utils import CLOCK_QOS
     from lepex_ros.app.run import ros_env, run_stack
 
@@ -102,8 +105,10 @@ def make_fault(name: str, domain_id: int) -> None:
     record = BAGS / name
     logs = BAGS / f"{name}_logs"
     logs.mkdir(parents=True)
+    # extra_readers=1: the driver's first sample waits for the monitor's measurement reader below, so the
+    # monitor sees sim time from the start (its /clock reader discovered late once saw no 1 s in 160 s)
     spec = stack_spec(cfg, scenario=scenario.name, controller="adaptive", mode="lockstep",
-                      duration_s=FAULT_DURATION_S, record_dir=record, reference=scenario.reference)
+                      duration_s=FAULT_DURATION_S, record_dir=record, reference=scenario.reference, extra_readers=1)
     params = spec.write_params_file(logs / "params.yaml")
     env = ros_env(domain_id)
     timeout = 60.0 + FAULT_DURATION_S * 40.0
@@ -119,6 +124,8 @@ def make_fault(name: str, domain_id: int) -> None:
             sim_ns[0] = stamp_to_ns(msg.clock)
 
         monitor.node.create_subscription(Clock, "/clock", on_clock, CLOCK_QOS)
+        monitor.node.create_subscription(JointState, MEASUREMENT_TOPIC, lambda _m: None,
+                                         QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT), raw=True)
         client = monitor.node.create_client(Trigger, "/hydraulic_driver/estop")
 
         def spin_until(done, what: str) -> None:
