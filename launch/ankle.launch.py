@@ -60,12 +60,14 @@ def nodes_for(values: dict):
 
 def _extra_readers(text: str) -> int:
     """Launch argument ``extra_readers`` (as ``lepex run --extra-readers``; ValueError names a bad one)."""
+    from lepex_ros.app.launch_spec import EXTRA_READERS_MAX
+
     try:
         n = int(text)
     except ValueError:
         n = -1
-    if not 0 <= n <= 64:
-        raise ValueError(f"launch argument extra_readers:={text!r}: allowed an integer in [0, 64]")
+    if not 0 <= n <= EXTRA_READERS_MAX:
+        raise ValueError(f"launch argument extra_readers:={text!r}: allowed an integer in [0, {EXTRA_READERS_MAX}]")
     return n
 
 

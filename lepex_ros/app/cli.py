@@ -15,6 +15,7 @@ from ..core.params import ParameterError, load_config, parse_set_overrides as _p
 from ..core.references import ReferenceSpecError, parse_reference_spec
 from ..core.scenarios import SCENARIOS, check_overrides, get_scenario
 from ..ros.scheduling import parse_sched  # noqa: F401 (the --sched option; lepex bench too)
+from .launch_spec import EXTRA_READERS_MAX
 
 CONTROLLERS = ("adaptive", "pid", "literal")
 SUMMARY_KEYS = ("max_abs_error_N", "rms_error_N", "max_abs_error_all_N", "peak_abs_u_V", "observer_rms_error_FL_N",
@@ -88,7 +89,7 @@ def _int_in(what: str, lo: int, hi: int):
     return parse
 
 
-_readers = _int_in("extra readers", 0, 64)      # --extra-readers N
+_readers = _int_in("extra readers", 0, EXTRA_READERS_MAX)      # --extra-readers N
 _port = _int_in("port", 1, 65535)               # --foxglove PORT (a TCP port)
 
 

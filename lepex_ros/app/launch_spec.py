@@ -106,6 +106,9 @@ class StackSpec:
         return path
 
 
+EXTRA_READERS_MAX = 64     # stack_spec(extra_readers=): lepex run --extra-readers, the launch argument
+
+
 def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode: str = "lockstep",
                duration_s: float = 10.0, record_dir: str | Path | None = None,
                reference: Reference | None = None, backend: str = "sim",
@@ -129,10 +132,10 @@ def stack_spec(cfg: Config, *, scenario: str, controller: str = "adaptive", mode
     ``namespace``: the stack's namespace (None or ``/``: the default; ``left`` -> ``/left``; ValueError
     names a bad one): its loop topics, the recorder's, the bridge's and its clock move there.
     ``extra_readers``: the driver's first sample also waits for this many measurement readers outside
-    the stack (a monitor or plotter; an integer in [0, 64], ValueError names another).
+    the stack (a monitor or plotter; an integer in [0, EXTRA_READERS_MAX], ValueError names another).
     """
-    if isinstance(extra_readers, bool) or not isinstance(extra_readers, int) or not 0 <= extra_readers <= 64:
-        raise ValueError(f"extra readers {extra_readers!r}: allowed an integer in [0, 64]")
+    if isinstance(extra_readers, bool) or not isinstance(extra_readers, int) or not 0 <= extra_readers <= EXTRA_READERS_MAX:
+        raise ValueError(f"extra readers {extra_readers!r}: allowed an integer in [0, {EXTRA_READERS_MAX}]")
     if foxglove_port is not None:      # the same stack, plus the bridge process (issue 14, live view)
         same = {k: v for k, v in locals().items() if k not in ("cfg", "foxglove_port")}
         return with_foxglove_bridge(stack_spec(cfg, **same), foxglove_port, scheduling)
