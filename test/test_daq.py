@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from numpy.testing import assert_allclose
 
 from lepex_ros.core.params import ParameterError, yaml_load

@@ -9,7 +9,6 @@ bag holding both. Every process started here is stopped by PID (StackProcesses.s
 """
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
