@@ -185,9 +185,15 @@ def test_full_against_each_ablation_counts_from_the_rows(runs):
         j = int(np.argmax(a / b))
         assert p["worst_ratio"] == pytest.approx(float(a[j] / b[j]), rel=1e-12)
         assert p["worst_ratio_sample"] == doc["rows"][j]["sample"]
+        a_rms = np.array([r["rms_error_N"] for r in doc["rows"]])
+        b_rms = np.array([r["ablations"][name]["rms_error_N"] for r in doc["rows"]])
+        assert p["worse_in_max_and_rms"] == int(((a > b) & (a_rms > b_rms)).sum())
+        want = float(b_rms[a > b].max()) if (a > b).any() else None
+        assert p["worse_where_ablation_rms_below_N"] == (pytest.approx(want, rel=1e-12) if want is not None else None)
     # observer_nn_off is the default (the observer NN is off): identical, never worse
     same = doc["ablations"]["observer_nn_off"]["full_against_it"]
     assert same["worse"] == 0 and same["worst_ratio"] == 1.0
+    assert same["worse_in_max_and_rms"] == 0 and same["worse_where_ablation_rms_below_N"] is None
 
 
 def test_noise_seed_offset_moves_only_the_noise(runs, rig, shipped_box, tmp_path, capsys):

@@ -440,9 +440,14 @@ def summarize(runs: list[dict], samples: list[Sample], threshold_N: float) -> di
 def paired(full_runs: list[dict], other_runs: list[dict], samples: list[Sample]) -> dict:
     """The full design against one ablation sample by sample (same draws, same noise): on how many samples
     its max |error| is worse, worse by more than 10 % and by more than 0.1 N, and the worst ratio (issue 13
-    item 3, "the NN never worse than without it on any sample"). A failed run counts as infinite error."""
+    item 3, "the NN never worse than without it on any sample"); on how many it is worse in rms too
+    (``worse_in_max_and_rms``), and the ablation's largest rms error among the samples where the full
+    design is worse in max (``worse_where_ablation_rms_below_N``: where the loop without the part already
+    runs that well; None when it is never worse). A failed run counts as infinite error."""
     a = np.array([_inf(r["max_abs_error_N"]) for r in full_runs])
     b = np.array([_inf(r["max_abs_error_N"]) for r in other_runs])
+    a_rms = np.array([_inf(r["rms_error_N"]) for r in full_runs])
+    b_rms = np.array([_inf(r["rms_error_N"]) for r in other_runs])
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.where(a == b, 1.0, a / b)          # equal (0 and 0, inf and inf): 1
     ratio = np.where(np.isnan(ratio), 1.0, ratio)
@@ -451,7 +456,9 @@ def paired(full_runs: list[dict], other_runs: list[dict], samples: list[Sample])
     return {"worse": int(worse.sum()), "worse_by_10_percent": int((a > 1.1 * b).sum()),
             "worse_by_0.1_N": int((a > b + 0.1).sum()),
             "worst_ratio": None if j is None else _json_num(float(ratio[j])),
-            "worst_ratio_sample": None if j is None else samples[j].index}
+            "worst_ratio_sample": None if j is None else samples[j].index,
+            "worse_in_max_and_rms": int((worse & (a_rms > b_rms)).sum()),
+            "worse_where_ablation_rms_below_N": _json_num(float(b_rms[worse].max())) if worse.any() else None}
 
 
 def _fmt(v, digits: int = 4) -> str:
