@@ -218,7 +218,9 @@ class Harness:
         return [f"{ns.rstrip('/')}/{n}" for n, ns in self.node.get_node_names_and_namespaces()
                 if n != self.node.get_name()]
 
-    def call(self, client, request, timeout=5.0):
+    def call(self, client, request, timeout=30.0):
+        # the timeouts guard against a hang, never a pass criterion: an answer takes ~0.1 s here, and the
+        # one CI failure of 5 s (2026-12-24, a configure) came from the machine or DDS, not the node
         assert client.wait_for_service(timeout_sec=10.0), f"{client.srv_name} not available"
         fut = client.call_async(request)
         end = time.monotonic() + timeout
