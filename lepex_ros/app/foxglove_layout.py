@@ -26,10 +26,15 @@ DEFAULT_LAYOUT = "config/foxglove_layout.json"     # shipped_path: the checkout'
 __all__ = ["namespaced_layout", "script_topic", "register"]
 
 
+def _tag(ns: str) -> str:
+    """A normalized namespace as a name suffix: ``/exo/left`` -> ``exo_left``."""
+    return ns[1:].replace("/", "_")
+
+
 def script_topic(namespace: str) -> str:
     """The user script's output topic for ``namespace`` (Foxglove requires the /foxglove_script/ prefix)."""
     ns = normalize_namespace(namespace)
-    return SCRIPT_TOPIC if ns == DEFAULT_NAMESPACE else f"{SCRIPT_TOPIC}_{ns[1:].replace('/', '_')}"
+    return SCRIPT_TOPIC if ns == DEFAULT_NAMESPACE else f"{SCRIPT_TOPIC}_{_tag(ns)}"
 
 
 def namespaced_layout(layout: dict, namespace: str) -> dict:
@@ -65,7 +70,7 @@ def namespaced_layout(layout: dict, namespace: str) -> dict:
                 if panel.get(key):
                     panel[key] = prefix + panel[key]
     out["configById"] = panels
-    tag = ns[1:].replace("/", "_")
+    tag = _tag(ns)
     out["userNodes"] = {f"{key}_{tag}": {**walk(node), "name": f"{node.get('name', key)} {ns}"}
                         for key, node in out.get("userNodes", {}).items()}
     return out

@@ -208,7 +208,7 @@ class _ModelAccel:
         """(x_c'' m/s^2, M(phi) m) at the measured angle, velocity and force (or measured x_c'')."""
         acc = m.cylinder_accel_m_s2
         if acc == acc:         # measured; the moment arm at the measured angle
-            key = (m.joint_angle_rad, m.joint_velocity_rad_s, acc, None)
+            key = (m.joint_angle_rad, m.joint_velocity_rad_s, acc, None)   # 4 long: never a model key
             if key != self._key:
                 self._val = acc, self.geom.kinematics(key[0], key[1])[1]
                 self._key = key
