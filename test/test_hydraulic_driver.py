@@ -122,6 +122,7 @@ def start_driver(cfg, tmp_path, harness):
                 "plant": {**dump_config(cfg)["plant"], "joint_angle_limit_rad": 3.0}}
         d = Driver(cfg, tmp_path, dict(os.environ), f"driver{len(started)}", **{**wide, **params})
         started.append(d)
+        harness._warmed.clear()          # a new server: warm its services again
         return d
 
     yield start
@@ -158,6 +159,7 @@ class Harness:
         self.node.create_subscription(JointState, "/lepex/measurement", self._on_meas, qos)
         self.node.create_subscription(ClockMsg, "/clock", lambda m: self.clock.append(conv.stamp_to_ns(m.clock)), qos)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, qos)
+        self._warmed: set = set()      # clients whose server has answered once (Harness._warm)
         self.change = self.node.create_client(ChangeState, "/hydraulic_driver/change_state")
         self.get = self.node.create_client(GetState, "/hydraulic_driver/get_state")
         self.estop = self.node.create_client(Trigger, "/hydraulic_driver/estop")
@@ -229,10 +231,30 @@ class Harness:
         assert fut.done(), f"{client.srv_name}: no answer in {timeout} s"
         return fut.result()
 
+    def _warm(self, client, request, tries: int = 20, timeout: float = 1.5) -> None:
+        """Until ``client``'s server answers ``request`` (one that changes nothing). A server that has just
+        come up can drop a response to a client whose response reader it has not matched yet (seen twice
+        in CI: no answer to a configure in 5 and 30 s; ros2/rmw_fastrtps#390)."""
+        if client in self._warmed:
+            return
+        assert client.wait_for_service(timeout_sec=10.0), f"{client.srv_name} not available"
+        for _ in range(tries):
+            fut = client.call_async(request)
+            end = time.monotonic() + timeout
+            while not fut.done() and time.monotonic() < end:
+                time.sleep(0.005)
+            if fut.done():
+                self._warmed.add(client)
+                return
+        raise AssertionError(f"{client.srv_name}: no answer to {tries} harmless requests")
+
     def transition(self, tid: int) -> bool:
+        # an invalid transition (create: never valid once the node exists) is refused and changes nothing
+        self._warm(self.change, ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CREATE)))
         return self.call(self.change, ChangeState.Request(transition=Transition(id=tid))).success
 
     def state(self) -> str:
+        self._warm(self.get, GetState.Request())
         return self.call(self.get, GetState.Request()).current_state.label
 
     def trigger(self, client) -> Trigger.Response:
