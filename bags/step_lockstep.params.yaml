@@ -65,6 +65,7 @@
       nn_dead_zone_N: 0.15
       nn_error_filter_rad_s: 0.0
       nn_input_error_clip_N: 10.0
+      nn_delay_compensation: true
       oscillation_step_N: 2.0
       oscillation_swing_N: 2.0
       oscillation_min_hz: 40.0

@@ -232,14 +232,17 @@ def test_bumpless_start_blends_each_element_as_the_scalar_loop(cfg):
 
 def test_the_swing_detector_trips_each_element_as_the_scalar_loop():
     """Shipped campaign sample 193 at noise seed + 1000 (the NN's 125 Hz limit cycle; the swing rule
-    freezes it at 0.118 s), beside the same sample with the swing rule off and with the NN off."""
+    freezes it at 0.118 s), beside the same sample with the swing rule off and with the NN off. Without
+    the NN's delay compensation, as the case was found: with it the limit cycle (the NN's feedback through
+    alpha_1, not its integral action) is still there, and the step rule also trips on it."""
     from lepex_ros.app.campaign import RunTask, _prepare, draw_samples, load_box
     from lepex_ros.core.params import load_config
 
     box = load_box(Path(__file__).parent.parent / "config" / "uncertainty_box.yaml")
     s = draw_samples(box, 256, 1)[192]
     s = dataclasses.replace(s, noise_seed=s.noise_seed + 1000)
-    cfg = load_config(Path(__file__).parent.parent / "config" / "paper_rig.yaml")
+    cfg = load_config(Path(__file__).parent.parent / "config" / "paper_rig.yaml",
+                      overrides={"controller.nn_delay_compensation": False})
     els = []
     for sets in ({}, {"controller.oscillation_swing_N": 0.0}, {"controller.nn_enabled": False}):
         c, sc, ref = _prepare(RunTask(s, "full", cfg.replace(**sets) if sets else cfg, box.scenario, 0.6, 0.01))

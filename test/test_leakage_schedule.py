@@ -186,8 +186,9 @@ def test_the_controller_follows_the_level_its_estimate_carries(cfg):
     """Each core feeds its own loop-gain estimator, and a controller that misses samples lags the
     observer's schedule. Measured with 10 % missed: following its own schedule, the controller's level
     differs from the observer's on 168 samples (during the climb to level 7, up to 0.63 s) and the
-    double-shifted residual states cost 4.53 N over t >= 1 s against 0.29 N; following the level the
-    estimate carries, the levels never differ and the error is that of the loss-free run."""
+    double-shifted residual states cost 4.53 N over t >= 1 s against 0.29 N (without the NN's delay
+    compensation, as found; with it 0.49 N against 0.29 N: the NN no longer rings on the kicks); following
+    the level the estimate carries, the levels never differ and the error is that of the loss-free run."""
     apart, err, level = _lossy_run(cfg, carried=True)
     assert not apart.any() and level >= 7
     own_apart, own_err, own_level = _lossy_run(cfg, carried=False)
@@ -195,7 +196,9 @@ def test_the_controller_follows_the_level_its_estimate_carries(cfg):
     mm = apply(cfg, get_scenario("paper"), Mismatch.parse(f"{KC}=0.1"))
     clean = run_closed_loop(mm.cfg, mm.scenario, "adaptive", duration_s=3.0).metrics["max_abs_error_N"]
     assert err == pytest.approx(clean, rel=1e-9)
-    assert own_err > 5 * err
+    assert own_err > 1.5 * err
+    plain = cfg.replace(**{"controller.nn_delay_compensation": False})
+    assert _lossy_run(plain, carried=False)[1] > 5 * _lossy_run(plain, carried=True)[1]
 
 
 def test_a_level_outside_the_grid_is_refused(cfg):

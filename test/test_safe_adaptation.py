@@ -220,14 +220,15 @@ def test_controller_freezes_decays_then_falls_back_and_the_component_reports_it(
 # ----------------------------------------------------------------- closed loop, the issue's cases
 # The law as it was on 2026-12-24 at 13:50 UTC, before the leakage rescheduling, the tied loop-gain
 # regressors, the order-1 residual regression, the design valve time constant, the rate start, the
-# observer NN off, the new hold poles, the NN dead zone and the swing detector: the cases below then oscillate or saturate, which is what the
+# observer NN off, the new hold poles, the NN dead zone, the swing detector and the NN's delay compensation: the cases below then oscillate or saturate, which is what the
 # safety mechanisms (the monitor, the fallback, the NN input clip, relearning) are tested on; the tests
 # also check what today's default makes of each case.
 BEFORE = {"controller__design_tau_factor": 1.0, "controller__gain_regressors": "separate",
           "controller__leakage_schedule": False, "controller__residual_regression_order": 2,
           "controller__hold_pole_fast_rad_s": 2000.0, "controller__hold_pole_slow_rad_s": 200.0,
           "observer__nn_output_scale": 1e-3, "loop__start_blend_min_rate_N_s": 1e9,
-          "controller__nn_dead_zone_N": 0.0, "controller__oscillation_swing_N": 0.0}
+          "controller__nn_dead_zone_N": 0.0, "controller__oscillation_swing_N": 0.0,
+          "controller__nn_delay_compensation": False}
 
 
 @functools.lru_cache(maxsize=None)
@@ -337,8 +338,71 @@ def test_the_swing_detector_stops_the_nn_limit_cycle_of_sample_193():
     """The learnt NN map, at its projection radius, acts as a steep feedback of the force error through
     its input alpha_1 = -K1 z_1 + r' and holds a +-5 N, 125 Hz limit cycle from the start: 6.65 N with
     the step rule alone against 0.79 N with the NN off. The swing rule freezes the NN at 0.118 s:
-    0.68 N (docs/results.md, "The NN's own feedback")."""
-    on, steps_only = _shipped_sample_193(), _shipped_sample_193(controller__oscillation_swing_N=0.0)
+    0.68 N (docs/results.md, "The NN's own feedback"). As found, without the NN's delay compensation:
+    with it the limit cycle (a feedback through alpha_1, not the adaptation's integral action) is still
+    there, and both rules trip on it (swing at 0.084 s, steps alone at 0.117 s)."""
+    as_found = {"controller__nn_delay_compensation": False}
+    on, steps_only = _shipped_sample_193(**as_found), _shipped_sample_193(controller__oscillation_swing_N=0.0, **as_found)
     off = _shipped_sample_193(controller__nn_enabled=False)
     assert steps_only["max_abs_error_N"] > 5.0 * off["max_abs_error_N"]
     assert on["max_abs_error_N"] <= off["max_abs_error_N"]
+    assert _shipped_sample_193()["max_abs_error_N"] <= off["max_abs_error_N"]      # today's default
+
+
+# ----------------------------------------------------------------- the NN's delay compensation
+@pytest.mark.parametrize("delay", [1, 2])
+def test_delay_compensation_term_is_what_the_nns_past_outputs_still_do_over_the_delay(cfg, delay):
+    """The term added to eq. (20)'s error at t_k is y(t_k+d) - y(t_k), y the NN's own contribution to F_L
+    through the model's sampled closed loop (exact step of eq. (1), the voltages committed for the
+    delay, the nominal feedback's reaction). Checked against that closed loop built as one augmented
+    state matrix, driven by a random sequence of NN outputs (the future outputs do not reach y(t_k+d))."""
+    law = AdaptiveBackstepping(cfg.plant, cfg.controller, T, delay_samples=delay)
+    phi, g = law.lin.phi, law.lin.gu
+    k = np.array([law._kf, law._kx])
+    n = 2 + delay                       # [F, x_v, q_0 .. q_d-1], q_0 applied over [t_k, t_k+1)
+    A, B = np.zeros((n, n)), np.zeros(n)
+    A[:2, :2], A[:2, 2] = phi, g
+    for i in range(delay - 1):
+        A[2 + i, 3 + i] = 1.0
+    pred = np.zeros((2, n))             # the state at t_k+d from the state at t_k
+    pred[:, :2] = np.linalg.matrix_power(phi, delay)
+    for i in range(delay):
+        pred[:, 2 + i] = np.linalg.matrix_power(phi, delay - 1 - i) @ g
+    A[n - 1] = -k @ pred
+    B[n - 1] = 1.0
+    rng = np.random.default_rng(3)
+    v = rng.uniform(-0.02, 0.02, 400)   # V, the NN's outputs
+    z, y = np.zeros(n), []
+    for vk in v:
+        y.append(z[0])
+        z = A @ z + B * vk
+    got = []
+    for vk in v:
+        law.nn.output_V = vk
+        got.append(law._nn_delay_step())
+    want = np.array(y[delay:]) - np.array(y[:-delay])
+    np.testing.assert_allclose(got[:len(want)], want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+    assert np.abs(want).max() > 1e-3                     # the term is not trivially 0 (N)
+
+
+def _shipped_sample(index: int, variant: str = "full", **over) -> dict:
+    """Sample ``index`` of the shipped campaign (seed 1, 256 samples), as `lepex campaign` runs it, 10 s."""
+    from lepex_ros.app.campaign import RunTask, draw_samples, load_box, run_one
+
+    box = load_box("config/uncertainty_box.yaml")
+    s = draw_samples(box, 256, 1)[index - 1]
+    assert s.index == index
+    cfg = load_config("config/paper_rig.yaml")
+    cfg = cfg.replace(**{k.replace("__", "."): v for k, v in over.items()}) if over else cfg
+    return run_one(RunTask(s, variant, cfg, box.scenario, 10.0, 0.01))
+
+
+def test_delay_compensation_damps_the_nns_ringing_and_keeps_its_help():
+    """Shipped campaign sample 111 (`multisine`; model Kq 0.78x, K_c 3.9x, beta 1.9x, k_s 0.81x; truth
+    Coulomb friction 147 N): learning from the measured error alone, the NN's integral action rings at
+    ~60 Hz, and the friction's kick at a velocity reversal (7.45 s) reaches 1.64 N (NN off 0.92 N); with
+    the compensation 1.31 N. Sample 21 (NN off 9.1 N) keeps what the NN gives it (1.26 -> 1.22 N)."""
+    on, plain = _shipped_sample(111), _shipped_sample(111, controller__nn_delay_compensation=False)
+    assert on["max_abs_error_N"] <= 0.85 * plain["max_abs_error_N"], (on, plain)
+    helped, helped_off = _shipped_sample(21), _shipped_sample(21, "controller_nn_off")
+    assert helped["max_abs_error_N"] <= 0.2 * helped_off["max_abs_error_N"], (helped, helped_off)

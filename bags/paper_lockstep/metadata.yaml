@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 5345053580
+    nanoseconds: 9374457615
   starting_time:
-    nanoseconds_since_epoch: 1798132954728166750
-  message_count: 12111
+    nanoseconds_since_epoch: 1798151101554555472
+  message_count: 12182
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 83
+    message_count: 136
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -138,7 +138,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 24
+    message_count: 42
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -146,9 +146,9 @@ rosbag2_bagfile_information:
   files:
   - path: paper_lockstep_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1798132954728166750
+      nanoseconds_since_epoch: 1798151101554555472
     duration:
-      nanoseconds: 5345053580
-    message_count: 12111
+      nanoseconds: 9374457615
+    message_count: 12182
   custom_data: {}
   ros_distro: jazzy

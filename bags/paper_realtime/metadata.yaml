@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 7369634938
+    nanoseconds: 10340453695
   starting_time:
-    nanoseconds_since_epoch: 1798132963918463521
-  message_count: 12246
+    nanoseconds_since_epoch: 1798151115427917433
+  message_count: 12270
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 231
+    message_count: 218
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -116,7 +116,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-    message_count: 2977
+    message_count: 3001
   - topic_metadata:
       name: /diagnostics
       type: diagnostic_msgs/msg/DiagnosticArray
@@ -137,8 +137,38 @@ rosbag2_bagfile_information:
           sec: 9223372036
           nsec: 854775807
         avoid_ros_namespace_conventions: false
+      - history: unknown
+        depth: 0
+        reliability: reliable
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      - history: unknown
+        depth: 0
+        reliability: reliable
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 35
+    message_count: 48
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -146,9 +176,9 @@ rosbag2_bagfile_information:
   files:
   - path: paper_realtime_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1798132963918463521
+      nanoseconds_since_epoch: 1798151115427917433
     duration:
-      nanoseconds: 7369634938
-    message_count: 12246
+      nanoseconds: 10340453695
+    message_count: 12270
   custom_data: {}
   ros_distro: jazzy

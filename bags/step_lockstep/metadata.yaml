@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 6285027587
+    nanoseconds: 8401493085
   starting_time:
-    nanoseconds_since_epoch: 1798132975355618916
-  message_count: 8096
+    nanoseconds_since_epoch: 1798151131074894946
+  message_count: 8119
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 64
+    message_count: 74
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -137,23 +137,8 @@ rosbag2_bagfile_information:
           sec: 9223372036
           nsec: 854775807
         avoid_ros_namespace_conventions: false
-      - history: unknown
-        depth: 0
-        reliability: reliable
-        durability: volatile
-        deadline:
-          sec: 9223372036
-          nsec: 854775807
-        lifespan:
-          sec: 9223372036
-          nsec: 854775807
-        liveliness: automatic
-        liveliness_lease_duration:
-          sec: 9223372036
-          nsec: 854775807
-        avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 28
+    message_count: 41
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -161,9 +146,9 @@ rosbag2_bagfile_information:
   files:
   - path: step_lockstep_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1798132975355618916
+      nanoseconds_since_epoch: 1798151131074894946
     duration:
-      nanoseconds: 6285027587
-    message_count: 8096
+      nanoseconds: 8401493085
+    message_count: 8119
   custom_data: {}
   ros_distro: jazzy

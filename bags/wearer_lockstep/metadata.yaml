@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 7151012091
+    nanoseconds: 6309549238
   starting_time:
-    nanoseconds_since_epoch: 1798141413749723873
-  message_count: 12171
+    nanoseconds_since_epoch: 1798151145108239113
+  message_count: 12178
   topics_with_message_count:
   - topic_metadata:
       name: /lepex/measurement
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
-    message_count: 132
+    message_count: 142
   - topic_metadata:
       name: /lepex/valve_command
       type: sensor_msgs/msg/JointState
@@ -152,8 +152,23 @@ rosbag2_bagfile_information:
           sec: 9223372036
           nsec: 854775807
         avoid_ros_namespace_conventions: false
+      - history: unknown
+        depth: 0
+        reliability: reliable
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 35
+    message_count: 32
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -161,9 +176,9 @@ rosbag2_bagfile_information:
   files:
   - path: wearer_lockstep_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1798141413749723873
+      nanoseconds_since_epoch: 1798151145108239113
     duration:
-      nanoseconds: 7151012091
-    message_count: 12171
+      nanoseconds: 6309549238
+    message_count: 12178
   custom_data: {}
   ros_distro: jazzy

@@ -316,6 +316,7 @@ class BatchLoop:
         self.hold_vel = _arr([cp.hold_velocity_m_s for cp in cps])
         self.hold_ramp = _arr([c._hold_ramp for c in ctrls])
         self.gain = _arr([cp.adaptation_gain for cp in cps])
+        self.nn_delay_comp = np.array([cp.nn_delay_compensation for cp in cps], dtype=bool)
         self.hold_gain = _arr([cp.hold_adaptation_gain for cp in cps])
         self.sigma = _arr([cp.sigma for cp in cps])
         self.volts_per_N = _arr([c._volts_per_N for c in ctrls])
@@ -529,6 +530,7 @@ class BatchLoop:
         self.nn_W = self.nn_W0.copy()
         self.nn_ef = z.copy()
         self.nn_out = z.copy()
+        self.nnm_f, self.nnm_x, self.nnm_u = z.copy(), z.copy(), z.copy()   # AdaptiveBackstepping._nn_delay_step
         self.frozen = np.zeros(B, dtype=bool)
         self.freeze_time_s = np.full(B, math.nan)      # when the NN froze (the monitor's first trip)
         self.fallback_time_s = np.full(B, math.nan)
@@ -907,7 +909,16 @@ class BatchLoop:
             u = u_nom + 0.0
         self._monitor(zh1, t)
         if on.any():
-            self._adapt(S, zh1 * self.volts_per_N)
+            e_adapt = zh1
+            if self.nn_delay_comp.any():
+                # AdaptiveBackstepping._nn_delay_step (delay 1): the NN's own contribution one sample on
+                f, x = self.nnm_f, self.nnm_x
+                f1 = p11 * f + p12 * x + gu0 * self.nnm_u
+                x1 = lin[2] * f + p22 * x + gu1 * self.nnm_u
+                e_adapt = np.where(self.nn_delay_comp, zh1 + (f1 - f), zh1)
+                self.nnm_f, self.nnm_x = f1, x1
+                self.nnm_u = np.where(on, self.nn_out, 0.0) - self.kf * f1 - self.kx * x1
+            self._adapt(S, e_adapt * self.volts_per_N)
         return np.where(np.isfinite(u), np.minimum(np.maximum(u, -self.c_ulim), self.c_ulim), 0.0)
 
     def _monitor(self, e, t: float) -> None:

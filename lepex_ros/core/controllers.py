@@ -431,6 +431,9 @@ class AdaptiveBackstepping:
         if self.regression is not None and not keep_weights:   # learnt, like the NN weights
             self.regression.reset()
         self._u_ff = 0.0     # feedforward over [t_k, t_k+1), V
+        # the NN's own contribution (F_L N, x_v A) and its voltages committed for [t_k, t_k+d): _nn_delay_step
+        self._nn_model = (0.0, 0.0)
+        self._nn_volts = deque([0.0] * self.delay)
 
     def _nominal(self, inp: ControlInput) -> float:
         c, T, lin = self.c, self.T, self.lin
@@ -572,15 +575,42 @@ class AdaptiveBackstepping:
             u = u_nom + self.nn.output(inp.spool_hat_A, alpha0)
         if inp.time_s >= self._rearm_s and self.monitor(zh1, inp.time_s):
             self._tripped(inp.time_s)
+        e_adapt = zh1 + self._nn_delay_step() if self.cp.nn_delay_compensation else zh1
         if self.hold_level > 0.0:
             g = self.cp.adaptation_gain
-            self.nn.adapt(zh1 * self._volts_per_N, g + self.hold_level * (self.cp.hold_adaptation_gain - g))
+            self.nn.adapt(e_adapt * self._volts_per_N, g + self.hold_level * (self.cp.hold_adaptation_gain - g))
         else:
-            self.nn.adapt(zh1 * self._volts_per_N)
+            self.nn.adapt(e_adapt * self._volts_per_N)
         if self.delay > 1:
             self._sent.append(saturate(u, self.u_limit_V))
         self.z1_N, self.z2_N_s = zh1, zh2
         return saturate(u, self.u_limit_V)
+
+    def _nn_delay_step(self) -> float:
+        """The Smith-predictor term of eq. (20)'s error (N) for this sample, and the model moved on.
+
+        Why (docs/results.md, "The NN's integral action through the delay"): with small weights eq. (20)
+        is an integral action on the error at Gamma |S_2|^2, and the NN's output of t_k reaches F_L only
+        from t_k+d+1 (d = ``delay_samples``); learning from the error of t_k alone, it rings through that
+        delay where the truth's gain exceeds the model's (~60 Hz on campaign sample 111). A linear model
+        of the NN's own contribution to F_L is run along: state (F, x_v) of eq. (1)'s exact step driven by
+        the NN's voltages and by the nominal feedback's reaction to them (the gains in use; saturation
+        ignored), with the voltages already committed for [t_k, t_k+d). The term is that model's F at
+        t_k+d minus at t_k: what the NN's past outputs will still do to the error, added to the
+        measured error (P0 - P with P = z^-d P0). It has no feedforward, residual or sensor part, so a
+        model error there does not bias what the NN learns."""
+        (p11, p12), (p21, p22) = self.lin._phi
+        gu0, gu1 = self.lin._g[0]
+        f0, x0 = self._nn_model
+        f, x = f0, x0
+        q = self._nn_volts
+        for u in q:                       # [t_k, t_k+1), ..., [t_k+d-1, t_k+d)
+            f, x = p11 * f + p12 * x + gu0 * u, p21 * f + p22 * x + gu1 * u
+        # this sample's NN voltage and the feedback's reaction to the predicted state, for [t_k+d, t_k+d+1)
+        q.append(self.nn.output_V - self._kf * f - self._kx * x)
+        u = q.popleft()
+        self._nn_model = (p11 * f0 + p12 * x0 + gu0 * u, p21 * f0 + p22 * x0 + gu1 * u)
+        return f - f0
 
     def _tripped(self, time_s: float) -> None:
         """The monitor found an oscillation. First trip (NN on): freeze the NN, which decays to 0,
