@@ -239,7 +239,9 @@ def test_a_wearer_on_the_rig_needs_the_kinematic_velocity_filter(cfg, daq):
 
 def test_plain_difference_velocity_would_fail(cfg, daq):
     """Why the velocity filter is model-aided: a difference filter lets the position's quantisation
-    through into x_c', and this loop is that sensitive (documented in daq/velocity.py)."""
+    through into x_c', and this loop is that sensitive (documented in daq/velocity.py). Measured, 2 s
+    `paper`: 6.17 N against 0.43 N with the model-aided filter (14.6 / 0.39 N without the NN's delay
+    compensation)."""
     class DifferenceVelocity:
         cylinder_accel_m_s2 = math.nan      # none: the nodes take the joint model's
 
@@ -253,12 +255,16 @@ def test_plain_difference_velocity_would_fail(cfg, daq):
             self.last = (phi, xc)
             return 0.0, self.v
 
-    emu = RigEmulator(cfg, daq, scenario="paper")
-    drv = DaqDriver(cfg, daq, LocalEmulatedDevice(emu))
-    drv.velocity = DifferenceVelocity(drv.T)
-    res = run_closed_loop(cfg, get_scenario("paper"), "adaptive", duration_s=2.0, driver=drv)
-    tm = truth_metrics(emu.log.arrays(), res.trace["t_s"], res.trace["ref_N"], 1.0, 10.0)
-    assert tm["emulator_true_max_abs_error_N"] > 10.0
+    def run(difference: bool) -> float:
+        emu = RigEmulator(cfg, daq, scenario="paper")
+        drv = DaqDriver(cfg, daq, LocalEmulatedDevice(emu))
+        if difference:
+            drv.velocity = DifferenceVelocity(drv.T)
+        res = run_closed_loop(cfg, get_scenario("paper"), "adaptive", duration_s=2.0, driver=drv)
+        return truth_metrics(emu.log.arrays(), res.trace["t_s"], res.trace["ref_N"], 1.0, 10.0)["emulator_true_max_abs_error_N"]
+
+    plain, aided = run(True), run(False)
+    assert plain > 2.0 and plain > 10.0 * aided, (plain, aided)     # past the issue's 2 N threshold
 
 
 def test_alpha_beta_has_no_lag_with_the_true_acceleration():
