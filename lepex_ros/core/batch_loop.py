@@ -912,10 +912,8 @@ class BatchLoop:
             e_adapt = zh1
             if self.nn_delay_comp.any():
                 # AdaptiveBackstepping._nn_delay_step (delay 1): the NN's own contribution one sample on
-                f, x = self.nnm_f, self.nnm_x
-                f1 = p11 * f + p12 * x + gu0 * self.nnm_u
-                x1 = lin[2] * f + p22 * x + gu1 * self.nnm_u
-                e_adapt = np.where(self.nn_delay_comp, zh1 + (f1 - f), zh1)
+                f1, x1 = self._propagate(lin, self.nnm_f, self.nnm_x, self.nnm_u, 0.0, 0.0, 0.0)
+                e_adapt = np.where(self.nn_delay_comp, zh1 + (f1 - self.nnm_f), zh1)
                 self.nnm_f, self.nnm_x = f1, x1
                 self.nnm_u = np.where(on, self.nn_out, 0.0) - self.kf * f1 - self.kx * x1
             self._adapt(S, e_adapt * self.volts_per_N)

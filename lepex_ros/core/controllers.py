@@ -592,24 +592,22 @@ class AdaptiveBackstepping:
         Why (docs/results.md, "The NN's integral action through the delay"): with small weights eq. (20)
         is an integral action on the error at Gamma |S_2|^2, and the NN's output of t_k reaches F_L only
         from t_k+d+1 (d = ``delay_samples``); learning from the error of t_k alone, it rings through that
-        delay where the truth's gain exceeds the model's (~60 Hz on campaign sample 111). A linear model
+        delay where the truth's gain exceeds the model's (~65 Hz on campaign sample 111). A linear model
         of the NN's own contribution to F_L is run along: state (F, x_v) of eq. (1)'s exact step driven by
         the NN's voltages and by the nominal feedback's reaction to them (the gains in use; saturation
         ignored), with the voltages already committed for [t_k, t_k+d). The term is that model's F at
         t_k+d minus at t_k: what the NN's past outputs will still do to the error, added to the
         measured error (P0 - P with P = z^-d P0). It has no feedforward, residual or sensor part, so a
         model error there does not bias what the NN learns."""
-        (p11, p12), (p21, p22) = self.lin._phi
-        gu0, gu1 = self.lin._g[0]
+        step = self.lin.propagate          # no disturbance terms: the NN's part alone
         f0, x0 = self._nn_model
         f, x = f0, x0
         q = self._nn_volts
         for u in q:                       # [t_k, t_k+1), ..., [t_k+d-1, t_k+d)
-            f, x = p11 * f + p12 * x + gu0 * u, p21 * f + p22 * x + gu1 * u
+            f, x = step(f, x, u, 0.0)
         # this sample's NN voltage and the feedback's reaction to the predicted state, for [t_k+d, t_k+d+1)
         q.append(self.nn.output_V - self._kf * f - self._kx * x)
-        u = q.popleft()
-        self._nn_model = (p11 * f0 + p12 * x0 + gu0 * u, p21 * f0 + p22 * x0 + gu1 * u)
+        self._nn_model = step(f0, x0, q.popleft(), 0.0)
         return f - f0
 
     def _tripped(self, time_s: float) -> None:
